@@ -1,0 +1,116 @@
+"""Streaming reader of a rig directory: random access (`len`, `[t]`) and prefetching iteration.
+
+Memory stays flat: frames are decoded on demand, and `stream()` keeps at most `prefetch` frames in flight.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import cv2
+import numpy as np
+
+from spark_cli.errors import SparkError
+from spark_cli.rig.format import CameraSpec, RigSpec, color_path, depth_path, load_rig
+from spark_cli.rig.validation import count_frames
+
+cv2.setNumThreads(1)
+
+
+@dataclass
+class Frame:
+    """One synchronized multi-camera frame. Lists are indexed like `cameras`."""
+
+    index: int
+    timestamp: float  # seconds, index / fps
+    cameras: list[CameraSpec]
+    color: list[np.ndarray]  # (H, W, 3) uint8 RGB
+    depth: list[np.ndarray]  # (H, W) float32 metres, 0 = no measurement
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.stack([c.intrinsics.K for c in self.cameras])
+
+
+def read_color(path: Path, cam: CameraSpec) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise SparkError("unreadable or truncated color image", path)
+    if img.shape[:2] != (cam.height, cam.width):
+        raise SparkError(f"color image is {img.shape[1]}x{img.shape[0]}, rig.yaml says {cam.width}x{cam.height} for camera {cam.id}", path)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_depth(path: Path, cam: CameraSpec, depth_scale: float) -> np.ndarray:
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise SparkError("unreadable or truncated depth image", path)
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise SparkError(f"depth must be a single-channel 16-bit PNG, got {raw.dtype} with shape {raw.shape}", path)
+    if raw.shape != (cam.height, cam.width):
+        raise SparkError(f"depth image is {raw.shape[1]}x{raw.shape[0]}, rig.yaml says {cam.width}x{cam.height} for camera {cam.id}", path)
+    return raw.astype(np.float32) / np.float32(depth_scale)
+
+
+class RigReader:
+    """Frames of a rig directory. `cams` selects cameras (see RigSpec.select), `frames` a range."""
+
+    def __init__(self, root: str | Path, cams=None, frames: slice | None = None, color: bool = True, threads: int = 4):
+        self.rig: RigSpec = load_rig(root).select(cams)
+        self.root = Path(root)
+        total = count_frames(self.root, load_rig(root))
+        self.indices = list(range(total))[frames] if frames is not None else list(range(total))
+        self.load_color = color
+        self.threads = threads
+
+    @property
+    def cameras(self) -> list[CameraSpec]:
+        return self.rig.cameras
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> Frame:
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        t = self.indices[i]
+        color = [read_color(color_path(self.root, c.id, t), c) if self.load_color else None for c in self.cameras]
+        depth = [read_depth(depth_path(self.root, c.id, t), c, self.rig.depth_scale) for c in self.cameras]
+        return Frame(t, t / self.rig.fps, self.cameras, color, depth)
+
+    def __iter__(self) -> Iterator[Frame]:
+        return self.stream()
+
+    def stream(self, positions: Iterable[int] | None = None, prefetch: int = 3) -> Iterator[Frame]:
+        """Yield frames in order while background threads decode the next `prefetch` ones."""
+        positions = list(range(len(self))) if positions is None else list(positions)
+        with cf.ThreadPoolExecutor(max_workers=max(1, self.threads)) as pool:
+            pending: deque = deque()
+            it = iter(positions)
+            for p in it:
+                pending.append(pool.submit(self.__getitem__, p))
+                if len(pending) >= prefetch:
+                    break
+            while pending:
+                frame = pending.popleft().result()
+                nxt = next(it, None)
+                if nxt is not None:
+                    pending.append(pool.submit(self.__getitem__, nxt))
+                yield frame
+
+
+def parse_frames(spec: str | None) -> slice | None:
+    """'A:B' (B exclusive), 'A:' or ':B' -> slice; None/'' -> all frames."""
+    if not spec:
+        return None
+    try:
+        parts = [int(p) if p.strip() else None for p in spec.split(":")]
+    except ValueError:
+        raise SparkError(f"--frames must look like A:B, got {spec!r}") from None
+    if len(parts) == 1:
+        return slice(parts[0], parts[0] + 1)
+    return slice(*parts[:3])
