@@ -1,7 +1,7 @@
 """The rig directory format (docs/dataset-format.md): rig.yaml + one folder per camera + optional gt/.
 
 rig.yaml
-    name, fps, depth_scale (default 1000: depth PNG units per metre),
+    name, fps, depth_scale (default 1000: depth PNG units per metre), color_registered (default true),
     cameras: [{id, width, height, intrinsics: {fx, fy, cx, cy, distortion?}, T_world_cam?: 4x4}]
 <cam>/color/NNNNNN.png|jpg   RGB, one per synchronized frame
 <cam>/depth/NNNNNN.png       uint16, depth_scale units, 0 = no measurement
@@ -59,6 +59,7 @@ class RigSpec:
     cameras: list[CameraSpec]
     depth_scale: float = 1000.0
     root: Path = field(default_factory=Path)
+    color_registered: bool = True  # False: color is not pixel-aligned with depth (e.g. 7-Scenes)
 
     @property
     def ids(self) -> list[str]:
@@ -95,7 +96,7 @@ class RigSpec:
                     chosen.append(self.cameras[i])
                 else:
                     chosen.append(self.camera(p))
-        return RigSpec(self.name, self.fps, chosen, self.depth_scale, self.root)
+        return RigSpec(self.name, self.fps, chosen, self.depth_scale, self.root, self.color_registered)
 
 
 def _num(value, what: str, path: Path, positive: bool = False) -> float:
@@ -167,7 +168,10 @@ def load_rig(root: str | Path) -> RigSpec:
         cameras.append(CameraSpec(cid, w, h, Intrinsics(fx, fy, cx, cy, dist), None if T is None else _pose(T, f"{where}.T_world_cam", path)))
     fps = _num(doc.get("fps", 30.0), "fps", path, positive=True)
     scale = _num(doc.get("depth_scale", 1000.0), "depth_scale", path, positive=True)
-    return RigSpec(str(doc.get("name", root.name)), fps, cameras, scale, root)
+    registered = doc.get("color_registered", True)
+    if not isinstance(registered, bool):
+        raise SparkError(f"color_registered must be true or false, got {registered!r}", path)
+    return RigSpec(str(doc.get("name", root.name)), fps, cameras, scale, root, registered)
 
 
 def rig_to_dict(rig: RigSpec) -> dict:
@@ -184,6 +188,7 @@ def rig_to_dict(rig: RigSpec) -> dict:
         "name": rig.name,
         "fps": float(rig.fps),
         "depth_scale": float(rig.depth_scale),
+        "color_registered": bool(rig.color_registered),
         "conventions": "metres; T_world_cam = camera-to-world 4x4; OpenCV axes (x right, y down, z forward); depth uint16 / depth_scale = metres, 0 = none",
         "cameras": cams,
     }
