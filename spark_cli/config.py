@@ -20,6 +20,7 @@ from spark_cli.errors import SparkError
 class ReaderConfig:
     prefetch: int = 3  # frames decoded ahead of compute
     threads: int = 4  # image decoding threads
+    summary_frames: int = 3  # frames `spark info` samples for depth statistics (first, middle, last ...)
 
 
 @dataclass
@@ -33,39 +34,117 @@ class SynthConfig:
     noise: str = "kinect"  # none | kinect | realsense
     seed: int = 0
     perturb: str = ""  # "5deg,10cm": rig.yaml extrinsics disturbed by that much
-    bump: str = ""  # "3@40:2deg,5cm": camera 3 moves at frame 40
-    depth_scale: float = 1000.0
+    bump: str = ""  # "3@40:2deg,5cm": camera 3 moves at frame 40; several ';'-separated
+    depth_scale: float = 1000.0  # depth PNG units per metre (1000: 1 mm steps)
+    color_format: str = "png"  # png | jpg (color images; jpg keeps samples small)
+    jpeg_quality: int = 92  # 1-100, when color_format is jpg
+    png_compression: int = 1  # zlib level 0-9 of the PNGs (speed vs size; fixed => byte-identical output)
+    flying: float = 0.3  # probability that a depth-edge pixel becomes a flying pixel (kinect/realsense)
+    threads: int = 4  # image-encoding threads (overlap with rendering)
 
 
 @dataclass
 class FuseConfig:
     device: str = "auto"  # auto | cpu | cuda
     # Measurement confidence, Eq. 10 (see docs/fusion.md for units and normalization).
-    alpha: float = 0.5
-    beta: float = 0.5
-    gamma: float = 1.0
-    delta: float = 1.0
+    alpha: float = 0.5  # weight of the gradient term (C is divided by alpha + gamma so it lies in [0,1])
+    beta: float = 0.5  # scale of G, G = |grad z| * f / z (dimensionless: tan of the surface slant)
+    gamma: float = 1.0  # weight of the local-consistency term
+    delta: float = 1.0  # scale of sigma_local (dimensionless: excess local std in units of sensor noise)
     tau: float = 0.6  # confidence gate, Eq. 14
-    neighbors: int = 4  # k most-overlapping cameras each camera associates with
+    sigma_allow: float = 2.0  # local std up to this many sensor sigmas counts as noise, not inconsistency
+    # Sensor noise model sigma_z(z) = noise_a + noise_b * (z - noise_z0)^2, metres (Kinect v1, Nguyen 2012).
+    noise_a: float = 0.0012  # metres
+    noise_b: float = 0.0019  # 1/metres
+    noise_z0: float = 0.4  # metres
+    # Association / visibility (Eq. 11-12): depths agree within tol = assoc_min + assoc_sigmas * sigma_z(z)
+    # + assoc_slope * (depth change per pixel of the target camera), metres.
+    assoc_min: float = 0.01  # metres (covers small extrinsic error)
+    assoc_sigmas: float = 3.0  # sensor sigmas
+    assoc_slope: float = 1.0  # pixels of slope (nearest-pixel lookup is off by up to ~0.7 px)
+    free_space: str = "drop"  # drop | keep: points seen as free space by more neighbours than agree
+    neighbors: int = 4  # k most-overlapping cameras each camera associates with (graph made symmetric)
+    min_overlap: float = 0.02  # fraction of co-visible samples below which two cameras are not neighbours
+    tile: int = 16  # pixels; association runs on tiles of this size that the overlap graph says are co-visible
+    chunk_tiles: int = 4096  # tiles per association batch (bounds memory at any camera count)
     voxel: float = 0.0  # optional output voxel size in metres (0 = none)
     format: str = "ply"  # ply | npz
+    threads: int = 0  # torch CPU threads (0 = torch default)
 
 
 @dataclass
 class CalibConfig:
     prior: str = "auto"  # auto | features | geometric | file | rig
     ref: str = ""  # reference camera id (gauge); "" = first camera
-    lambda_geo: float = 1.0  # weight of L_geo, Eq. 8
-    mu_temp: float = 1.0  # weight of L_temp, Eq. 8
-    frames: int = 5  # frames accumulated for the static prior
+    lambda_geo: float = 1.0  # weight of L_geo, Eq. 8 (unitless: every residual is divided by its noise sigma)
+    mu_temp: float = 1.0  # weight of L_temp, Eq. 8 (1 = trust the accumulated past as much as its information says)
+    frames: int = 3  # frames (spread over the range) whose matches are pooled for the static prior
+    # features prior
+    feature: str = "sift"  # sift | orb
+    max_features: int = 2000  # keypoints per image
+    ratio: float = 0.8  # Lowe ratio test
+    ransac_threshold: float = 0.03  # metres, 3D inlier distance of lifted matches
+    ransac_iterations: int = 2000  # hypotheses per camera pair
+    min_inliers: int = 25  # pooled RANSAC inliers for a camera pair to count as overlapping
+    # geometric prior (depth only, Open3D FPFH + RANSAC + ICP)
+    geo_voxel: float = 0.03  # metres, downsampling for FPFH
+    geo_min_fitness: float = 0.3  # ICP fitness (overlap fraction) for a pair to count
+    # prior uncertainty floors: L_net never trusts the prior more than this
+    prior_sigma_rot_deg: float = 1.0  # degrees
+    prior_sigma_t: float = 0.02  # metres
+    # L_geo
+    sigma_px: float = 1.0  # keypoint reprojection noise, pixels
+    sparse_weight: float = 1.0  # extra factor on the keypoint part of L_geo (0 = dense only)
+    dense_samples: int = 1500  # source pixels per camera and frame for the dense term
+    dense_frames: int = 2  # frames whose depth enters the offline dense term
+    dense_dist_start: float = 0.05  # metres, association gate of the first outer round
+    dense_dist_end: float = 0.01  # metres, gate of the last round (geometric schedule)
+    outer_iters: int = 4  # re-association rounds offline
+    depth_sigma0: float = 0.0012  # metres, depth noise at <= 0.4 m: sigma(z) = s0 + s2 (z - 0.4)^2
+    depth_sigma2: float = 0.0019  # 1/metres, quadratic growth of depth noise
+    robust_k: float = 2.0  # huber threshold in sigmas (dense: 2 x 1.2 mm near, more far)
+    max_nfev: int = 20  # least_squares evaluations per outer round
+    # failure checks: a camera is reported failed, never silently placed
+    min_valid_depth: float = 0.05  # fraction of pixels with depth
+    min_dense_inliers: int = 300  # associations (all partners, all frames) at the final pose
+    max_sigma_rot_deg: float = 0.5  # degrees, geometric-only uncertainty above which a camera fails
+    max_sigma_t: float = 0.02  # metres, same for translation
+    # online (Eq. 7)
+    online_samples: int = 600  # source pixels per camera and frame
+    online_iters: int = 2  # re-association rounds per frame
+    online_dist: float = 0.02  # metres, association gate per frame
+    temp_window: float = 30.0  # frames: information of the past decays with factor 1 - 1/window
+    bump_inlier: float = 0.01  # metres, agreement distance of the consistency score
+    bump_drop: float = 0.5  # a camera moved when its consistency falls below this fraction of its baseline
+    settle_rot_deg: float = 0.01  # degrees per frame: a re-initialized camera has settled below this change
+    settle_t: float = 0.0005  # metres per frame, same for translation
+    seed: int = 0  # RANSAC and pixel sampling
 
 
 @dataclass
 class EvalConfig:
     methods: str = "spark,raw,open3d-naive,open3d-tsdf"
-    assoc_radius: float = 0.01  # metres
-    outlier_dist: float = 0.02  # metres
-    completeness_dist: float = 0.01  # metres
+    assoc_radius: float = 0.01  # metres: E_geom, camera observation gamma_i(p) within this of output point p
+    temp_radius: float = 0.01  # metres: E_temp correspondence (nearest neighbour at t+1); without gt also the motion threshold
+    dynamic_margin: float = 0.03  # metres: with gt, output points this close to the dynamic mesh (t or t+1) are not static
+    outlier_dist: float = 0.02  # metres: output point farther than this from the gt surface = outlier
+    completeness_dist: float = 0.01  # metres: gt sample counts as covered if an output point is this close
+    visible_tol: float = 0.02  # metres: gt sample visible if the camera ray first hits the mesh within this of it
+    max_points: int = 20000  # output points sampled per frame and method for the metrics (fixed seed)
+    gt_samples: int = 20000  # points sampled on the gt surface per frame for completeness
+    baseline_voxel: float = 0.01  # metres: voxel size passed to the baselines
+    seed: int = 0  # subsampling seed
+    ablate_online: bool = True  # --ablate runs calibration online (per-frame estimates give stability)
+
+
+@dataclass
+class ImportConfig:
+    # `spark import --cams K` frame choice (rig/importers/select.py docstring has the rule).
+    min_overlap: float = 0.3  # share of a frame's depth points the other frame sees, to count as overlapping
+    angle_weight: float = 0.5  # metres of pose distance per radian between viewing directions
+    depth_tol: float = 0.05  # metres (or 5 % of depth if larger): depth agreement for a point to count as seen
+    overlap_step: int = 8  # pixels: depth subsampling for the overlap test
+    max_candidates: int = 300  # frames considered (every s-th frame of longer sequences)
 
 
 @dataclass
@@ -75,6 +154,7 @@ class SparkConfig:
     fuse: FuseConfig = field(default_factory=FuseConfig)
     calib: CalibConfig = field(default_factory=CalibConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    importer: ImportConfig = field(default_factory=ImportConfig)  # `spark import` ("import" is a Python keyword)
 
 
 def _coerce(value, typ, where: str, path):
@@ -86,7 +166,17 @@ def _coerce(value, typ, where: str, path):
         return value
     if typ is str and isinstance(value, (str, int, float)) and not isinstance(value, bool):
         return str(value)
-    raise SparkError(f"{where} must be {typ.__name__}, got {value!r}", path)
+    args = typing.get_args(typ)
+    if args and type(None) in args:  # Optional[X]: None or an X
+        if value is None:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            return _coerce(value, inner[0], where, path)
+    origin = typing.get_origin(typ)
+    if origin in (list, tuple, dict) and isinstance(value, origin if origin is not tuple else (list, tuple)):
+        return origin(value)
+    raise SparkError(f"{where} must be {getattr(typ, '__name__', str(typ))}, got {value!r}", path)
 
 
 def _apply(section, values: dict, prefix: str, path) -> None:
@@ -106,20 +196,28 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
             doc = yaml.safe_load(path.read_text()) or {}
         except FileNotFoundError:
             raise SparkError("config file not found", path) from None
-        except yaml.YAMLError:
-            raise SparkError("invalid YAML", path) from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise SparkError(f"cannot read config file ({type(e).__name__})", path) from None
+        except yaml.YAMLError as e:
+            mark = getattr(e, "problem_mark", None)
+            raise SparkError("invalid YAML" + (f" at line {mark.line + 1}" if mark else ""), path) from None
+        sections = [f.name for f in dataclasses.fields(cfg)]
         if not isinstance(doc, dict):
-            raise SparkError("config must be a mapping of sections (reader, synth, fuse, calib, eval)", path)
+            raise SparkError(f"config must be a mapping of sections ({', '.join(sections)})", path)
         for name, values in doc.items():
-            if not hasattr(cfg, name):
-                raise SparkError(f"unknown section '{name}' (known: {', '.join(f.name for f in dataclasses.fields(cfg))})", path)
+            if name not in sections:
+                raise SparkError(f"unknown section '{name}' (known: {', '.join(sections)})", path)
+            if values is None:  # an empty section keeps its defaults
+                continue
             if not isinstance(values, dict):
                 raise SparkError(f"section '{name}' must be a mapping", path)
             _apply(getattr(cfg, name), values, f"{name}.", path)
     for dotted, value in (overrides or {}).items():
         if value is None:
             continue
-        section, key = dotted.split(".", 1)
+        section, _, key = dotted.partition(".")
+        if not key or section not in [f.name for f in dataclasses.fields(cfg)]:
+            raise SparkError(f"unknown setting '{dotted}'", "command line")
         _apply(getattr(cfg, section), {key: value}, f"{section}.", "command line")
     return cfg
 

@@ -85,3 +85,12 @@ def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarr
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return make(np.stack([x, y, z], axis=1), eye)
+
+
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """Nearest rigid transform (rotation part projected onto SO(3) by SVD; batched). Cleans float-rounded poses."""
+    T = np.array(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[..., :3, :3])
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[..., :, 2] *= d[..., None]
+    return make(U @ Vt, T[..., :3, 3])

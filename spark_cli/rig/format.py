@@ -99,14 +99,27 @@ class RigSpec:
         return RigSpec(self.name, self.fps, chosen, self.depth_scale, self.root, self.color_registered)
 
 
-def _num(value, what: str, path: Path, positive: bool = False) -> float:
+def _num(value, what: str, path: Path, positive: bool = False, signed: bool = False) -> float:
+    if isinstance(value, bool):
+        raise SparkError(f"{what} must be a number, got {value!r}", path)
     try:
         x = float(value)
     except (TypeError, ValueError):
         raise SparkError(f"{what} must be a number, got {value!r}", path) from None
+    if signed:
+        if not math.isfinite(x):
+            raise SparkError(f"{what} must be finite, got {value!r}", path)
+        return x
     if not math.isfinite(x) or (positive and x <= 0) or x < 0:
         raise SparkError(f"{what} must be {'positive' if positive else 'non-negative'} and finite, got {value!r}", path)
     return x
+
+
+def _int(value, what: str, path: Path) -> int:
+    x = _num(value, what, path, positive=True)
+    if x != int(x):
+        raise SparkError(f"{what} must be a whole number of pixels, got {value!r}", path)
+    return int(x)
 
 
 def _pose(value, what: str, path: Path) -> np.ndarray:
@@ -117,7 +130,7 @@ def _pose(value, what: str, path: Path) -> np.ndarray:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise SparkError(f"{what} must be a finite 4x4 matrix, got shape {T.shape}", path)
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
         raise SparkError(f"{what} is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)", path)
     return T
 
@@ -151,19 +164,23 @@ def load_rig(root: str | Path) -> RigSpec:
     for i, c in enumerate(cams_doc):
         where = f"cameras[{i}]"
         cid = str(_require(c, "id", where, path))
+        if not cid or cid in (".", "..", "gt") or "/" in cid or "\\" in cid:
+            raise SparkError(f"{where}.id {cid!r} cannot be a folder name (ids name the camera folders; 'gt' is reserved)", path)
         if cid in seen:
             raise SparkError(f"duplicate camera id '{cid}'", path)
         seen.add(cid)
-        w = int(_num(_require(c, "width", where, path), f"{where}.width", path, positive=True))
-        h = int(_num(_require(c, "height", where, path), f"{where}.height", path, positive=True))
+        w = _int(_require(c, "width", where, path), f"{where}.width", path)
+        h = _int(_require(c, "height", where, path), f"{where}.height", path)
         k = _require(c, "intrinsics", where, path)
+        if not isinstance(k, dict):
+            raise SparkError(f"{where}.intrinsics must be a mapping with fx, fy, cx, cy", path)
         fx, fy = (_num(_require(k, n, f"{where}.intrinsics", path), f"{where}.intrinsics.{n}", path, positive=True) for n in ("fx", "fy"))
         cx, cy = (_num(_require(k, n, f"{where}.intrinsics", path), f"{where}.intrinsics.{n}", path) for n in ("cx", "cy"))
         dist = k.get("distortion")
         if dist is not None:
-            dist = [float(x) for x in dist]
-            if not all(math.isfinite(x) for x in dist):
-                raise SparkError(f"{where}.intrinsics.distortion must be finite", path)
+            if not isinstance(dist, list) or len(dist) not in (4, 5, 8, 12, 14):
+                raise SparkError(f"{where}.intrinsics.distortion must be a list of 4, 5, 8, 12 or 14 numbers (OpenCV order), got {dist!r}", path)
+            dist = [_num(x, f"{where}.intrinsics.distortion", path, signed=True) for x in dist]
         T = c.get("T_world_cam")
         cameras.append(CameraSpec(cid, w, h, Intrinsics(fx, fy, cx, cy, dist), None if T is None else _pose(T, f"{where}.T_world_cam", path)))
     fps = _num(doc.get("fps", 30.0), "fps", path, positive=True)
@@ -194,10 +211,13 @@ def rig_to_dict(rig: RigSpec) -> dict:
     }
 
 
-def save_rig(rig: RigSpec, root: str | Path) -> None:
+def save_rig(rig: RigSpec, root: str | Path, extra: dict | None = None) -> None:
+    """Write rig.yaml; `extra` adds informational top-level keys (e.g. `source` of an import), ignored by load_rig."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    (root / RIG_FILE).write_text(yaml.safe_dump(rig_to_dict(rig), sort_keys=False, default_flow_style=None))
+    doc = rig_to_dict(rig)
+    doc.update(extra or {})
+    (root / RIG_FILE).write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
 
 
 def color_path(root: Path, cam: str, t: int) -> Path:

@@ -36,21 +36,50 @@ class Frame:
         return np.stack([c.intrinsics.K for c in self.cameras])
 
 
-def read_color(path: Path, cam: CameraSpec) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"IEND\xaeB`\x82"
+
+
+def decode_image(path: Path, flags: int, kind: str) -> np.ndarray:
+    """Decode an image file, with one-line errors for missing, empty, truncated or corrupt files.
+
+    Truncation is checked from the container's end marker before decoding: OpenCV silently returns a
+    partly grey picture for a cut JPEG, and libpng prints to stderr before failing on a cut PNG.
+    """
+    path = Path(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise SparkError(f"{kind} image not found", path) from None
+    except OSError as e:
+        raise SparkError(f"cannot read {kind} image ({e.strerror or type(e).__name__})", path) from None
+    if data.size == 0:
+        raise SparkError(f"empty {kind} image file", path)
+    head, tail = data[:8].tobytes(), data[-1024:].tobytes()
+    if head == _PNG_SIG:
+        if not tail.rstrip(b"\x00").endswith(_PNG_END):
+            raise SparkError(f"truncated {kind} image (PNG has no IEND chunk)", path)
+    elif head[:2] == b"\xff\xd8":
+        # 0xFFD9 (end of image) cannot occur inside JPEG entropy-coded data (0xFF is byte-stuffed there).
+        if b"\xff\xd9" not in tail:
+            raise SparkError(f"truncated {kind} image (JPEG has no end-of-image marker)", path)
+    img = cv2.imdecode(data, flags)
     if img is None:
-        raise SparkError("unreadable or truncated color image", path)
+        raise SparkError(f"unreadable {kind} image (corrupt or not an image)", path)
+    return img
+
+
+def read_color(path: Path, cam: CameraSpec) -> np.ndarray:
+    img = decode_image(path, cv2.IMREAD_COLOR, "color")
     if img.shape[:2] != (cam.height, cam.width):
         raise SparkError(f"color image is {img.shape[1]}x{img.shape[0]}, rig.yaml says {cam.width}x{cam.height} for camera {cam.id}", path)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def read_depth(path: Path, cam: CameraSpec, depth_scale: float) -> np.ndarray:
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise SparkError("unreadable or truncated depth image", path)
+    raw = decode_image(path, cv2.IMREAD_UNCHANGED, "depth")
     if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise SparkError(f"depth must be a single-channel 16-bit PNG, got {raw.dtype} with shape {raw.shape}", path)
+        raise SparkError(f"depth must be a single-channel 16-bit PNG, got {raw.dtype} with {1 if raw.ndim == 2 else raw.shape[2]} channel(s)", path)
     if raw.shape != (cam.height, cam.width):
         raise SparkError(f"depth image is {raw.shape[1]}x{raw.shape[0]}, rig.yaml says {cam.width}x{cam.height} for camera {cam.id}", path)
     return raw.astype(np.float32) / np.float32(depth_scale)
@@ -60,9 +89,10 @@ class RigReader:
     """Frames of a rig directory. `cams` selects cameras (see RigSpec.select), `frames` a range."""
 
     def __init__(self, root: str | Path, cams=None, frames: slice | None = None, color: bool = True, threads: int = 4):
-        self.rig: RigSpec = load_rig(root).select(cams)
+        full = load_rig(root)
+        self.rig: RigSpec = full.select(cams)
         self.root = Path(root)
-        total = count_frames(self.root, load_rig(root))
+        total = count_frames(self.root, full)  # every camera is checked, not only the selected ones
         self.indices = list(range(total))[frames] if frames is not None else list(range(total))
         self.load_color = color
         self.threads = threads
@@ -111,6 +141,8 @@ def parse_frames(spec: str | None) -> slice | None:
         parts = [int(p) if p.strip() else None for p in spec.split(":")]
     except ValueError:
         raise SparkError(f"--frames must look like A:B, got {spec!r}") from None
+    if len(parts) > 3 or (len(parts) == 1 and parts[0] is None):
+        raise SparkError(f"--frames must look like A:B, got {spec!r}")
     if len(parts) == 1:
-        return slice(parts[0], parts[0] + 1)
+        return slice(parts[0], parts[0] + 1 or None)  # '-1' = the last frame
     return slice(*parts[:3])

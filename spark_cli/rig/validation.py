@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 from spark_cli.errors import SparkError
@@ -13,31 +14,47 @@ COLOR_EXT = (".png", ".jpg", ".jpeg")
 def _frame_ids(folder: Path, exts: tuple[str, ...]) -> list[int]:
     if not folder.is_dir():
         raise SparkError("missing folder", folder)
-    ids = []
+    ids: dict[int, Path] = {}
     for p in folder.iterdir():
         if p.suffix.lower() in exts and p.stem.isdigit() and len(p.stem) == FRAME_DIGITS:
-            ids.append(int(p.stem))
+            t = int(p.stem)
+            if t in ids:
+                raise SparkError(f"frame {p.stem} is stored twice ({ids[t].name} and {p.name})", folder)
+            ids[t] = p
     return sorted(ids)
 
 
+def _span(ids: list[int]) -> str:
+    return frame_name(ids[0]) if len(ids) == 1 else f"{frame_name(ids[0])} (and {len(ids) - 1} more, up to {frame_name(ids[-1])})"
+
+
 def count_frames(root: Path, rig: RigSpec) -> int:
-    """Number of synchronized frames; every camera must hold frames 0..T-1 in color and depth."""
-    expected = None
+    """Number of synchronized frames; every camera must hold frames 0..T-1 in color and depth.
+
+    T is the frame count most folders agree on (the largest on a tie): a folder with fewer frames is
+    reported as missing frames, one with more as having extra frames.
+    """
+    counts: dict[Path, list[int]] = {}
     for cam in rig.cameras:
         for kind, exts in (("depth", (".png",)), ("color", COLOR_EXT)):
             folder = Path(root) / cam.id / kind
             ids = _frame_ids(folder, exts)
             if not ids:
                 raise SparkError(f"no frames (expected {'0' * FRAME_DIGITS}.png ...)", folder)
-            if ids != list(range(len(ids))):
-                missing = sorted(set(range(ids[-1] + 1)) - set(ids))
-                raise SparkError(f"frame {frame_name(missing[0])} is missing", folder)
-            if expected is None:
-                expected, ref = len(ids), folder
-            elif len(ids) != expected:
-                what = "missing frames" if len(ids) < expected else "extra frames"
-                raise SparkError(f"{what}: {len(ids)} frames, but {ref} has {expected}", folder)
-    return expected or 0
+            counts[folder] = ids
+    tally = Counter(ids[-1] + 1 for ids in counts.values())
+    expected = max(tally, key=lambda n: (tally[n], n))
+    ref = next((f for f, ids in counts.items() if ids == list(range(expected))), None)
+    for folder, ids in counts.items():
+        have = set(ids)
+        missing = [t for t in range(expected) if t not in have]
+        extra = [t for t in ids if t >= expected]
+        other = f"{ref.relative_to(root)} has frames 0..{expected - 1}" if ref else f"expected frames 0..{expected - 1}"
+        if missing:
+            raise SparkError(f"missing frame {_span(missing)} ({other})", folder)
+        if extra:
+            raise SparkError(f"extra frame {_span(extra)} ({other})", folder)
+    return expected
 
 
 def validate_rig(root: str | Path, deep: bool = False) -> int:

@@ -1,1 +1,45 @@
+"""Importers of real recordings (one moving camera + poses) into virtual rigs; one plug-in per source format.
 
+`import_recording` is what `spark import` calls: parse the source, choose frames, write the rig.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from spark_cli.config import ImportConfig
+from spark_cli.rig.format import RigSpec
+from spark_cli.rig.importers import redwood, sevenscenes, tum  # noqa: F401  (each registers itself)
+from spark_cli.rig.importers.base import IMPORTERS, Sequence, SourceFrame, open_sequence, write_virtual_rig  # noqa: F401
+from spark_cli.rig.importers.select import choose_frames, parse_frame_list
+
+FORMATS = ("redwood", "7scenes", "tum")
+
+
+def import_recording(
+    fmt: str,
+    src: str | Path,
+    out: str | Path,
+    frames: str | list[int] | None = None,
+    cams: int | None = None,
+    extrinsics: bool = True,
+    overwrite: bool = False,
+    cfg: ImportConfig | None = None,
+    fx: float | None = None,
+    fy: float | None = None,
+    cx: float | None = None,
+    cy: float | None = None,
+) -> tuple[RigSpec, list[int], Sequence]:
+    """Build a virtual rig at `out` from `frames` ('0,15,30', 'A:B:S' or a list of positions) or `cams` K
+    automatically chosen frames. Returns the rig, the chosen frame positions and the parsed source sequence."""
+    from spark_cli.errors import SparkError
+
+    seq = open_sequence(fmt, src, fx=fx, fy=fy, cx=cx, cy=cy)
+    if (frames is None) == (cams is None):
+        raise SparkError("give either --frames or --cams", src)
+    if frames is not None:
+        chosen = parse_frame_list(frames, len(seq), seq.root) if isinstance(frames, str) else [int(i) for i in frames]
+    else:
+        chosen = sorted(choose_frames(seq, int(cams), cfg)[0])  # camera ids follow time order
+    rig = write_virtual_rig(seq, chosen, out, extrinsics=extrinsics, overwrite=overwrite)
+    return rig, chosen, seq

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The main job on the bundled sample: info -> calibrate (online) -> fuse -> eval. Outputs under $OUT.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+OUT=${OUT:-out/demo}
+SPARK="$VENV/bin/spark"
+RIG=data/samples/dynamic4
+mkdir -p "$OUT"
+
+echo "== spark info $RIG"
+"$SPARK" info "$RIG"
+echo
+echo "== spark calibrate (from no initial extrinsics, online over all frames)"
+"$SPARK" calibrate "$RIG" --prior features --online --out "$OUT/extrinsics.json"
+echo
+echo "== spark fuse (FUSE-Flow, per-frame, with the calibrated extrinsics)"
+"$SPARK" fuse "$RIG" --extrinsics "$OUT/extrinsics.json" --out "$OUT/fused"
+echo
+echo "== spark eval (SPARK vs raw merge vs Open3D naive vs Open3D TSDF)"
+"$SPARK" eval "$RIG" --extrinsics "$OUT/extrinsics.json" --out "$OUT/eval"
+echo
+echo "outputs: $OUT/extrinsics.json (calibration), $OUT/fused/frame_*.ply (fused clouds), $OUT/eval/report.md (+ PNG plots)"

@@ -1,0 +1,135 @@
+"""Static refinement (offline): outer rounds of dense re-association around the joint solve of Eq. 8,
+then per-camera statistics and the failure checks (a camera is reported, never silently placed)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from spark_cli.calib import dense
+from spark_cli.calib.features import PairMatches
+from spark_cli.calib.solver import Matches, Problem, information, solve, sqrt_info
+from spark_cli.config import CalibConfig
+from spark_cli.rig.reader import Frame
+
+
+def ordered_pairs(cams: list[int]) -> list[tuple[int, int]]:
+    return [(i, j) for i in cams for j in cams if i != j]
+
+
+def prior_sqrt_infos(prior_covs: list, n: int, cfg: CalibConfig) -> np.ndarray:
+    L = np.tile(np.eye(6), (n, 1, 1))
+    for k in range(n):
+        C = prior_covs[k] if prior_covs[k] is not None else np.zeros((6, 6))
+        L[k] = sqrt_info(C, np.radians(cfg.prior_sigma_rot_deg), cfg.prior_sigma_t)
+    return L
+
+
+def gate_schedule(start: float, end: float, n: int) -> list[float]:
+    return list(np.geomspace(start, end, max(n, 1))) if n > 1 else [end]
+
+
+def associate_all(views: list[dense.DepthViews], T: np.ndarray, pairs, gate: float, cfg: CalibConfig) -> dense.Associations:
+    parts = [dense.associate(v, T, pairs, gate, cfg.depth_sigma0, cfg.depth_sigma2) for v in views]
+    return dense.Associations(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("i", "j", "p", "q", "n", "sigma")))
+
+
+@dataclass
+class CameraStats:
+    residual_mm: float  # median |point-to-plane| over its associations
+    rms_mm: float
+    inliers: int  # dense associations with any partner (all frames)
+    matches: int  # RANSAC-inlier keypoint matches used in L_geo
+    sigma_rot_deg: float  # 1-sigma rotation uncertainty (largest axis) of the joint solution
+    sigma_t_mm: float  # 1-sigma translation uncertainty (largest axis)
+    geo_sigma_rot_deg: float  # same from the geometric terms alone (degeneracy check)
+    geo_sigma_t_mm: float
+
+
+def _sigmas(C: np.ndarray) -> tuple[float, float]:
+    return float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(C[:3, :3]).max(), 0.0)))), float(1000 * np.sqrt(max(np.linalg.eigvalsh(C[3:, 3:]).max(), 0.0)))
+
+
+def camera_stats(k: int, assoc: dense.Associations, T: np.ndarray, n_matches: int, cov: np.ndarray, H_geo: np.ndarray) -> CameraStats:
+    sel = (assoc.i == k) | (assoc.j == k)
+    if sel.any():
+        X = np.einsum("mij,mj->mi", T[assoc.i[sel], :3, :3], assoc.p[sel]) + T[assoc.i[sel], :3, 3]
+        Q = np.einsum("mij,mj->mi", T[assoc.j[sel], :3, :3], assoc.q[sel]) + T[assoc.j[sel], :3, 3]
+        nw = np.einsum("mij,mj->mi", T[assoc.j[sel], :3, :3], assoc.n[sel])
+        r = np.abs((nw * (X - Q)).sum(1)) * 1000
+        med, rms = float(np.median(r)), float(np.sqrt(np.mean(r**2)))
+    else:
+        med = rms = float("nan")
+    sr, st = _sigmas(cov)
+    try:
+        Cg = np.linalg.inv(H_geo + 1e-12 * np.eye(6))
+        gr, gt = _sigmas(Cg)
+    except np.linalg.LinAlgError:
+        gr = gt = float("inf")
+    return CameraStats(med, rms, int(sel.sum()), n_matches, sr, st, gr, gt)
+
+
+def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: int, prior_poses: np.ndarray, prior_covs: list,
+                  matches: list[PairMatches], cfg: CalibConfig, variant: str) -> tuple[np.ndarray, dict, dict, dense.Associations]:
+    """Joint solve over `frames` (static rig). Returns poses, per-camera stats, failures {cam: reason}, final associations."""
+    n = len(T)
+    K = frames[0].K
+    rng = np.random.default_rng(cfg.seed)
+    views = [dense.prepare(f.depth, K, cfg.dense_samples, rng) for f in frames]
+    L_prior = prior_sqrt_infos(prior_covs, n, cfg)
+    failed: dict[int, str] = {}
+    T = T.copy()
+    lam = 0.0 if variant in ("no_geo", "prior") else cfg.lambda_geo
+
+    def matches_of(cams):
+        keep = [m for m in matches if m.i in cams and m.j in cams]
+        return Matches.from_pairs(keep) if (keep and cfg.sparse_weight > 0) else None
+
+    def run_rounds(cams, gates):
+        nonlocal T
+        free = [k for k in cams if k != ref]
+        sol = None
+        for gate in gates:
+            assoc = associate_all(views, T, ordered_pairs(cams), gate, cfg)
+            pb = Problem(T, free, K, matches_of(cams), assoc, prior_poses, L_prior, lam=lam, sigma_px=cfg.sigma_px / max(cfg.sparse_weight, 1e-9),
+                         robust_k=cfg.robust_k)
+            if variant == "prior":
+                break
+            sol = solve(pb, cfg.max_nfev)
+            T = sol.T
+        return sol
+
+    cams = list(active)
+    sol = run_rounds(cams, gate_schedule(cfg.dense_dist_start, cfg.dense_dist_end, cfg.outer_iters))
+    # Failure checks at the final pose, with the final gate; failed cameras leave and the rest is solved again.
+    for _ in range(2):
+        free = [k for k in cams if k != ref]
+        assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
+        H = information(Problem(T, free, K, matches_of(cams), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
+        bad = {}
+        for k in free:
+            st = camera_stats(k, assoc, T, 0, np.zeros((6, 6)), H[k])
+            if st.inliers < cfg.min_dense_inliers:
+                bad[k] = f"its depth agrees with the other cameras at only {st.inliers} sampled points (< {cfg.min_dense_inliers}): no reliable overlap"
+            elif st.geo_sigma_rot_deg > cfg.max_sigma_rot_deg or st.geo_sigma_t_mm > 1000 * cfg.max_sigma_t:
+                bad[k] = (f"the overlapping geometry does not pin its pose down (uncertainty {st.geo_sigma_rot_deg:.2g} deg / "
+                          f"{st.geo_sigma_t_mm:.3g} mm; e.g. a single plane or too little texture)")
+        if not bad:
+            break
+        failed.update(bad)
+        cams = [k for k in cams if k not in bad]
+        if variant != "prior":
+            sol = run_rounds(cams, [cfg.dense_dist_end])
+    free = [k for k in cams if k != ref]
+    assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
+    pb = Problem(T, free, K, matches_of(cams), assoc, prior_poses, L_prior, lam=max(lam, 1e-9), sigma_px=cfg.sigma_px, robust_k=cfg.robust_k)
+    H = information(Problem(T, free, K, matches_of(cams), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
+    cov = sol.cov if sol is not None else np.zeros((n, 6, 6))
+    if sol is None:  # prior only: the prior's own uncertainty
+        for k in free:
+            cov[k] = np.linalg.inv(L_prior[k].T @ L_prior[k])
+    nm = {k: sum(len(m) for m in matches if k in (m.i, m.j)) for k in cams}
+    stats = {k: camera_stats(k, assoc, T, nm[k], cov[k], H[k]) for k in cams}
+    del pb
+    return T, stats, failed, assoc

@@ -1,0 +1,185 @@
+"""`calibrate`: the whole GMAC pipeline (prior, joint refinement, online filter, failure checks) on a rig.
+
+World frame of the result: the reference camera's frame (T_ref = I) -- unless rig.yaml has T_world_cam for
+the reference camera, in which case the solution is anchored there (T_world_cam = T_rig_ref @ T_ref_cam),
+so the output lives in the rig's world and stays comparable with rig.yaml and ground truth. Only relative
+poses are estimated; the anchor itself is taken on trust.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+from spark_cli.calib import priors as P
+from spark_cli.calib.online import OnlineCalibrator
+from spark_cli.calib.refine import associate_all, ordered_pairs, refine_static
+from spark_cli.calib.solver import Problem, information
+from spark_cli.calib import dense
+from spark_cli.config import CalibConfig
+from spark_cli.errors import SparkError
+from spark_cli.io.extrinsics import Extrinsics
+from spark_cli.rig.reader import RigReader
+
+VARIANTS = ("prior", "no_geo", "no_temp", "full")
+PRIORS = ("auto", "features", "geometric", "file", "rig")
+
+
+def _spread(n_total: int, n: int) -> list[int]:
+    return sorted(set(np.linspace(0, n_total - 1, max(1, min(n, n_total))).round().astype(int).tolist()))
+
+
+def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool, prior_file: str | None, notes: list[str]) -> P.Prior:
+    n = len(frames[0].cameras)
+    if kind == "rig":
+        return P.rig_prior(frames, ref)
+    if kind == "file":
+        if not prior_file:
+            raise SparkError("--prior file needs --prior-file FILE (npz/json with 'extrinsic')")
+        matches = P.feature_matches(frames, cams, cfg) if registered else None
+        pr = P.file_prior(prior_file, frames, ref, cams, cfg, matches)
+        if matches:
+            # Keypoint matches consistent with the scaled file poses feed L_geo.
+            _, pr.matches = P.feature_edges(matches, cfg)
+        return pr
+    if kind == "geometric":
+        pr = P.from_edges(n, ref, P.geometric_edges(frames[0], cams, ordered_pairs_unique(cams), cfg), cams)
+        notes.append("prior: geometric (depth-only FPFH + RANSAC + ICP)")
+        return pr
+    if kind == "features" or (kind == "auto" and registered):
+        matches = P.feature_matches(frames, cams, cfg)
+        edges, inl = P.feature_edges(matches, cfg)
+        pr = P.from_edges(n, ref, edges, cams)
+        pr.matches = inl
+        if kind == "auto":
+            loose = [k for k in cams if pr.poses[k] is None]
+            if loose:
+                # Matching too weak for some cameras: add depth-only edges for pairs involving them.
+                extra = P.geometric_edges(frames[0], cams, [(i, j) for i, j in ordered_pairs_unique(cams) if i in loose or j in loose], cfg)
+                pr2 = P.from_edges(n, ref, edges + extra, cams)
+                pr2.matches = inl
+                notes.append(f"prior: auto -> features; geometric fallback for {len(loose)} camera(s) whose keypoint matches were too weak")
+                return pr2
+            notes.append("prior: auto -> features (keypoints lifted by registered depth)")
+        else:
+            notes.append("prior: features")
+        return pr
+    if kind == "auto":
+        notes.append("prior: auto -> geometric (color is not registered to depth)")
+        return P.from_edges(n, ref, P.geometric_edges(frames[0], cams, ordered_pairs_unique(cams), cfg), cams)
+    raise SparkError(f"unknown prior {kind!r} (choose from {', '.join(PRIORS)})")
+
+
+def ordered_pairs_unique(cams: list[int]) -> list[tuple[int, int]]:
+    return [(i, j) for a, i in enumerate(cams) for j in cams[a + 1 :]]
+
+
+def calibrate(reader: RigReader, cfg: CalibConfig, online: bool = False, variant: str = "full", progress: bool = True,
+              prior_file: str | None = None) -> Extrinsics:
+    """Extrinsics of every camera of `reader` (see module doc for the world frame); report in .report."""
+    if variant not in VARIANTS:
+        raise SparkError(f"unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
+    if len(reader) == 0:
+        raise SparkError("no frames selected", reader.root)
+    rig = reader.rig
+    ids = rig.ids
+    n = len(ids)
+    if n < 2:
+        raise SparkError("calibration needs at least two cameras", reader.root / "rig.yaml")
+    if cfg.ref and cfg.ref not in ids:
+        raise SparkError(f"reference camera '{cfg.ref}' not in the rig ({', '.join(ids)})", reader.root / "rig.yaml")
+    ref = ids.index(cfg.ref) if cfg.ref else 0
+    timing = {}
+    t_start = time.perf_counter()
+
+    # Frames for the static prior and refinement: spread over the range offline; the first ones online.
+    pos = list(range(min(cfg.frames, len(reader)))) if online else _spread(len(reader), cfg.frames)
+    bar = tqdm(total=len(pos), desc="calibrate: read", unit="frame", disable=not progress, leave=False)
+    frames = []
+    for p in pos:
+        frames.append(reader[p])
+        bar.update(1)
+    bar.close()
+    timing["read_s"] = time.perf_counter() - t_start
+
+    failed: dict[int, str] = {}
+    for k in range(n):
+        frac = np.mean([float((f.depth[k] > 0).mean()) for f in frames])
+        if frac < cfg.min_valid_depth:
+            failed[k] = f"no valid depth ({100 * frac:.1f}% of pixels, need {100 * cfg.min_valid_depth:.0f}%)"
+    if ref in failed:
+        raise SparkError(f"reference camera {ids[ref]} has no valid depth: choose another with --ref", reader.root)
+    cams = [k for k in range(n) if k not in failed]
+
+    notes: list[str] = []
+    kind = cfg.prior
+    t0 = time.perf_counter()
+    prior = _choose_prior(kind, frames, ref, cams, cfg, rig.color_registered, prior_file, notes)
+    notes.extend(prior.notes)
+    timing["prior_s"] = time.perf_counter() - t0
+    for k in cams:
+        if prior.poses[k] is None:
+            failed[k] = prior.reasons.get(k, "the prior could not place it")
+    active = [k for k in cams if k not in failed]
+    T = np.tile(np.eye(4), (n, 1, 1))
+    for k in active:
+        T[k] = prior.poses[k]
+    prior_poses = T.copy()
+
+    t0 = time.perf_counter()
+    dense_frames = frames[: max(1, cfg.dense_frames)] if online else [frames[i] for i in _spread(len(frames), cfg.dense_frames)]
+    T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, cfg, variant)
+    failed.update(bad)
+    active = [k for k in active if k not in failed]
+    timing["refine_s"] = time.perf_counter() - t0
+
+    frames_out, series, events = None, None, []
+    if online:
+        t0 = time.perf_counter()
+        free = [k for k in active if k != ref]
+        H0 = information(Problem(T, free, frames[0].K, None, assoc, lam=1.0, robust_k=cfg.robust_k)) if free else np.zeros((n, 6, 6))
+        oc = OnlineCalibrator(T, active, ref, prior_poses, prior.covs, H0, cfg, variant, rig.color_registered, ids)
+        out = []
+        for fr in tqdm(reader.stream(), total=len(reader), desc="calibrate: online", unit="frame", disable=not progress):
+            out.append(oc.step(fr))
+        series = np.stack(out)
+        frames_out = list(reader.indices)
+        T = series[-1]
+        events = oc.events
+        timing["online_s"] = time.perf_counter() - t0
+        timing["online_ms_per_frame"] = 1000 * timing["online_s"] / len(reader)
+    timing["total_s"] = time.perf_counter() - t_start
+
+    # World: the reference camera's frame, or rig.yaml's world anchored at the reference camera's pose.
+    anchor = rig.cameras[ref].T_world_cam
+    A = np.eye(4) if anchor is None else anchor
+    keep = [k for k in range(n) if k not in failed]
+    poses = A[None] @ T[keep]
+    ser = None if series is None else A[None, None] @ series[:, keep]
+    for k, reason in sorted(failed.items()):
+        events.append({"frame": None, "camera": ids[k], "event": "failed", "detail": f"camera {ids[k]} not calibrated: {reason}"})
+    cams_rep = {}
+    for k in keep:
+        s = stats.get(k)
+        row = {"prior": prior.source[k] or "", "residual_mm": None, "rms_mm": None, "inliers": 0, "matches": 0,
+               "sigma_rot_deg": 0.0, "sigma_t_mm": 0.0}
+        if s is not None:
+            row.update(residual_mm=s.residual_mm, rms_mm=s.rms_mm, inliers=s.inliers, matches=s.matches,
+                       sigma_rot_deg=0.0 if k == ref else s.sigma_rot_deg, sigma_t_mm=0.0 if k == ref else s.sigma_t_mm)
+        cams_rep[ids[k]] = row
+    report = {
+        "reference": ids[ref],
+        "world": "rig.yaml world, anchored at the reference camera's rig.yaml pose" if anchor is not None else "reference camera frame (T_ref = I)",
+        "prior": kind,
+        "variant": variant,
+        "online": bool(online),
+        "frames_used": [int(f.index) for f in frames],
+        "cameras": cams_rep,
+        "events": events,
+        "failed": {ids[k]: r for k, r in failed.items()},
+        "notes": notes,
+        "timing": timing,
+    }
+    return Extrinsics([ids[k] for k in keep], poses, frames_out, ser, report)

@@ -1,0 +1,266 @@
+"""Joint refinement of all camera poses, Eq. 8: argmin L_net + lambda L_geo + mu L_temp.
+
+Unknowns: one 6-vector x_k = [rotation vector (rad), translation (m)] per free camera, a *left* increment
+around the current estimate, T_k = [R(w_k) | v_k] T0_k, in the reference camera's frame (the gauge: the
+reference camera has no unknowns). Every residual is divided by its own noise scale, so all terms are
+unitless and the robust loss (huber, f_scale = robust_k) acts at robust_k standard deviations.
+
+L_net  (Eq. 6): prior pull, e_k = log(T_k T_hat_k^-1) whitened by the prior's covariance.
+L_geo  (Eq. 5): symmetric reprojection error (pixels / sigma_px) of matched keypoints lifted by depth, plus
+                dense point-to-plane residuals (metres / depth sigma) from dense.associate.
+L_temp (Eq. 7): pull to the previous frame's estimate, whitened by its accumulated information (online.py).
+Jacobians are analytic and sparse (each residual touches at most two cameras) and handed to
+scipy.optimize.least_squares.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from spark_cli.calib.dense import Associations
+from spark_cli.calib.features import PairMatches
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Batched cross-product matrices: skew(a) @ b = a x b."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def increment(x6: np.ndarray) -> np.ndarray:
+    """[rotvec, t] -> 4x4 (batched): the left increment used by the solver."""
+    T = np.tile(np.eye(4), x6.shape[:-1] + (1, 1))
+    T[..., :3, :3] = Rotation.from_rotvec(x6[..., :3].reshape(-1, 3)).as_matrix().reshape(x6.shape[:-1] + (3, 3))
+    T[..., :3, 3] = x6[..., 3:]
+    return T
+
+
+def _left_jac_inv(phi: np.ndarray) -> np.ndarray:
+    """Inverse left Jacobian of SO(3) (batched): d rotvec(R(d) R(phi)) / d d at d = 0."""
+    th = np.linalg.norm(phi, axis=-1)[..., None, None]
+    P = skew(phi)
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    c = np.where(small, 1.0 / 12.0, 1.0 / ths**2 - (1 + np.cos(ths)) / (2 * ths * np.sin(ths)))
+    return np.eye(3) - 0.5 * P + c * (P @ P)
+
+
+def log_approx(D: np.ndarray) -> np.ndarray:
+    """Inverse of `increment`: [rotvec(R_D), t_D] (batched)."""
+    rv = Rotation.from_matrix(D[..., :3, :3].reshape(-1, 3, 3)).as_rotvec().reshape(D.shape[:-2] + (3,))
+    return np.concatenate([rv, D[..., :3, 3]], axis=-1)
+
+
+@dataclass
+class Matches:
+    """Sparse matched keypoints of all pairs, flattened."""
+
+    i: np.ndarray
+    j: np.ndarray
+    uv_i: np.ndarray
+    uv_j: np.ndarray
+    p_i: np.ndarray
+    p_j: np.ndarray
+
+    @staticmethod
+    def from_pairs(pairs: list[PairMatches]) -> "Matches":
+        pairs = [p for p in pairs if len(p)]
+        if not pairs:
+            z2, z3 = np.zeros((0, 2)), np.zeros((0, 3))
+            return Matches(np.zeros(0, int), np.zeros(0, int), z2, z2, z3, z3)
+        return Matches(
+            np.concatenate([np.full(len(p), p.i) for p in pairs]),
+            np.concatenate([np.full(len(p), p.j) for p in pairs]),
+            np.concatenate([p.uv_i for p in pairs]),
+            np.concatenate([p.uv_j for p in pairs]),
+            np.concatenate([p.xyz_i for p in pairs]),
+            np.concatenate([p.xyz_j for p in pairs]),
+        )
+
+    def __len__(self) -> int:
+        return len(self.i)
+
+
+@dataclass
+class Problem:
+    T0: np.ndarray  # (N,4,4) current estimate, reference frame
+    free: list[int]  # cameras with unknowns (not the reference, not failed)
+    K: np.ndarray  # (N,3,3)
+    matches: Matches | None = None
+    dense: Associations | None = None
+    prior: np.ndarray | None = None  # (N,4,4) T_hat
+    prior_sqrt_info: np.ndarray | None = None  # (N,6,6) L with L^T L = prior information
+    temp: np.ndarray | None = None  # (N,4,4) previous frame's estimate
+    temp_sqrt_info: np.ndarray | None = None  # (N,6,6)
+    lam: float = 1.0  # lambda, Eq. 8
+    mu: float = 1.0  # mu, Eq. 8
+    sigma_px: float = 1.0  # keypoint reprojection noise, pixels
+    robust_k: float = 2.0  # huber threshold in standard deviations
+    slot: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.slot = {k: s for s, k in enumerate(self.free)}
+
+
+def _poses(pb: Problem, x: np.ndarray) -> np.ndarray:
+    T = pb.T0.copy()
+    if pb.free:
+        T[pb.free] = increment(x.reshape(-1, 6)) @ pb.T0[pb.free]
+    return T
+
+
+class _Assembler:
+    """Collects residual blocks and their Jacobian blocks (per residual row, 6 columns per camera)."""
+
+    def __init__(self, pb: Problem):
+        self.pb, self.r, self.rows, self.cols, self.vals, self.n = pb, [], [], [], [], 0
+
+    def add(self, r: np.ndarray, cams: list[tuple[np.ndarray, np.ndarray]]):
+        """r (M,d); cams: list of (camera index per residual (M,), Jacobian (M,d,6))."""
+        M, d = r.shape
+        base = self.n + np.arange(M * d).reshape(M, d)
+        for cam, J in cams:
+            slot = np.array([self.pb.slot.get(int(c), -1) for c in cam]) if len(cam) else np.zeros(0, int)
+            keep = slot >= 0
+            if not keep.any():
+                continue
+            rr = np.repeat(base[keep][:, :, None], 6, axis=2)
+            cc = np.broadcast_to((slot[keep] * 6)[:, None, None] + np.arange(6)[None, None, :], rr.shape)
+            self.rows.append(rr.ravel())
+            self.cols.append(cc.ravel())
+            self.vals.append(J[keep].ravel())
+        self.r.append(r.ravel())
+        self.n += M * d
+
+    def result(self):
+        r = np.concatenate(self.r) if self.r else np.zeros(0)
+        ncol = 6 * len(self.pb.free)
+        if self.rows:
+            J = sp.csr_matrix((np.concatenate(self.vals), (np.concatenate(self.rows), np.concatenate(self.cols))), shape=(self.n, ncol))
+        else:
+            J = sp.csr_matrix((self.n, ncol))
+        return r, J
+
+
+def _proj_jac(P: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (M,2) of camera-frame points P (M,3) and d(u,v)/dP (M,2,3)."""
+    z = np.maximum(P[:, 2], 1e-6)
+    fx, fy, cx, cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+    uv = np.stack([fx * P[:, 0] / z + cx, fy * P[:, 1] / z + cy], axis=1)
+    J = np.zeros((len(P), 2, 3))
+    J[:, 0, 0], J[:, 0, 2] = fx / z, -fx * P[:, 0] / z**2
+    J[:, 1, 1], J[:, 1, 2] = fy / z, -fy * P[:, 1] / z**2
+    return uv, J
+
+
+def _reproj_block(A: _Assembler, T: np.ndarray, K: np.ndarray, a, b, p_a, uv_b, w: float):
+    """Residual of point p_a (camera a) reprojected into camera b against keypoint uv_b."""
+    Ra, ta, Rb, tb = T[a, :3, :3], T[a, :3, 3], T[b, :3, :3], T[b, :3, 3]
+    X = np.einsum("mij,mj->mi", Ra, p_a) + ta
+    RbT = np.swapaxes(Rb, 1, 2)
+    P = np.einsum("mij,mj->mi", RbT, X - tb)
+    uv, Jp = _proj_jac(P, K[b])
+    B = np.concatenate([-skew(X), np.broadcast_to(np.eye(3), X.shape + (3,))], axis=2)  # dX/d(xi_a)
+    Ja = w * (Jp @ RbT @ B)
+    A.add(w * (uv - uv_b), [(a, Ja), (b, -Ja)])
+
+
+def residuals(pb: Problem, x: np.ndarray, with_jac: bool = True):
+    T = _poses(pb, x)
+    A = _Assembler(pb)
+    sl = np.sqrt(pb.lam)
+    m = pb.matches
+    if m is not None and len(m) and pb.lam > 0:
+        w = sl / pb.sigma_px
+        _reproj_block(A, T, pb.K, m.i, m.j, m.p_i, m.uv_j, w)
+        _reproj_block(A, T, pb.K, m.j, m.i, m.p_j, m.uv_i, w)
+    d = pb.dense
+    if d is not None and len(d) and pb.lam > 0:
+        X = np.einsum("mij,mj->mi", T[d.i, :3, :3], d.p) + T[d.i, :3, 3]
+        Q = np.einsum("mij,mj->mi", T[d.j, :3, :3], d.q) + T[d.j, :3, 3]
+        nw = np.einsum("mij,mj->mi", T[d.j, :3, :3], d.n)
+        w = (sl / d.sigma)[:, None]
+        r = w[:, 0] * (nw * (X - Q)).sum(1)
+        Ji = w[:, :, None] * np.concatenate([np.cross(X, nw), nw], axis=1)[:, None, :]
+        Jj = w[:, :, None] * np.concatenate([np.cross(nw, X - Q) - np.cross(Q, nw), -nw], axis=1)[:, None, :]
+        A.add(r[:, None], [(d.i, Ji), (d.j, Jj)])
+    free = np.array(pb.free, dtype=int)
+    for target, L, scale in ((pb.prior, pb.prior_sqrt_info, 1.0), (pb.temp, pb.temp_sqrt_info, np.sqrt(pb.mu))):
+        if target is None or L is None or scale == 0 or not len(free):
+            continue
+        D = T[free] @ np.linalg.inv(target[free])
+        e = log_approx(D)
+        Lk = scale * L[free]
+        M = np.tile(np.eye(6), (len(free), 1, 1))
+        M[:, :3, :3] = _left_jac_inv(e[:, :3])
+        M[:, 3:, :3] = -skew(D[:, :3, 3])  # translation of D turns with the rotation increment
+        A.add(np.einsum("kij,kj->ki", Lk, e), [(free, Lk @ M)])
+    return A.result()
+
+
+@dataclass
+class Solution:
+    T: np.ndarray  # (N,4,4)
+    cost: float
+    cov: np.ndarray  # (N,6,6) marginal covariance of each free camera's increment (zeros elsewhere)
+    nfev: int
+    residual_count: int
+
+
+def solve(pb: Problem, max_nfev: int = 30) -> Solution:
+    """Run least_squares from the current estimate and return the refined poses with a covariance estimate."""
+    n = 6 * len(pb.free)
+    if n == 0:
+        return Solution(pb.T0.copy(), 0.0, np.zeros((len(pb.T0), 6, 6)), 0, 0)
+    cache = {}
+
+    def both(x):
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = residuals(pb, x)
+        return cache[key]
+
+    r0, J0 = both(np.zeros(n))
+    dense_ok = J0.shape[0] * n < 4e6
+    jac = (lambda x: both(x)[1].toarray()) if dense_ok else (lambda x: both(x)[1])
+    res = least_squares(lambda x: both(x)[0], np.zeros(n), jac=jac, method="trf", loss="huber", f_scale=pb.robust_k,
+                        tr_solver="exact" if dense_ok else "lsmr", x_scale="jac", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    T = _poses(pb, res.x)
+    # Covariance from the robustly weighted normal matrix at the solution (unitless residuals: sigma = 1).
+    r, J = residuals(pb, res.x)
+    z = (r / pb.robust_k) ** 2
+    wts = np.where(z <= 1, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-12)))  # huber IRLS weights
+    H = (J.T @ sp.diags(wts) @ J).toarray()
+    cov_all = np.linalg.pinv(H + 1e-12 * np.eye(n))
+    cov = np.zeros((len(pb.T0), 6, 6))
+    for s, k in enumerate(pb.free):
+        cov[k] = cov_all[6 * s : 6 * s + 6, 6 * s : 6 * s + 6]
+    return Solution(T, float(res.cost), cov, int(res.nfev), len(r))
+
+
+def information(pb: Problem, x: np.ndarray | None = None) -> np.ndarray:
+    """Per-camera 6x6 information blocks of the geometric terms only (for degeneracy checks and L_temp)."""
+    q = Problem(pb.T0, pb.free, pb.K, pb.matches, pb.dense, lam=pb.lam if pb.lam > 0 else 1.0, sigma_px=pb.sigma_px, robust_k=pb.robust_k)
+    r, J = residuals(q, np.zeros(6 * len(pb.free)) if x is None else x)
+    z = (r / pb.robust_k) ** 2
+    wts = np.where(z <= 1, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-12)))
+    H = (J.T @ sp.diags(wts) @ J).toarray()
+    out = np.zeros((len(pb.T0), 6, 6))
+    for s, k in enumerate(pb.free):
+        out[k] = H[6 * s : 6 * s + 6, 6 * s : 6 * s + 6]
+    return out
+
+
+def sqrt_info(cov: np.ndarray, floor_rot: float, floor_t: float) -> np.ndarray:
+    """L (6,6) with L^T L = (cov + floor)^-1; floors (rad, m) keep a prior from being over-trusted."""
+    C = np.asarray(cov, np.float64) + np.diag([floor_rot**2] * 3 + [floor_t**2] * 3)
+    return np.linalg.cholesky(np.linalg.inv(C)).T

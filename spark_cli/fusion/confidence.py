@@ -1,0 +1,91 @@
+"""Measurement confidence C_i(x,y) of every depth pixel (Eq. 9-10), batched over cameras in torch.
+
+    C = ( alpha / (1 + beta G) + gamma / (1 + delta sigma) ) / (alpha + gamma)         in [0, 1]
+
+Units (both terms dimensionless, so one set of weights works at any depth and resolution):
+  G      = |grad z| * f / z: the depth change per pixel relative to the pixel footprint z / f, i.e. tan of the
+           angle between the surface and the image plane. A plane slanted by theta gives G = tan(theta)
+           (60 deg -> 1.73), a depth step gives G >> 10. The gradient is taken on the 3x3-mean depth so that
+           sensor noise does not look like slant.
+  sigma  = max(0, s / sigma_z(z) - sigma_allow): s is the local RMS deviation of the depth from its 3x3 mean
+           (zero on any plane, whatever its slant; large next to a depth discontinuity or a flying pixel),
+           sigma_z(z) is the sensor's axial noise at that depth, and only the part beyond `sigma_allow` noise
+           sigmas counts: flat and slanted noisy surfaces get sigma ~ 0.
+The normalization by alpha + gamma maps the paper's weights (0.5, 0.5, 1, 1) to [0, 1]. Since the G term alone
+can lower C to at most gamma / (alpha + gamma) = 2/3 > tau, only pixels whose neighbourhood is also
+inconsistent fall below tau = 0.6: slanted planes pass, discontinuities do not. A pixel with an invalid (0)
+neighbour in its 3x3 window is a discontinuity (C = 0): holes in Kinect depth sit at edges and grazing angles.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from spark_cli.config import FuseConfig
+
+
+def sigma_z(z: torch.Tensor, cfg: FuseConfig) -> torch.Tensor:
+    """Axial sensor noise (m) at depth z (m): noise_a + noise_b (z - noise_z0)^2."""
+    return cfg.noise_a + cfg.noise_b * (z - cfg.noise_z0) ** 2
+
+
+def box3(x: torch.Tensor) -> torch.Tensor:
+    """3x3 box sum over the last two axes, zero outside the image (slices: faster than avg_pool2d on CPU)."""
+    y = x.clone()
+    y[..., :, 1:] += x[..., :, :-1]
+    y[..., :, :-1] += x[..., :, 1:]
+    z = y.clone()
+    z[..., 1:, :] += y[..., :-1, :]
+    z[..., :-1, :] += y[..., 1:, :]
+    return z
+
+
+def central_diff(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """d/du and d/dv per pixel (central differences, one-sided at the image border)."""
+    gx = torch.empty_like(x)
+    gx[..., :, 1:-1] = (x[..., :, 2:] - x[..., :, :-2]) * 0.5
+    gx[..., :, :1] = x[..., :, 1:2] - x[..., :, :1]
+    gx[..., :, -1:] = x[..., :, -1:] - x[..., :, -2:-1]
+    gy = torch.empty_like(x)
+    gy[..., 1:-1, :] = (x[..., 2:, :] - x[..., :-2, :]) * 0.5
+    gy[..., :1, :] = x[..., 1:2, :] - x[..., :1, :]
+    gy[..., -1:, :] = x[..., -1:, :] - x[..., -2:-1, :]
+    return gx, gy
+
+
+def depth_statistics(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, cfg: FuseConfig):
+    """G (dimensionless), sigma (dimensionless), slope (m per pixel) and the hole mask, each (N,H,W).
+
+    depth (N,H,W) metres, 0 = none; fx, fy (N,) pixels.
+    """
+    valid = depth > 0
+    m = valid.to(depth.dtype)
+    n = box3(m)
+    hole = n < box3(torch.ones_like(m[:1]))  # some 3x3 neighbour inside the image has no depth
+    mean = box3(depth) / n.clamp(min=1.0)
+    r = (depth - mean) * m
+    s = torch.sqrt(box3(r * r) / n.clamp(min=1.0))
+    gx, gy = central_diff(mean)
+    zs = depth.clamp(min=1e-6)
+    fxv, fyv = fx.view(-1, 1, 1).to(depth), fy.view(-1, 1, 1).to(depth)
+    G = torch.sqrt((gx * fxv) ** 2 + (gy * fyv) ** 2) / zs
+    sigma = (s / sigma_z(zs, cfg) - cfg.sigma_allow).clamp(min=0.0)
+    slope = torch.sqrt(gx * gx + gy * gy)
+    return G, sigma, slope, hole | ~valid
+
+
+def confidence_from_stats(G: torch.Tensor, sigma: torch.Tensor, bad: torch.Tensor, cfg: FuseConfig) -> torch.Tensor:
+    """Eq. 10 normalized to [0, 1]; 0 where `bad` (no depth or an invalid neighbour)."""
+    c = (cfg.alpha / (1.0 + cfg.beta * G) + cfg.gamma / (1.0 + cfg.delta * sigma)) / (cfg.alpha + cfg.gamma)
+    return c.masked_fill_(bad, 0.0)
+
+
+def measurement_confidence(depth: torch.Tensor, K: torch.Tensor, cfg: FuseConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """C (N,H,W) in [0,1] and the depth slope (N,H,W, m per pixel) for depth (N,H,W) m and K (N,3,3)."""
+    G, sigma, slope, bad = depth_statistics(depth, K[:, 0, 0], K[:, 1, 1], cfg)
+    return confidence_from_stats(G, sigma, bad, cfg), slope
+
+
+def gate(conf: torch.Tensor, cfg: FuseConfig) -> torch.Tensor:
+    """Eq. 14: the pixels whose measurement is kept (C > tau)."""
+    return conf > cfg.tau

@@ -1,0 +1,61 @@
+"""Visibility V_j of a 3D point in camera j (Eq. 11-12) and the depth test that associates observations.
+
+A point p with depth z in camera j, projected to pixel u_j (nearest pixel), is compared with the depth d = D_j(u_j)
+that camera j measured there, with a tolerance tol that grows with depth (sensor noise ~ z^2) and with the local
+slope of j's depth (the nearest-pixel lookup is off by up to ~0.7 px):
+
+    outside j's image, behind j, or d = 0   -> j knows nothing:         V_j = 0
+    z > d + tol                              -> hidden behind j's surface: V_j = 0   (occluded, Eq. 12)
+    |z - d| <= tol                           -> j sees the same surface:  V_j = 1, an agreeing observation
+    z < d - tol                              -> p floats in free space that j looks through: evidence against p
+"""
+
+from __future__ import annotations
+
+import torch
+
+from spark_cli.config import FuseConfig
+from spark_cli.fusion.confidence import sigma_z
+
+
+def tolerance(depth: torch.Tensor, slope: torch.Tensor, cfg: FuseConfig) -> torch.Tensor:
+    """Per-pixel association tolerance (m) of a target camera: assoc_min + k sigma_z(d) + assoc_slope * slope."""
+    return cfg.assoc_min + cfg.assoc_sigmas * sigma_z(depth, cfg) + cfg.assoc_slope * slope
+
+
+def pixel_lookup(X: torch.Tensor, width, height, src_ok: torch.Tensor | None = None, row=None):
+    """Image-homogeneous points X (..., 3, P) = K_j [R|t] p  ->  (nearest pixel index v * row + u (..., P) int64,
+    depth z (..., P), in-view mask). `width`/`height` may be tensors broadcastable to (..., 1); row defaults to
+    width (set it for maps padded to a larger row length)."""
+    z = X[..., 2, :]
+    inv = 1.0 / z
+    u = torch.floor(X[..., 0, :] * inv + 0.5)
+    v = torch.floor(X[..., 1, :] * inv + 0.5)
+    ok = (z > 1e-6) & (u >= 0) & (v >= 0) & (u < width) & (v < height)
+    if src_ok is not None:
+        ok &= src_ok
+    idx = (v * (width if row is None else row) + u).masked_fill_(~ok, 0).to(torch.int64)
+    return idx, z, ok
+
+
+def classify(z: torch.Tensor, d: torch.Tensor, tol: torch.Tensor, in_view: torch.Tensor):
+    """(visible, agree, free) masks for point depths z against measured depths d (0 = none)."""
+    has = in_view & (d > 0)
+    diff = z - d
+    agree = has & (diff.abs() <= tol)
+    free = has & (diff < -tol)
+    visible = has & (diff <= tol)
+    return visible, agree, free
+
+
+def visibility(points: torch.Tensor, T_world_cam: torch.Tensor, K: torch.Tensor, depth: torch.Tensor, cfg: FuseConfig, slope: torch.Tensor | None = None):
+    """V_j (M,) bool and free-space mask (M,) of world points (M,3) in one camera with depth map (H,W)."""
+    H, W = depth.shape
+    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    pc = (points - t) @ R  # world -> camera j
+    X = (pc @ K.T).T  # (3, M)
+    idx, z, ok = pixel_lookup(X, W, H)
+    d = depth.reshape(-1)[idx]
+    s = torch.zeros_like(d) if slope is None else slope.reshape(-1)[idx]
+    visible, _, free = classify(z, d, tolerance(d, s, cfg), ok)
+    return visible, free

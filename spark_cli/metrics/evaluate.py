@@ -1,0 +1,346 @@
+"""`spark eval`: run (or read) every method on the same frames and extrinsics, score them all with the same
+metrics (docs/metrics.md), and write report.json / report.md / plots.
+
+One rig = one column of the paper-style tables (its scene type); several rigs give several columns.
+"""
+
+from __future__ import annotations
+
+import datetime
+import logging
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from spark_cli import __version__
+from spark_cli.baselines import METHODS as BASELINES
+from spark_cli.calib.runner import calibrate
+from spark_cli.config import SparkConfig
+from spark_cli.errors import SparkError
+from spark_cli.fusion.cloud import FusedCloud
+from spark_cli.fusion.fuseflow import FuseFlow
+from spark_cli.io.extrinsics import Extrinsics, load_extrinsics
+from spark_cli.io.ply import read_ply
+from spark_cli.metrics.extrinsics import extrinsic_errors
+from spark_cli.metrics.fps import FrameTimer, machine_info, resolve_device, stopwatch
+from spark_cli.metrics.geom import CameraObservations, camera_points, geometric_consistency
+from spark_cli.metrics.report import clean_json, write_report
+from spark_cli.metrics.surface import SurfaceGT, surface_metrics
+from spark_cli.metrics.temporal import temporal_stability
+from spark_cli.rig.format import RigSpec, frame_name, load_rig
+from spark_cli.rig.groundtruth import GroundTruth
+from spark_cli.rig.reader import Frame, RigReader, parse_frames
+
+log = logging.getLogger(__name__)
+
+# Calibration variants of the ablation (paper Table II), in table order.
+ABLATION = {"prior": "prior only", "no_geo": "no L_geo", "no_temp": "no L_temp", "full": "full (SPARK)"}
+FUSED_NAME = "frame_{}.ply"
+
+Method = Callable[[Frame, np.ndarray], FusedCloud]
+
+
+def parse_methods(spec: str) -> list[str]:
+    names = [m.strip() for m in spec.split(",") if m.strip()]
+    known = ["spark", *BASELINES]
+    for m in names:
+        if m not in known:
+            raise SparkError(f"unknown method '{m}' (known: {', '.join(known)})")
+    if not names:
+        raise SparkError("--methods is empty")
+    return list(dict.fromkeys(names))
+
+
+def parse_counts(spec: str | None) -> list[int]:
+    if not spec:
+        return []
+    try:
+        counts = [int(x) for x in spec.split(",") if x.strip()]
+    except ValueError:
+        raise SparkError(f"--sweep-cams must be comma-separated camera counts like 1,2,4, got {spec!r}") from None
+    if any(c < 1 for c in counts):
+        raise SparkError(f"--sweep-cams counts must be >= 1, got {spec!r}")
+    return counts
+
+
+def make_method(name: str, cfg: SparkConfig, cameras, device: str) -> Method:
+    """The fuse function of one method: (frame, poses (N,4,4)) -> FusedCloud."""
+    if name == "spark":
+        return FuseFlow(cfg.fuse, cameras, device=device).fuse_frame
+    fn = BASELINES[name]
+    voxel = cfg.eval.baseline_voxel
+    return lambda frame, poses: fn(frame, poses, voxel=voxel)
+
+
+def method_poses(rig: RigSpec, extrinsics: Path | None) -> tuple[Callable[[int], np.ndarray], str, Extrinsics | None]:
+    """Poses the methods fuse with at frame t, and a sentence saying where they come from."""
+    if extrinsics is not None:
+        ex = load_extrinsics(extrinsics)
+        online = " (per-frame series)" if ex.series is not None else ""
+        return (lambda t: ex.at(t, rig.ids)), f"extrinsics file {extrinsics}{online}", ex
+    missing = [c.id for c in rig.cameras if c.T_world_cam is None]
+    if missing:
+        raise SparkError(f"rig.yaml has no T_world_cam for {', '.join(missing)}: pass --extrinsics FILE (from spark calibrate)", rig.root / "rig.yaml")
+    poses = np.stack([c.T_world_cam for c in rig.cameras])
+    return (lambda t: poses), "rig.yaml T_world_cam (no --extrinsics given)", None
+
+
+def _nan_mean(xs) -> float | None:
+    xs = [x for x in xs if x is not None and np.isfinite(x)]
+    return float(np.mean(xs)) if xs else None
+
+
+def _read_fused(fused: Path, t: int) -> FusedCloud:
+    p = fused / FUSED_NAME.format(frame_name(t))
+    if not p.is_file():
+        raise SparkError(f"no fused output for frame {t} (expected {p.name}, as written by spark fuse)", p)
+    return read_ply(p)
+
+
+def evaluate_rig(
+    root: Path,
+    cfg: SparkConfig,
+    methods: list[str],
+    fused: Path | None = None,
+    extrinsics: Path | None = None,
+    ablate: bool = False,
+    sweep_cams: list[int] | None = None,
+    frames: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Every metric of every method on one rig; the dict that becomes one column of the report."""
+    ec = cfg.eval
+    device = resolve_device(cfg.fuse.device)
+    reader = RigReader(root, frames=parse_frames(frames), threads=cfg.reader.threads)
+    rig = reader.rig
+    if len(reader) == 0:
+        raise SparkError(f"no frames selected (--frames {frames})", root)
+    ids = rig.ids
+    ref = ids.index(cfg.calib.ref) if cfg.calib.ref else 0
+    if cfg.calib.ref and cfg.calib.ref not in ids:
+        raise SparkError(f"calib.ref camera '{cfg.calib.ref}' not in the rig ({', '.join(ids)})", root / "rig.yaml")
+    poses_at, source, ex = method_poses(rig, extrinsics)
+    gt = GroundTruth(root)
+    gt_poses = gt.poses(ids) if gt.has_poses else None
+    surf = SurfaceGT(gt.scene_mesh_path, ec.gt_samples, ec.seed) if gt.scene_mesh_path is not None and gt_poses is not None else None
+    needs_gt = []
+    if gt_poses is None:
+        needs_gt.append("extrinsic rotation/translation error needs gt/poses.npz")
+    if surf is None:
+        needs_gt.append("accuracy, completeness and outlier rate need gt/scene.ply (and gt/poses.npz for visibility)")
+        needs_gt.append(f"E_temp static points: no gt dynamic meshes, so points moving more than {ec.temp_radius * 1000:.0f} mm count as dynamic")
+    frame_ids = list(reader.indices)
+    if gt_poses is not None and max(frame_ids) >= len(gt_poses):
+        raise SparkError(f"gt/poses.npz has {len(gt_poses)} frames, the rig has more", gt.dir / "poses.npz")
+
+    runners: dict[str, Method | None] = {}
+    for m in methods:
+        runners[m] = None if (m == "spark" and fused is not None) else make_method(m, cfg, rig.cameras, device)
+    per: dict[str, dict[str, list]] = {m: {k: [] for k in ("e_geom_mm2", "e_temp_mm2", "acc_median_mm", "acc_mean_mm", "completeness", "outlier_rate", "points", "views_frac")} for m in methods}
+    timers = {m: FrameTimer() for m in methods}
+    prev_pts: dict[str, np.ndarray] = {}
+    prev_fs = None
+    bar = tqdm(total=len(reader) * len(methods), desc=f"eval {rig.name}", unit="run", disable=not progress)
+    warmed: set[str] = set()
+    for i in range(len(reader)):
+        with stopwatch() as sw_read:
+            frame = reader[i]
+        t = frame.index
+        poses = poses_at(t)
+        obs = CameraObservations(camera_points(frame.depth, frame.K, poses))
+        fs = surf.frame(gt.dynamic_mesh_path(t), frame.K, gt_poses[t], frame.depth, ec.visible_tol, t) if surf is not None else None
+        for m in methods:
+            bar.set_postfix_str(f"frame {t} {m}")
+            run = runners[m]
+            if run is None:
+                with stopwatch() as sw:
+                    cloud = _read_fused(fused, t)
+                compute_s = None
+            else:
+                if m not in warmed:  # first call pays one-off set-up (allocation, kernels): not timed
+                    run(frame, poses)
+                    warmed.add(m)
+                with stopwatch(device) as sw:
+                    cloud = run(frame, poses)
+                compute_s = sw.s
+            if compute_s is not None:
+                timers[m].add(sw_read.s, compute_s)
+            pts = np.asarray(cloud.points, dtype=np.float64)
+            g = geometric_consistency(pts, obs, ec.assoc_radius, ec.max_points, ec.seed + t)
+            rec = per[m]
+            rec["e_geom_mm2"].append(g.mm2 if g.counted else None)
+            rec["points"].append(int(len(pts)))
+            rec["views_frac"].append(g.counted / g.queried if g.queried else None)
+            if fs is not None:
+                s = surface_metrics(pts, fs, ec.outlier_dist, ec.completeness_dist, ec.max_points, ec.seed + t)
+                for k, v in s.items():
+                    rec[k].append(v)
+            if m in prev_pts:
+                is_static = None
+                if fs is not None and prev_fs is not None:
+                    a, b = prev_fs, fs
+                    is_static = lambda q, a=a, b=b: (a.dynamic_distance(q) > ec.dynamic_margin) & (b.dynamic_distance(q) > ec.dynamic_margin)  # noqa: E731
+                r = temporal_stability(prev_pts[m], pts, ec.temp_radius, ec.max_points, ec.seed + t, is_static)
+                rec["e_temp_mm2"].append(r.mm2 if r.matched else None)
+            prev_pts[m] = pts
+            bar.update(1)
+        prev_fs = fs
+    bar.close()
+
+    results = {}
+    for m in methods:
+        rec = per[m]
+        geom = [x for x in rec["e_geom_mm2"] if x is not None]
+        summary = {
+            "e_geom_mm2": _nan_mean(geom),
+            "e_geom_rms_mm": float(np.sqrt(np.mean(geom))) if geom else None,
+            "e_temp_mm2": _nan_mean(rec["e_temp_mm2"]),
+            "points_per_frame": float(np.mean(rec["points"])),
+            "multi_view_frac": _nan_mean(rec["views_frac"]),
+        }
+        if surf is not None:
+            for k in ("acc_median_mm", "acc_mean_mm", "completeness", "outlier_rate"):
+                summary[k] = _nan_mean(rec[k])
+        summary.update(timers[m].summary() if timers[m].compute_s else {"fps_compute": None, "fps_end_to_end": None, "note": f"read from {fused}: not timed"})
+        summary["source"] = f"read from {fused}" if runners[m] is None else "run by spark eval"
+        summary["per_frame"] = rec
+        results[m] = summary
+
+    out = {
+        "name": rig.name,
+        "path": str(root),
+        "frames": frame_ids,
+        "cameras": ids,
+        "ref_camera": ids[ref],
+        "extrinsics_source": source,
+        "gt": {"poses": gt_poses is not None, "scene_mesh": gt.scene_mesh_path is not None, "dynamic_meshes": bool(gt.exists() and (gt.dir / "dynamic").is_dir())},
+        "static_rule": (
+            f"outside {ec.dynamic_margin * 1000:.0f} mm of the gt dynamic mesh at t and t+1, partner within {ec.temp_radius * 1000:.0f} mm"
+            if surf is not None
+            else f"partner within {ec.temp_radius * 1000:.0f} mm (larger motion = dynamic)"
+        ),
+        "needs_gt": needs_gt,
+        "methods": results,
+        "extrinsics": extrinsics_section(rig, frame_ids, gt_poses, ref, ex),
+    }
+    if ablate:
+        out["ablation"] = ablation(root, cfg, frames, frame_ids, gt_poses, ref, progress)
+    if sweep_cams:
+        out["sweep"] = sweep(root, cfg, methods, fused, poses_at, sweep_cams, frames, device, progress)
+    return out
+
+
+def _series(ex: Extrinsics, frame_ids: list[int], ids: list[str]) -> np.ndarray:
+    return np.stack([ex.at(t, ids) for t in frame_ids])
+
+
+def score_extrinsics(ex: Extrinsics, frame_ids: list[int], gt, ids: list[str], ref: int) -> dict:
+    """extrinsic_errors over the cameras `ex` has (a calibration may give up on some: listed as missing)."""
+    have = [k for k, c in enumerate(ids) if c in ex.cam_ids]
+    if ref not in have:
+        return {"missing_cameras": [c for c in ids if c not in ex.cam_ids], "error": f"reference camera {ids[ref]} not estimated"}
+    sub = [ids[k] for k in have]
+    r = extrinsic_errors(_series(ex, frame_ids, sub), None if gt is None else gt[:, have], sub, have.index(ref))
+    r["missing_cameras"] = [c for c in ids if c not in ex.cam_ids]
+    return r
+
+
+def extrinsics_section(rig: RigSpec, frame_ids: list[int], gt_poses, ref: int, ex: Extrinsics | None) -> dict:
+    """Errors of the rig.yaml prior and of the --extrinsics file over the evaluated frames (Table I)."""
+    ids = rig.ids
+    gt = gt_poses[frame_ids] if gt_poses is not None else None
+    out = {}
+    if all(c.T_world_cam is not None for c in rig.cameras):
+        prior = np.stack([c.T_world_cam for c in rig.cameras])
+        out["rig.yaml"] = extrinsic_errors(np.repeat(prior[None], len(frame_ids), 0), gt, ids, ref)
+    if ex is not None:
+        out["extrinsics file"] = score_extrinsics(ex, frame_ids, gt, ids, ref)
+    return out
+
+
+def ablation(root: Path, cfg: SparkConfig, frames: str | None, frame_ids: list[int], gt_poses, ref: int, progress: bool) -> dict:
+    """Calibrate with each variant of the loss (paper Table II) and score the extrinsics."""
+    out = {}
+    gt = gt_poses[frame_ids] if gt_poses is not None else None
+    for variant, label in ABLATION.items():
+        reader = RigReader(root, frames=parse_frames(frames), threads=cfg.reader.threads)
+        t0 = time.perf_counter()
+        ex = calibrate(reader, cfg.calib, online=cfg.eval.ablate_online, variant=variant, progress=progress)
+        r = score_extrinsics(ex, frame_ids, gt, reader.rig.ids, ref)
+        r["variant"] = variant
+        r["events"] = ex.report.get("events", [])
+        r["seconds"] = time.perf_counter() - t0
+        out[label] = r
+    return out
+
+
+def sweep(root: Path, cfg: SparkConfig, methods: list[str], fused, poses_at, counts: list[int], frames, device: str, progress: bool) -> dict:
+    """FPS of each method with the first n cameras (paper Tables VI/VII)."""
+    n_all = len(load_rig(root).cameras)
+    runnable = [m for m in methods if not (m == "spark" and fused is not None)]
+    out = {"cams": [], "skipped": [c for c in counts if c > n_all], "methods": {m: [] for m in runnable}}
+    todo = [c for c in counts if c <= n_all]
+    reader0 = RigReader(root, frames=parse_frames(frames), threads=cfg.reader.threads)
+    bar = tqdm(total=len(todo) * len(runnable) * len(reader0), desc="fps sweep", unit="run", disable=not progress)
+    for n in todo:
+        reader = RigReader(root, cams=n, frames=parse_frames(frames), threads=cfg.reader.threads)
+        cols = list(range(n))  # RigSpec.select(int) keeps the first n cameras
+        out["cams"].append(n)
+        for m in runnable:
+            run = make_method(m, cfg, reader.cameras, device)
+            timer = FrameTimer()
+            run(reader[0], poses_at(reader.indices[0])[cols])  # warm-up, not timed
+            for i in range(len(reader)):
+                with stopwatch() as sw_read:
+                    frame = reader[i]
+                poses = poses_at(frame.index)[cols]
+                with stopwatch(device) as sw:
+                    run(frame, poses)
+                timer.add(sw_read.s, sw.s)
+                bar.update(1)
+            out["methods"][m].append({"cams": n, **timer.summary()})
+    bar.close()
+    return out
+
+
+def evaluate(
+    rigs: list[str | Path],
+    cfg: SparkConfig,
+    out: str | Path,
+    methods: str | None = None,
+    fused: str | Path | None = None,
+    extrinsics: str | Path | None = None,
+    ablate: bool = False,
+    sweep_cams: str | None = None,
+    frames: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Evaluate one or more rigs and write DIR/report.json, DIR/report.md and DIR/*.png. Returns the report."""
+    rigs = [Path(r) for r in rigs]
+    if not rigs:
+        raise SparkError("no rig given")
+    if len(rigs) > 1 and (fused is not None or extrinsics is not None):
+        raise SparkError("--fused and --extrinsics belong to one rig: evaluate one rig at a time with them")
+    names = parse_methods(methods or cfg.eval.methods)
+    counts = parse_counts(sweep_cams)
+    fused = Path(fused) if fused is not None else None
+    if fused is not None and not fused.is_dir():
+        raise SparkError("--fused directory not found", fused)
+    if fused is not None and "spark" not in names:
+        names = ["spark", *names]
+    report = {
+        "spark_version": __version__,
+        "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine_info(cfg.fuse.device),
+        "config": {"eval": asdict(cfg.eval), "fuse": asdict(cfg.fuse), "calib": asdict(cfg.calib)},
+        "methods": names,
+        "units": {"e_geom_mm2": "mm^2", "e_geom_rms_mm": "mm", "e_temp_mm2": "mm^2", "acc_median_mm": "mm", "acc_mean_mm": "mm", "completeness": "fraction", "outlier_rate": "fraction", "fps_compute": "frames/s", "fps_end_to_end": "frames/s", "rot_deg": "deg", "trans_mm": "mm"},
+        "rigs": [evaluate_rig(r, cfg, names, fused, None if extrinsics is None else Path(extrinsics), ablate, counts, frames, progress) for r in rigs],
+    }
+    report = clean_json(report)
+    write_report(report, Path(out))
+    return report

@@ -1,0 +1,264 @@
+"""The evaluation report: report.json (everything), report.md (paper-style tables), PNG plots, console table."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from spark_cli.io.atomic import atomic_file  # noqa: E402
+
+PLOTS = {"per_frame": "per_frame_metrics.png", "extrinsics": "extrinsics_error.png", "fps": "fps_vs_cams.png"}
+NA = "n/a"
+
+# (key, header, format, scale): the main table's columns.
+MAIN_COLUMNS = [
+    ("e_geom_mm2", "E_geom mm²", "{:.2f}", 1.0),
+    ("e_geom_rms_mm", "RMS mm", "{:.2f}", 1.0),
+    ("e_temp_mm2", "E_temp mm²", "{:.2f}", 1.0),
+    ("acc_median_mm", "acc med mm", "{:.2f}", 1.0),
+    ("acc_mean_mm", "acc mean mm", "{:.2f}", 1.0),
+    ("completeness", "compl %", "{:.1f}", 100.0),
+    ("outlier_rate", "outl %", "{:.2f}", 100.0),
+    ("points_per_frame", "pts/frame", "{:.0f}", 1.0),
+    ("fps_compute", "FPS comp", "{:.1f}", 1.0),
+    ("fps_end_to_end", "FPS e2e", "{:.1f}", 1.0),
+]
+
+
+def clean_json(o):
+    """JSON-safe: NaN/inf -> null, numpy -> python."""
+    if isinstance(o, dict):
+        return {str(k): clean_json(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [clean_json(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return clean_json(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def fmt(x, spec: str = "{:.2f}", scale: float = 1.0) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return NA
+    return spec.format(x * scale)
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|", *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def _text_table(header: list[str], rows: list[list[str]]) -> str:
+    w = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    line = lambda cells: "  ".join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(cells))  # noqa: E731
+    return "\n".join([line(header), line(["-" * x for x in w]), *(line(r) for r in rows)])
+
+
+def main_rows(rig: dict) -> tuple[list[str], list[list[str]]]:
+    cols = [c for c in MAIN_COLUMNS if any(c[0] in m for m in rig["methods"].values())]
+    header = ["method", *(c[1] for c in cols)]
+    rows = [[name, *(fmt(m.get(k), f, s) for k, _, f, s in cols)] for name, m in rig["methods"].items()]
+    return header, rows
+
+
+def format_main_table(report: dict) -> str:
+    """The console summary: one block per rig, methods x metrics."""
+    out = []
+    for rig in report["rigs"]:
+        header, rows = main_rows(rig)
+        out.append(f"{rig['name']}: frames {rig['frames'][0]}..{rig['frames'][-1]} ({len(rig['frames'])}), {len(rig['cameras'])} cameras, extrinsics: {rig['extrinsics_source']}")
+        out.append(_text_table(header, rows))
+        for line in rig["needs_gt"]:
+            out.append(f"  not computed: {line}")
+        for label, e in rig.get("extrinsics", {}).items():
+            out.append(f"  extrinsics {label}: {_ext_cell(e)}")
+        for label, e in rig.get("ablation", {}).items():
+            out.append(f"  ablation {label}: {_ext_cell(e)}")
+    m = report["machine"]
+    out.append(f"machine: {m['processor']}, {m['cpu_count']} CPUs, device {m['device']}{' (' + m['gpu'] + ')' if 'gpu' in m else ''}")
+    return "\n".join(out)
+
+
+def _ext_cell(e: dict) -> str:
+    """'rot deg / trans mm / stability deg, mm' like the paper's Table I cells (means over cameras and frames)."""
+    stab = f"{fmt(e['stability_deg']['mean'], '{:.3f}')}° {fmt(e['stability_mm']['mean'], '{:.2f}')} mm"
+    if "rot_deg" not in e:
+        return f"stability {stab} (no gt: accuracy not computed)"
+    return f"{fmt(e['rot_deg']['mean'], '{:.3f}')}° / {fmt(e['trans_mm']['mean'], '{:.1f}')} mm / {stab}"
+
+
+def _by_rig_table(report: dict, key: str, spec: str, scale: float) -> list[str]:
+    rigs = report["rigs"]
+    header = ["Method / Scene", *(r["name"] for r in rigs)]
+    rows = [[m, *(fmt(r["methods"].get(m, {}).get(key), spec, scale) for r in rigs)] for m in report["methods"]]
+    return _table(header, rows)
+
+
+def format_markdown(report: dict, plots: dict[str, str]) -> str:
+    m = report["machine"]
+    L = ["# SPARK evaluation report", "", f"spark {report['spark_version']}, {report['created_utc']}.", ""]
+    L.append(f"Machine: {m['processor']}, {m['cpu_count']} CPUs, {m['platform']}; device **{m['device']}**{' (' + m['gpu'] + ')' if 'gpu' in m else ''}; torch {m['torch']}.")
+    L.append("Metric definitions, units and masks: docs/metrics.md. n/a = not computable (see notes).")
+    ec = report["config"]["eval"]
+    L.append(f"Association radius {ec['assoc_radius'] * 1000:g} mm (E_geom), {ec['temp_radius'] * 1000:g} mm (E_temp); outlier > {ec['outlier_dist'] * 1000:g} mm; completeness within {ec['completeness_dist'] * 1000:g} mm; up to {ec['max_points']} output points per frame and method (seed {ec['seed']}).")
+    L.append("")
+    for rig in report["rigs"]:
+        L += [f"## {rig['name']}", "", f"- rig: `{rig['path']}`; frames {rig['frames'][0]}..{rig['frames'][-1]} ({len(rig['frames'])}); cameras {', '.join(rig['cameras'])} (reference {rig['ref_camera']})"]
+        L.append(f"- every method fused with: {rig['extrinsics_source']}")
+        L.append(f"- E_temp static points: {rig['static_rule']}")
+        for line in rig["needs_gt"]:
+            L.append(f"- not computed: {line}")
+        L.append("")
+        header, rows = main_rows(rig)
+        L += _table(header, rows) + [""]
+    L += ["## Tables laid out like the paper (methods x scene types)", ""]
+    for title, key, spec, scale in [
+        ("Multi-view geometric consistency E_geom (mm², Eq. 17; Table IV)", "e_geom_mm2", "{:.2f}", 1.0),
+        ("Temporal stability E_temp (mm², Eq. 18; Table V)", "e_temp_mm2", "{:.3f}", 1.0),
+        ("Surface accuracy, median distance to gt (mm)", "acc_median_mm", "{:.2f}", 1.0),
+        ("Completeness (% of visible gt surface within the completeness distance)", "completeness", "{:.1f}", 100.0),
+        ("Outlier rate (% of output points beyond the outlier distance)", "outlier_rate", "{:.2f}", 100.0),
+        ("Frame rate, compute only (FPS)", "fps_compute", "{:.1f}", 1.0),
+        ("Frame rate, end to end incl. reading (FPS)", "fps_end_to_end", "{:.1f}", 1.0),
+    ]:
+        L += [f"### {title}", ""] + _by_rig_table(report, key, spec, scale) + [""]
+    rigs = report["rigs"]
+    ext_rows = {}
+    for r in rigs:
+        for label, e in {**r.get("extrinsics", {}), **{f"ablation: {k}": v for k, v in r.get("ablation", {}).items()}}.items():
+            ext_rows.setdefault(label, {})[r["name"]] = _ext_cell(e)
+    if ext_rows:
+        L += ["### Extrinsics: rotation / translation error / stability (Tables I, II)", "", "Relative to the reference camera; mean over the other cameras and the frames. Stability = mean frame-to-frame change of the estimate.", ""]
+        L += _table(["Extrinsics / Scene", *(r["name"] for r in rigs)], [[lab, *(cells.get(r["name"], NA) for r in rigs)] for lab, cells in ext_rows.items()]) + [""]
+        for r in rigs:
+            for label, e in r.get("extrinsics", {}).items():
+                if "per_camera" in e:
+                    L += [f"Per camera, {r['name']}, {label} (mean / max):", ""]
+                    L += _table(["camera", "rot deg", "trans mm"], [[c, f"{fmt(v['rot_deg']['mean'], '{:.3f}')} / {fmt(v['rot_deg']['max'], '{:.3f}')}", f"{fmt(v['trans_mm']['mean'], '{:.1f}')} / {fmt(v['trans_mm']['max'], '{:.1f}')}"] for c, v in e["per_camera"].items()]) + [""]
+    for r in rigs:
+        sw = r.get("sweep")
+        if sw and sw["cams"]:
+            L += [f"### Frame rate vs camera count, {r['name']} (Tables VI/VII; compute / end-to-end FPS)", ""]
+            ms = list(sw["methods"])
+            L += _table(["Cameras / Method", *ms], [[f"{n} cam", *(f"{fmt(sw['methods'][m][k]['fps_compute'], '{:.1f}')} / {fmt(sw['methods'][m][k]['fps_end_to_end'], '{:.1f}')}" for m in ms)] for k, n in enumerate(sw["cams"])]) + [""]
+            if sw["skipped"]:
+                L += [f"Skipped camera counts {sw['skipped']}: the rig has {len(r['cameras'])} cameras.", ""]
+    if plots:
+        L += ["## Plots", ""] + [f"![{k}]({v})" for k, v in plots.items()] + [""]
+    return "\n".join(L)
+
+
+def _save(fig, path: Path) -> None:
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def plot_per_frame(report: dict, path: Path) -> None:
+    rigs = report["rigs"]
+    fig, axes = plt.subplots(2, len(rigs), figsize=(6 * len(rigs), 6.5), squeeze=False, constrained_layout=True)
+    for j, r in enumerate(rigs):
+        fr = r["frames"]
+        for m, res in r["methods"].items():
+            pf = res["per_frame"]
+            axes[0, j].plot(fr, [np.nan if v is None else v for v in pf["e_geom_mm2"]], marker="o", label=m)
+            axes[1, j].plot(fr[1:], [np.nan if v is None else v for v in pf["e_temp_mm2"]], marker="o", label=m)
+        axes[0, j].set_title(f"{r['name']}: E_geom per frame")
+        axes[0, j].set_ylabel("E_geom (mm²)")
+        axes[1, j].set_title(f"{r['name']}: E_temp between frame t-1 and t")
+        axes[1, j].set_ylabel("E_temp (mm²)")
+        axes[1, j].set_xlabel("frame t")
+        for ax in axes[:, j]:
+            _auto_log(ax)
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+    _save(fig, path)
+
+
+def _auto_log(ax) -> None:
+    """Log y axis only when the curves span more than two decades (methods can differ by 100x)."""
+    ys = np.concatenate([np.asarray(line.get_ydata(), dtype=float) for line in ax.get_lines()] or [np.zeros(0)])
+    ys = ys[np.isfinite(ys) & (ys > 0)]
+    if len(ys) and ys.max() / ys.min() > 100:
+        ax.set_yscale("log")
+
+
+def plot_extrinsics(report: dict, path: Path) -> bool:
+    """Per-camera rotation and translation error over frames, one row per extrinsics source with gt."""
+    rows = [(r, label, e) for r in report["rigs"] for label, e in {**r.get("extrinsics", {}), **{f"ablation {k}": v for k, v in r.get("ablation", {}).items()}}.items() if "series_rot_deg" in e]
+    if not rows:
+        return False
+    fig, axes = plt.subplots(len(rows), 2, figsize=(12, 2.8 * len(rows)), squeeze=False, constrained_layout=True)
+    for k, (r, label, e) in enumerate(rows):
+        fr = r["frames"]
+        rot, tr = np.asarray(e["series_rot_deg"]), np.asarray(e["series_trans_mm"])
+        for i, c in enumerate(e["cameras"]):
+            if c == e["ref"]:
+                continue
+            axes[k, 0].plot(fr, rot[:, i], marker=".", label=c)
+            axes[k, 1].plot(fr, tr[:, i], marker=".", label=c)
+        axes[k, 0].set_ylabel("rotation error (deg)")
+        axes[k, 1].set_ylabel("translation error (mm)")
+        for ax in axes[k]:
+            ax.set_title(f"{r['name']}: {label} (vs gt, relative to {e['ref']})", fontsize=9)
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.ticklabel_format(axis="y", useOffset=False)
+            ax.set_ylim(bottom=0)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("frame")
+    _save(fig, path)
+    return True
+
+
+def plot_fps(report: dict, path: Path) -> bool:
+    rigs = [r for r in report["rigs"] if r.get("sweep") and r["sweep"]["cams"]]
+    if not rigs:
+        return False
+    fig, axes = plt.subplots(1, len(rigs), figsize=(6 * len(rigs), 4), squeeze=False, constrained_layout=True)
+    for j, r in enumerate(rigs):
+        sw, ax = r["sweep"], axes[0, j]
+        for m, rows in sw["methods"].items():
+            line = ax.plot(sw["cams"], [np.nan if x["fps_compute"] is None else x["fps_compute"] for x in rows], marker="o", label=f"{m} compute")
+            ax.plot(sw["cams"], [np.nan if x["fps_end_to_end"] is None else x["fps_end_to_end"] for x in rows], marker="s", ls="--", color=line[0].get_color(), label=f"{m} end-to-end")
+        ax.set_xlabel("cameras")
+        ax.set_ylabel("frames per second")
+        ax.set_yscale("log")
+        ax.set_xticks(sw["cams"])
+        ax.set_title(f"{r['name']}: FPS vs cameras ({report['machine']['device']})")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    _save(fig, path)
+    return True
+
+
+def write_report(report: dict, out: Path) -> dict[str, Path]:
+    """Write report.json, the plots and report.md into `out` (each file atomically). Returns the paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    given, report = report, clean_json(report)
+    plots = {}
+    plot_per_frame(report, out / PLOTS["per_frame"])
+    plots["per-frame E_geom and E_temp"] = PLOTS["per_frame"]
+    if plot_extrinsics(report, out / PLOTS["extrinsics"]):
+        plots["extrinsic error over frames"] = PLOTS["extrinsics"]
+    if plot_fps(report, out / PLOTS["fps"]):
+        plots["FPS vs cameras"] = PLOTS["fps"]
+    report["plots"] = given["plots"] = dict(plots)
+    with atomic_file(out / "report.json") as tmp:
+        tmp.write_text(json.dumps(report, indent=1))
+    with atomic_file(out / "report.md") as tmp:
+        tmp.write_text(format_markdown(report, plots))
+    return {"json": out / "report.json", "md": out / "report.md", **{k: out / v for k, v in plots.items()}}

@@ -1,0 +1,249 @@
+"""`generate`: write a complete synthetic rig directory (rig.yaml, color, depth, gt/) for a SynthConfig.
+
+Rendering is cached per camera: the static scene is cast only when a camera's pose changes (first frame, bumps);
+each frame then casts the (small) dynamic mesh, composites, adds fresh sensor noise, and hands the PNG/JPEG
+encoding to a thread pool so it overlaps the next frame's rendering. Same seed -> byte-identical files.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import re
+import zipfile
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from spark_cli.config import SynthConfig
+from spark_cli.errors import SparkError
+from spark_cli.geometry import se3
+from spark_cli.io.atomic import atomic_dir
+from spark_cli.rig.format import CameraSpec, RigSpec, frame_name, save_rig
+from spark_cli.rig.groundtruth import POSES, save_poses
+from spark_cli.synth.layout import kinect_intrinsics, ring_layout
+from spark_cli.synth.noise import MODELS, apply_noise, to_uint16
+from spark_cli.synth.render import Hits, MeshRaycaster, composite, make_rays
+from spark_cli.synth.scenes import CENTER, SCENES, build_scene
+
+_ANGLE = {"deg": 1.0, "rad": 180.0 / np.pi}
+_LENGTH = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+@dataclass(frozen=True)
+class Bump:
+    cam: int  # camera index
+    frame: int  # first frame with the new pose
+    rot_deg: float
+    trans_m: float
+
+
+def parse_motion(spec: str, what: str) -> tuple[float, float]:
+    """'5deg,10cm' -> (5.0 degrees, 0.10 metres). Units: deg|rad and m|cm|mm, in either order."""
+    parts = [p.strip() for p in str(spec).split(",")]
+    rot = trans = None
+    for p in parts:
+        m = re.fullmatch(r"([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(deg|rad|m|cm|mm)", p)
+        if not m:
+            rot = trans = None
+            break
+        value, unit = float(m.group(1)), m.group(2)
+        if unit in _ANGLE and rot is None:
+            rot = value * _ANGLE[unit]
+        elif unit in _LENGTH and trans is None:
+            trans = value * _LENGTH[unit]
+        else:
+            rot = trans = None
+            break
+    if len(parts) != 2 or rot is None or trans is None:
+        raise SparkError(f"bad value {spec!r}: expected ANGLE,DISTANCE like 5deg,10cm (units deg|rad and m|cm|mm)", what)
+    return rot, trans
+
+
+def parse_bumps(spec: str, cams: int, frames: int) -> list[Bump]:
+    """'3@40:2deg,5cm;1@10:1deg,2cm' -> Bumps (camera index @ frame : motion), sorted by frame."""
+    out = []
+    for item in [s.strip() for s in str(spec).split(";") if s.strip()]:
+        m = re.fullmatch(r"(\d+)@(\d+):(.+)", item)
+        if not m:
+            raise SparkError(f"bad value {item!r}: expected CAM@FRAME:ANGLE,DISTANCE like 3@40:2deg,5cm", "--bump")
+        cam, frame = int(m.group(1)), int(m.group(2))
+        if cam >= cams:
+            raise SparkError(f"bad value {item!r}: camera {cam} does not exist (--cams {cams}: 0..{cams - 1})", "--bump")
+        if not 1 <= frame < frames:
+            raise SparkError(f"bad value {item!r}: frame must be in 1..{frames - 1} (--frames {frames})", "--bump")
+        rot, trans = parse_motion(m.group(3), "--bump")
+        out.append(Bump(cam, frame, rot, trans))
+    return sorted(out, key=lambda b: (b.frame, b.cam))
+
+
+def check_config(cfg: SynthConfig) -> None:
+    """Every user-facing value is checked before anything is rendered (one-line SparkErrors)."""
+    if cfg.scene not in SCENES:
+        raise SparkError(f"unknown scene {cfg.scene!r} (choose {', '.join(SCENES)})", "--scene")
+    if cfg.noise not in MODELS:
+        raise SparkError(f"unknown noise model {cfg.noise!r} (choose {', '.join(MODELS)})", "--noise")
+    for name, lo in (("cams", 1), ("frames", 1), ("width", 16), ("height", 16), ("threads", 1)):
+        if getattr(cfg, name) < lo:
+            raise SparkError(f"must be at least {lo}, got {getattr(cfg, name)}", f"--{name}")
+    if not cfg.fps > 0:
+        raise SparkError(f"must be positive, got {cfg.fps}", "--fps")
+    if not cfg.depth_scale > 0:
+        raise SparkError(f"must be positive, got {cfg.depth_scale}", "synth.depth_scale")
+    if cfg.color_format not in ("png", "jpg"):
+        raise SparkError(f"must be png or jpg, got {cfg.color_format!r}", "synth.color_format")
+    if not 0 <= cfg.flying <= 1:
+        raise SparkError(f"must be in [0, 1], got {cfg.flying}", "synth.flying")
+    if not 0 <= cfg.png_compression <= 9 or not 1 <= cfg.jpeg_quality <= 100:
+        raise SparkError("png_compression must be 0..9 and jpeg_quality 1..100", "synth")
+
+
+def gt_poses(cfg: SynthConfig, bumps: list[Bump]) -> np.ndarray:
+    """(T,N,4,4) exact per-frame T_world_cam: the ring layout, with each bump applied from its frame on."""
+    base = ring_layout(cfg.cams, cfg.seed, CENTER)
+    poses = np.repeat(base[None], cfg.frames, axis=0)
+    rng = np.random.default_rng([cfg.seed, 21])
+    for b in bumps:
+        poses[b.frame :, b.cam] = se3.perturb(poses[b.frame, b.cam], b.rot_deg, b.trans_m, rng)
+    return poses
+
+
+def rig_poses(cfg: SynthConfig, first: np.ndarray) -> np.ndarray:
+    """The poses rig.yaml advertises: the frame-0 gt poses, each disturbed by exactly --perturb if given."""
+    if not cfg.perturb:
+        return first.copy()
+    rot, trans = parse_motion(cfg.perturb, "--perturb")
+    rng = np.random.default_rng([cfg.seed, 20])
+    return np.stack([se3.perturb(T, rot, trans, rng) for T in first])
+
+
+def _fix_zip_times(path: Path) -> None:
+    """np.savez stamps the current time into the zip; rewrite with a fixed one so reruns are byte-identical."""
+    with zipfile.ZipFile(path) as z:
+        items = [(i, z.read(i.filename)) for i in z.infolist()]
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for info, data in items:
+            zi = zipfile.ZipInfo(info.filename, date_time=(1980, 1, 1, 0, 0, 0))
+            zi.compress_type = zipfile.ZIP_DEFLATED
+            zi.external_attr = 0o644 << 16
+            z.writestr(zi, data)
+
+
+class _Writer:
+    """Encodes and writes images on a thread pool, with at most `depth` frames in flight (flat memory)."""
+
+    def __init__(self, threads: int, depth: int = 3):
+        self.pool = cf.ThreadPoolExecutor(max_workers=threads)
+        self.frames: deque = deque()
+        self.depth = depth
+
+    def frame(self, jobs: list) -> None:
+        self.frames.append([self.pool.submit(*j) for j in jobs])
+        while len(self.frames) > self.depth:
+            for f in self.frames.popleft():
+                f.result()
+
+    def close(self) -> None:
+        try:
+            while self.frames:
+                for f in self.frames.popleft():
+                    f.result()
+        finally:
+            self.pool.shutdown(wait=True)
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    path.write_bytes(data)
+
+
+def _encode_write(path: Path, img: np.ndarray, params: list) -> None:
+    ok, buf = cv2.imencode(path.suffix, img, params)
+    if not ok:
+        raise SparkError("image encoding failed", path)
+    path.write_bytes(buf.tobytes())
+
+
+def generate(out: Path, cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -> Path:
+    """Render cfg.frames synchronized frames of cfg.cams cameras into the rig directory `out`; returns `out`."""
+    out = Path(out)
+    check_config(cfg)
+    bumps = parse_bumps(cfg.bump, cfg.cams, cfg.frames) if cfg.bump else []
+    poses = gt_poses(cfg, bumps)
+    advertised = rig_poses(cfg, poses[0])
+    intr = kinect_intrinsics(cfg.width, cfg.height)
+    K = intr.K
+    ids = [f"cam{i:02d}" for i in range(cfg.cams)]
+    H, W = cfg.height, cfg.width
+    ext = "." + cfg.color_format
+    cparams = [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality] if ext == ".jpg" else [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression]
+    pparams = [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression]
+    dynamic_scene = cfg.scene == "dynamic"
+
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        cams = [CameraSpec(cid, W, H, intr, advertised[i]) for i, cid in enumerate(ids)]
+        save_rig(RigSpec(f"synth-{cfg.scene}-seed{cfg.seed}", cfg.fps, cams, cfg.depth_scale, tmp), tmp)
+        gt = tmp / "gt"
+        save_poses(gt, poses, ids)
+        _fix_zip_times(gt / POSES)
+        static_mesh, _ = build_scene(cfg.scene, cfg.seed, 0.0)
+        static_mesh.save_ply(gt / "scene.ply")
+        for cid in ids:
+            for sub in (tmp / cid / "color", tmp / cid / "depth", gt / "masks" / cid):
+                sub.mkdir(parents=True, exist_ok=True)
+        if dynamic_scene:
+            (gt / "dynamic").mkdir()
+
+        static = MeshRaycaster(static_mesh, cfg.seed)
+        cache_pose = np.full((cfg.cams, 4, 4), np.nan)
+        cache = Hits(
+            torch.zeros((cfg.cams, H, W)), torch.zeros((cfg.cams, H, W, 3), dtype=torch.uint8), torch.zeros((cfg.cams, H, W)), torch.zeros((cfg.cams, H, W), dtype=torch.bool)
+        )
+        color_bytes: dict[int, bytes] = {}  # encoded static-only color per camera (valid while its pose holds)
+        _, zero_mask = cv2.imencode(".png", np.zeros((H, W), np.uint8), pparams)
+        zero_mask = zero_mask.tobytes()
+        writer = _Writer(cfg.threads)
+        try:
+            for t in tqdm(range(cfg.frames), desc="spark synth", unit="frame", disable=not progress):
+                Pt = poses[t]
+                changed = [i for i in range(cfg.cams) if not np.array_equal(Pt[i], cache_pose[i])]
+                if changed:
+                    h = static.cast(make_rays(Pt[changed], K, H, W))
+                    for j, i in enumerate(changed):
+                        cache.depth[i], cache.color[i], cache.cos[i], cache.hit[i] = h.depth[j], h.color[j], h.cos[j], h.hit[j]
+                        cache_pose[i] = Pt[i]
+                        color_bytes.pop(i, None)
+                if dynamic_scene:
+                    _, dyn_mesh = build_scene(cfg.scene, cfg.seed, t / cfg.fps)
+                    dyn = MeshRaycaster(dyn_mesh, cfg.seed).cast(make_rays(Pt, K, H, W))
+                    frame, mask = composite(cache, dyn)
+                else:
+                    frame, mask = cache, torch.zeros((cfg.cams, H, W), dtype=torch.bool)
+                gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, 30, t]).generate_state(1, np.uint64)[0] >> 1))
+                noisy = apply_noise(frame.depth, cfg.noise, gen, frame.cos, K, flying=cfg.flying)
+                depth16 = to_uint16(noisy, cfg.depth_scale)
+                masks = mask.numpy()
+                colors = frame.color.numpy()
+                name = frame_name(t)
+                jobs = []
+                for i, cid in enumerate(ids):
+                    cpath = tmp / cid / "color" / (name + ext)
+                    if masks[i].any():
+                        jobs.append((_encode_write, cpath, cv2.cvtColor(colors[i], cv2.COLOR_RGB2BGR), cparams))
+                        jobs.append((_encode_write, gt / "masks" / cid / f"{name}.png", masks[i].astype(np.uint8) * 255, pparams))
+                    else:
+                        if i not in color_bytes:
+                            ok, buf = cv2.imencode(ext, cv2.cvtColor(colors[i], cv2.COLOR_RGB2BGR), cparams)
+                            color_bytes[i] = buf.tobytes()
+                        jobs.append((_write_bytes, cpath, color_bytes[i]))
+                        jobs.append((_write_bytes, gt / "masks" / cid / f"{name}.png", zero_mask))
+                    jobs.append((_encode_write, tmp / cid / "depth" / f"{name}.png", depth16[i], pparams))
+                if dynamic_scene:
+                    jobs.append((dyn_mesh.save_ply, gt / "dynamic" / f"{name}.ply"))
+                writer.frame(jobs)
+        finally:
+            writer.close()
+    return out

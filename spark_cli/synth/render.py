@@ -1,0 +1,89 @@
+"""Ray-cast RGB-D rendering with open3d's RaycastingScene: all cameras' rays in one call.
+
+Ray directions are R [(u-cx)/fx, (v-cy)/fy, 1], not normalized, so t_hit is the z-depth directly (exact, no
+per-pixel division). Color is the procedural texture at the interpolated texture-space hit point, shaded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import torch
+
+from spark_cli.geometry.projection import pixel_grid
+from spark_cli.synth.mesh import Mesh
+from spark_cli.synth.textures import surface_color
+
+
+@dataclass
+class Hits:
+    """Per-pixel render of B cameras: depth (B,H,W) float32 m (0 = miss), color (B,H,W,3) uint8 RGB,
+    cos (B,H,W) float32 |cos| of the incidence angle, hit (B,H,W) bool."""
+
+    depth: torch.Tensor
+    color: torch.Tensor
+    cos: torch.Tensor
+    hit: torch.Tensor
+
+
+def make_rays(poses: np.ndarray, K: np.ndarray, height: int, width: int) -> torch.Tensor:
+    """(B,H,W,6) float32 rays [origin, direction] with direction z-component 1 in the camera frame."""
+    u, v = pixel_grid(height, width, dtype=torch.float64)
+    d_cam = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1)  # (H,W,3)
+    P = torch.as_tensor(np.asarray(poses), dtype=torch.float64)
+    d = torch.einsum("bij,hwj->bhwi", P[:, :3, :3], d_cam)
+    o = P[:, None, None, :3, 3].expand_as(d)
+    return torch.cat([o, d], -1).to(torch.float32).contiguous()
+
+
+class MeshRaycaster:
+    """One mesh in a RaycastingScene plus what shading needs (texture coordinates, object ids)."""
+
+    def __init__(self, mesh: Mesh, seed: int):
+        self.mesh = mesh
+        self.seed = seed
+        self.scene = o3d.t.geometry.RaycastingScene()
+        if mesh.n_faces:
+            self.scene.add_triangles(
+                o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+                o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
+            )
+        self.tri = torch.from_numpy(mesh.triangles.astype(np.int64))
+        self.tex = torch.from_numpy(mesh.tex.astype(np.float32))
+        self.obj = torch.from_numpy(mesh.obj.astype(np.int64))
+
+    def cast(self, rays: torch.Tensor, with_color: bool = True) -> Hits:
+        shape = rays.shape[:-1]
+        if not self.mesh.n_faces:
+            z = torch.zeros(shape, dtype=torch.float32)
+            return Hits(z, torch.zeros(shape + (3,), dtype=torch.uint8), z.clone(), torch.zeros(shape, dtype=torch.bool))
+        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays.numpy()))
+        t = torch.from_numpy(ans["t_hit"].numpy())
+        hit = torch.isfinite(t)
+        depth = torch.where(hit, t, torch.zeros_like(t))
+        normals = torch.from_numpy(ans["primitive_normals"].numpy())
+        d = rays[..., 3:]
+        cos = ((normals * d).sum(-1).abs() / d.norm(dim=-1)).where(hit, torch.zeros_like(t))
+        color = torch.zeros(shape + (3,), dtype=torch.uint8)
+        if with_color and bool(hit.any()):
+            prim = torch.from_numpy(ans["primitive_ids"].numpy().astype(np.int64))[hit]
+            uv = torch.from_numpy(ans["primitive_uvs"].numpy())[hit]
+            tri = self.tri[prim]
+            # Barycentric interpolation (Embree convention: p = (1-u-v) v0 + u v1 + v v2).
+            tex = (1 - uv[:, :1] - uv[:, 1:]) * self.tex[tri[:, 0]] + uv[:, :1] * self.tex[tri[:, 1]] + uv[:, 1:] * self.tex[tri[:, 2]]
+            color[hit] = surface_color(tex, self.obj[prim], normals[hit], self.seed)
+        return Hits(depth, color, cos, hit)
+
+
+def composite(static: Hits, dynamic: Hits) -> tuple[Hits, torch.Tensor]:
+    """Nearest surface of the two renders, and the dynamic mask (pixels whose ray hits a dynamic object first)."""
+    dyn = dynamic.hit & (~static.hit | (dynamic.depth < static.depth))
+    out = Hits(
+        torch.where(dyn, dynamic.depth, static.depth),
+        torch.where(dyn[..., None], dynamic.color, static.color),
+        torch.where(dyn, dynamic.cos, static.cos),
+        static.hit | dynamic.hit,
+    )
+    return out, dyn

@@ -1,0 +1,106 @@
+"""Procedural, feature-rich surface color as a function of the texture-space hit point (torch, vectorized).
+
+Every camera that sees a surface point computes the same color for it, so keypoints match across views.
+A smooth sinusoid gives too few SIFT matches between views 45 deg apart; what works is multi-octave value noise
+(blobs at 2-30 cm scales) plus a thresholded octave that adds sharp-edged spots (corners, high contrast).
+Shading is Lambertian from the face normal with a fixed light direction: view-independent, like the albedo.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+import torch.nn.functional as F
+
+LIGHT = (0.35, 0.55, 0.76)  # direction towards the light (world, z up), normalized below
+AMBIENT = 0.35
+OCTAVES = (3.0, 6.0, 12.0, 24.0, 48.0)  # value-noise frequencies, cycles per metre
+_MASK32 = 0xFFFFFFFF
+
+
+def _hash(ix: torch.Tensor, iy: torch.Tensor, iz: torch.Tensor, salt: torch.Tensor) -> torch.Tensor:
+    """Integer lattice hash -> float in [0, 1) (int64 arithmetic, identical on every device)."""
+    # Operands stay below 2**62: no signed overflow.
+    h = (ix * 73856093 + iy * 19349663 + iz * 83492791 + (salt & 0x7FFFFFFF) * 0x27D4EB2D) & _MASK32
+    h = ((h ^ (h >> 16)) * 0x45D9F3B) & _MASK32
+    h = ((h ^ (h >> 16)) * 0x45D9F3B) & _MASK32
+    h = h ^ (h >> 16)
+    return (h & 0xFFFFFF).to(torch.float32) / float(1 << 24)
+
+
+GRID = 96  # lattice cells per period of each octave's random grid (periods differ per octave: no visible repeat)
+
+
+@functools.lru_cache(maxsize=16)
+def _lattice(seed: int, octave: int) -> torch.Tensor:
+    """Periodic random lattice (1,1,G+1,G+1,G+1) float32 in [0,1): the last layer repeats the first (wrap-around)."""
+    i = torch.arange(GRID, dtype=torch.int64)
+    g = _hash(i.view(-1, 1, 1), i.view(1, -1, 1), i.view(1, 1, -1), torch.tensor(seed * 977 + octave))
+    g = torch.cat([g, g[:1]], 0)
+    g = torch.cat([g, g[:, :1]], 1)
+    g = torch.cat([g, g[:, :, :1]], 2)
+    return g[None, None].contiguous()
+
+
+def value_noise(p: torch.Tensor, seed: int, octave: int) -> torch.Tensor:
+    """Value noise with smoothstep fade at points p (M,3) in lattice units, via one trilinear grid_sample.
+
+    Trilinear interpolation at floor(p) + smoothstep(frac(p)) equals smoothstep-weighted value noise.
+    """
+    lat = _lattice(seed, octave).to(p.device)
+    q = torch.remainder(p, GRID)
+    f = torch.floor(q)
+    w = q - f
+    q = f + w * w * (3 - 2 * w)
+    grid = (q / GRID * 2 - 1).view(1, 1, 1, -1, 3)  # grid_sample wants (x, y, z) -> (W, H, D) axes
+    return F.grid_sample(lat, grid, mode="bilinear", align_corners=True).view(-1)
+
+
+def _base_colors(obj: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two RGB colors per object id (primary, secondary), saturated enough to differ but not neon."""
+    salt = obj * 7919 + seed * 104729
+    cols = []
+    for k in range(2):
+        hue = _hash(obj, torch.full_like(obj, k), torch.zeros_like(obj), salt) * 2 * math.pi
+        sat = 0.35 + 0.45 * _hash(obj, torch.full_like(obj, k + 2), torch.ones_like(obj), salt)
+        val = 0.55 + 0.45 * _hash(obj, torch.full_like(obj, k + 4), torch.ones_like(obj), salt)
+        rgb = torch.stack([torch.cos(hue), torch.cos(hue - 2.094), torch.cos(hue + 2.094)], -1) * 0.5 + 0.5
+        cols.append(val[:, None] * ((1 - sat[:, None]) + sat[:, None] * rgb))
+    return cols[0], cols[1]
+
+
+def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int) -> torch.Tensor:
+    """RGB albedo in [0,1] (M,3) at texture-space points tex (M,3) metres on objects obj (M,) int64."""
+    tex = tex.to(torch.float32)
+    # A random lattice offset per object: every object shows a different part of the noise field.
+    uniq, inv = torch.unique(obj, return_inverse=True)
+    offs = torch.stack([_hash(uniq, torch.full_like(uniq, k), torch.full_like(uniq, 7), torch.full_like(uniq, seed)) for k in range(3)], -1)
+    offs = (offs * GRID)[inv]
+    n = torch.zeros(tex.shape[0], dtype=torch.float32, device=tex.device)
+    amp, total = 1.0, 0.0
+    for k, freq in enumerate(OCTAVES):
+        n += amp * value_noise(tex * freq + offs, seed, k)
+        total += amp
+        amp *= 0.7
+    n = n / total
+    n = torch.clamp((n - 0.5) * 3.0 + 0.5, 0, 1)  # stretch: fractal sums cluster around 0.5
+    spots = (value_noise(tex * 9.0 + offs, seed, len(OCTAVES)) > 0.62).to(torch.float32)  # sharp-edged blobs
+    c1, c2 = (c[inv] for c in _base_colors(uniq, seed))
+    col = c1 * n[:, None] + c2 * (1 - n[:, None])
+    col = col * (1 - 0.75 * spots[:, None]) + 0.05 * spots[:, None]
+    return col.clamp(0, 1)
+
+
+def shade(normals: torch.Tensor) -> torch.Tensor:
+    """Lambertian factor (M,) from face normals; |n.l| so a face's two sides and all views agree."""
+    light = torch.tensor(LIGHT, dtype=normals.dtype, device=normals.device)
+    light = light / light.norm()
+    return AMBIENT + (1 - AMBIENT) * (normals @ light).abs()
+
+
+def surface_color(tex: torch.Tensor, obj: torch.Tensor, normals: torch.Tensor, seed: int) -> torch.Tensor:
+    """Shaded RGB uint8 (M,3)."""
+    rgb = albedo(tex, obj, seed) * shade(normals.to(torch.float32))[:, None]
+    return (rgb * 255 + 0.5).clamp(0, 255).to(torch.uint8)

@@ -1,0 +1,120 @@
+"""`spark eval` end to end on the committed sample data/samples/dynamic4 (kept short: 3 frames)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from spark_cli.cli import cli, main
+from spark_cli.config import SparkConfig
+from spark_cli.io.extrinsics import Extrinsics, save_extrinsics
+from spark_cli.metrics.evaluate import evaluate
+from spark_cli.rig.format import load_rig
+from spark_cli.rig.groundtruth import GroundTruth
+
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "samples" / "dynamic4"
+METRICS = ["e_geom_mm2", "e_geom_rms_mm", "e_temp_mm2", "acc_median_mm", "acc_mean_mm", "completeness", "outlier_rate", "fps_compute", "fps_end_to_end"]
+
+
+def gt_extrinsics(rig_dir, path):
+    """The gt per-frame poses as an extrinsics file: isolates fusion quality from calibration quality."""
+    ids = load_rig(rig_dir).ids
+    series = GroundTruth(rig_dir).poses(ids)
+    save_extrinsics(Extrinsics(ids, series[-1], list(range(len(series))), series), path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def sample_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval")
+    ex = gt_extrinsics(SAMPLE, tmp / "gt_extrinsics.json")
+    out = tmp / "report"
+    args = ["eval", str(SAMPLE), "--frames", "0:3", "--extrinsics", str(ex), "--sweep-cams", "1,2,16", "--out", str(out)]
+    res = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    return json.loads((out / "report.json").read_text()), out, res.output
+
+
+def test_every_metric_finite_for_every_method(sample_run):
+    report, _, _ = sample_run
+    rig = report["rigs"][0]
+    assert rig["frames"] == [0, 1, 2] and rig["gt"]["poses"] and rig["gt"]["scene_mesh"]
+    assert list(rig["methods"]) == ["spark", "raw", "open3d-naive", "open3d-tsdf"]
+    for name, m in rig["methods"].items():
+        for k in METRICS:
+            assert m[k] is not None and math.isfinite(m[k]), (name, k, m[k])
+        assert 0.0 <= m["completeness"] <= 1.0 and 0.0 <= m["outlier_rate"] <= 1.0
+        assert len(m["per_frame"]["e_geom_mm2"]) == 3 and len(m["per_frame"]["e_temp_mm2"]) == 2
+    assert rig["needs_gt"] == []
+
+
+def test_spark_beats_raw_on_outliers(sample_run):
+    m = sample_run[0]["rigs"][0]["methods"]
+    assert m["spark"]["outlier_rate"] < m["raw"]["outlier_rate"]
+
+
+def test_extrinsics_section_against_gt(sample_run):
+    ext = sample_run[0]["rigs"][0]["extrinsics"]
+    # the gt poses themselves: zero error at every frame (per-frame series, so the bump is followed too)
+    assert ext["extrinsics file"]["rot_deg"]["max"] < 1e-4 and ext["extrinsics file"]["trans_mm"]["max"] < 1e-3
+    # the sample's rig.yaml is perturbed: a clearly non-zero error
+    assert ext["rig.yaml"]["rot_deg"]["mean"] > 0.1 and ext["rig.yaml"]["trans_mm"]["mean"] > 1.0
+
+
+def test_report_files_plots_and_console(sample_run):
+    report, out, console = sample_run
+    for name in ["per_frame_metrics.png", "extrinsics_error.png", "fps_vs_cams.png"]:
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+    md = (out / "report.md").read_text()
+    assert "E_geom (mm², Eq. 17; Table IV)" in md and "| spark |" in md and "1 cam" in md
+    sweep = report["rigs"][0]["sweep"]
+    assert sweep["cams"] == [1, 2] and sweep["skipped"] == [16]
+    assert all(r["fps_compute"] > 0 for rows in sweep["methods"].values() for r in rows)
+    assert "E_geom mm²" in console and "open3d-tsdf" in console and "machine:" in console
+    assert report["machine"]["cpu_count"] >= 1 and report["machine"]["device"] in ("cpu", "cuda")
+
+
+def test_egeom_grows_with_extrinsic_error(tmp_path):
+    # Same frames, same method: the perturbed rig.yaml must give a larger E_geom than the gt extrinsics.
+    cfg = SparkConfig()
+    ex = gt_extrinsics(SAMPLE, tmp_path / "gt.json")
+    good = evaluate([SAMPLE], cfg, tmp_path / "a", methods="raw", extrinsics=ex, frames="0:1", progress=False)
+    bad = evaluate([SAMPLE], cfg, tmp_path / "b", methods="raw", frames="0:1", progress=False)
+    g, b = good["rigs"][0]["methods"]["raw"], bad["rigs"][0]["methods"]["raw"]
+    assert "rig.yaml" in bad["rigs"][0]["extrinsics_source"] and "gt.json" in good["rigs"][0]["extrinsics_source"]
+    assert b["e_geom_mm2"] > 1.5 * g["e_geom_mm2"]
+    assert b["outlier_rate"] > g["outlier_rate"]
+
+
+def test_rig_without_gt_gets_what_is_computable(tmp_path):
+    rig = tmp_path / "nogt"
+    rig.mkdir()
+    (rig / "rig.yaml").write_text((SAMPLE / "rig.yaml").read_text())
+    for cam in load_rig(SAMPLE).ids:
+        (rig / cam).symlink_to(SAMPLE / cam)
+    rep = evaluate([rig], SparkConfig(), tmp_path / "out", methods="raw", frames="0:2", progress=False)
+    r = rep["rigs"][0]
+    m = r["methods"]["raw"]
+    assert math.isfinite(m["e_geom_mm2"]) and math.isfinite(m["e_temp_mm2"]) and m["fps_compute"] > 0
+    assert "acc_median_mm" not in m and "completeness" not in m
+    assert any("gt/poses.npz" in line for line in r["needs_gt"]) and any("gt/scene.ply" in line for line in r["needs_gt"])
+    assert "rot_deg" not in r["extrinsics"]["rig.yaml"] and r["extrinsics"]["rig.yaml"]["stability_deg"]["mean"] == 0.0
+    assert (tmp_path / "out" / "report.md").is_file() and not (tmp_path / "out" / "extrinsics_error.png").exists()
+
+
+def test_bad_input_is_one_line_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["eval", str(SAMPLE), "--methods", "raw,magic", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("spark: error:") and "unknown method 'magic'" in err and "\n" not in err
+    with pytest.raises(SystemExit) as e:
+        main(["eval", str(SAMPLE), "--fused", str(tmp_path), "--methods", "spark", "--frames", "0:1", "--out", str(tmp_path / "y")])
+    assert e.value.code == 2
+    assert "frame_000000.ply" in capsys.readouterr().err
