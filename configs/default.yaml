@@ -28,6 +28,7 @@ fuse:
   delta: 1.0
   tau: 0.6
   sigma_allow: 2.0
+  max_depth: 0.0
   noise_a: 0.0012
   noise_b: 0.0019
   noise_z0: 0.4
@@ -50,10 +51,11 @@ calib:
   frames: 3
   feature: sift
   max_features: 2000
-  ratio: 0.8
+  ratio: 0.95
   ransac_threshold: 0.03
   ransac_iterations: 2000
-  min_inliers: 25
+  ransac_seeds: 100
+  min_inliers: 12
   geo_voxel: 0.03
   geo_min_fitness: 0.3
   prior_sigma_rot_deg: 1.0
@@ -62,9 +64,9 @@ calib:
   sparse_weight: 1.0
   dense_samples: 1500
   dense_frames: 2
-  dense_dist_start: 0.05
+  dense_dist_start: 0.15
   dense_dist_end: 0.01
-  outer_iters: 4
+  outer_iters: 5
   depth_sigma0: 0.0012
   depth_sigma2: 0.0019
   robust_k: 2.0

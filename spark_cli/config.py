@@ -53,6 +53,7 @@ class FuseConfig:
     delta: float = 1.0  # scale of sigma_local (dimensionless: excess local std in units of sensor noise)
     tau: float = 0.6  # confidence gate, Eq. 14
     sigma_allow: float = 2.0  # local std up to this many sensor sigmas counts as noise, not inconsistency
+    max_depth: float = 0.0  # metres; measurements farther are dropped before fusion (0 = keep the sensor's range)
     # Sensor noise model sigma_z(z) = noise_a + noise_b * (z - noise_z0)^2, metres (Kinect v1, Nguyen 2012).
     noise_a: float = 0.0012  # metres
     noise_b: float = 0.0019  # 1/metres
@@ -69,7 +70,7 @@ class FuseConfig:
     chunk_tiles: int = 4096  # tiles per association batch (bounds memory at any camera count)
     voxel: float = 0.0  # optional output voxel size in metres (0 = none)
     format: str = "ply"  # ply | npz
-    threads: int = 0  # torch CPU threads (0 = torch default)
+    threads: int = 0  # torch CPU threads for fusion (0 = all cores but one, left to decoding and writing)
 
 
 @dataclass
@@ -82,10 +83,11 @@ class CalibConfig:
     # features prior
     feature: str = "sift"  # sift | orb
     max_features: int = 2000  # keypoints per image
-    ratio: float = 0.8  # Lowe ratio test
+    ratio: float = 0.95  # loose ratio test (outliers are removed in 3D, see calib/rigidfit.py)
     ransac_threshold: float = 0.03  # metres, 3D inlier distance of lifted matches
     ransac_iterations: int = 2000  # hypotheses per camera pair
-    min_inliers: int = 25  # pooled RANSAC inliers for a camera pair to count as overlapping
+    ransac_seeds: int = 100  # hypotheses drawn from this many most rigidly-compatible matches (0 = all)
+    min_inliers: int = 12  # pooled RANSAC inliers for a camera pair to count as overlapping
     # geometric prior (depth only, Open3D FPFH + RANSAC + ICP)
     geo_voxel: float = 0.03  # metres, downsampling for FPFH
     geo_min_fitness: float = 0.3  # ICP fitness (overlap fraction) for a pair to count
@@ -97,9 +99,9 @@ class CalibConfig:
     sparse_weight: float = 1.0  # extra factor on the keypoint part of L_geo (0 = dense only)
     dense_samples: int = 1500  # source pixels per camera and frame for the dense term
     dense_frames: int = 2  # frames whose depth enters the offline dense term
-    dense_dist_start: float = 0.05  # metres, association gate of the first outer round
+    dense_dist_start: float = 0.15  # metres, association gate of the first outer round (coarse priors)
     dense_dist_end: float = 0.01  # metres, gate of the last round (geometric schedule)
-    outer_iters: int = 4  # re-association rounds offline
+    outer_iters: int = 5  # re-association rounds offline
     depth_sigma0: float = 0.0012  # metres, depth noise at <= 0.4 m: sigma(z) = s0 + s2 (z - 0.4)^2
     depth_sigma2: float = 0.0019  # 1/metres, quadratic growth of depth noise
     robust_k: float = 2.0  # huber threshold in sigmas (dense: 2 x 1.2 mm near, more far)

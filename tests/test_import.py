@@ -96,6 +96,9 @@ def test_livingroom_cams_k_and_no_extrinsics(livingroom, tmp_path):
     assert D[np.triu_indices(4, 1)].min() > 0.1
     src = yaml.safe_load((out / "rig.yaml").read_text())["source"]
     assert [src["frames"][c]["index"] for c in spec.ids] == chosen
+    ov = np.array(src["selection"]["overlap"])
+    assert ov.shape == (4, 4) and np.allclose(ov, ov.T) and np.allclose(np.diag(ov), 1.0, atol=0.05)
+    assert ((ov - np.eye(4)).max(axis=1) >= 0.3).all()  # the rule: each overlaps a chosen one by min_overlap
 
 
 # ---------------------------------------------------------------- 7-Scenes
@@ -183,6 +186,12 @@ def test_tum_association_depth_scale_and_poses(tmp_path):
     rig2, _, _ = import_recording("tum", src, tmp_path / "rig2", frames="1", fx=600, cy=240)
     k = rig2.cameras[0].intrinsics
     assert (k.fx, k.fy, k.cx, k.cy) == (600.0, 516.5, 318.6, 240.0)
+    # a second rgb frame 5 ms from frame 4's depth (frame 4 is 7 ms away): each depth image serves one rgb frame
+    t_extra = t_rgb[4] + 0.012
+    cv2.imwrite(str(src / "rgb/extra.png"), np.zeros((TUM_H, TUM_W, 3), np.uint8))
+    with open(src / "rgb.txt", "a") as f:
+        f.write(f"{t_extra:.6f} rgb/extra.png\n")
+    assert [f.timestamp for f in open_sequence("tum", src).frames] == pytest.approx([t_rgb[0], t_rgb[1], t_rgb[3], t_extra])
 
 
 # ---------------------------------------------------------------- errors (one-line SparkError, nothing half-written)
@@ -250,6 +259,36 @@ def test_bad_sevenscenes_pose_file(tmp_path):
     with pytest.raises(SparkError) as e:
         open_sequence("7scenes", src)
     assert e.value.path == str(src / "frame-000001.pose.txt") and "bad pose file" in e.value.message
+
+
+def test_overlap_hand_derived(tmp_path):
+    """Plane at z = 2 m seen by two cameras 1 m apart along x (fx = 50, W = 96): the image shifts by
+    fx b / z = 25 px, so each sees 1 - 25/96 of the other's points; a closer occluder in B hides them all."""
+    from spark_cli.rig.format import Intrinsics
+    from spark_cli.rig.importers.base import Sequence, SourceFrame
+    from spark_cli.rig.importers.select import OverlapModel
+
+    W_, H_ = 96, 64
+    frames = []
+    for k, (x, z) in enumerate([(0.0, 2.0), (1.0, 2.0), (1.0, 1.0)]):
+        d = tmp_path / f"d{k}.png"
+        cv2.imwrite(str(d), np.full((H_, W_), int(z * 1000), np.uint16))
+        T = np.eye(4)
+        T[0, 3] = x
+        frames.append(SourceFrame(str(k), d, d, T))
+    seq = Sequence("test", tmp_path, frames, Intrinsics(50.0, 50.0, 47.5, 31.5), W_, H_, 1000.0, True)
+    m = OverlapModel(seq, [0, 1, 2], step=1)
+    share = m.visible_share(torch.tensor([0, 1, 0]), torch.tensor([1, 0, 2])).numpy()
+    np.testing.assert_allclose(share[:2], 1 - 25 / 96, atol=1 / 96)
+    assert share[2] == 0.0  # camera 2 sees a wall at 1 m where camera 0's points would be at 2 m
+    np.testing.assert_allclose(m.overlap(0, torch.tensor([0, 1])), [1.0, 1 - 25 / 96], atol=1 / 96)
+
+
+def test_cli_formats_are_the_registered_importers():
+    from spark_cli.commands.importer import FORMATS
+    from spark_cli.rig.importers import IMPORTERS
+
+    assert sorted(FORMATS) == sorted(IMPORTERS)
 
 
 def test_frame_list_parsing():

@@ -90,3 +90,14 @@ def test_cli_json_and_text(tmp_path):
     text = res.output
     assert "5 at 5 fps = 1.00 s" in text and "NOT registered" in text and "extrinsics none in rig.yaml" in text
     assert "c1       20x10  fx 30.0 fy 31.0 cx 9.5 cy 4.5" in text and "valid 50%" in text and "no poses" in text
+
+
+def test_check_decodes_every_frame(tmp_path):
+    from spark_cli.errors import SparkError
+
+    root = make_rig(tmp_path / "r")
+    bad = root / "c1/depth/000001.png"  # not among the sampled frames 0, 2, 4
+    bad.write_bytes(bad.read_bytes()[:-20])
+    assert CliRunner().invoke(cli, ["info", str(root)]).exit_code == 0
+    res = CliRunner().invoke(cli, ["info", str(root), "--check"])
+    assert isinstance(res.exception, SparkError) and res.exception.path == str(bad) and "truncated" in res.exception.message

@@ -63,7 +63,7 @@ def test_round_trip_exact_metres_and_rgb(rig):
     assert len(r) == T and r.rig.ids == ["cam00", "cam01"]
     for t in range(T):
         f = r[t]
-        assert f.index == t and f.timestamp == pytest.approx(t / 10.0)
+        assert f.index == t and f.timestamp == pytest.approx(t / 10.0) and f.timestamps == [f.timestamp] * 2
         for c in range(2):
             assert f.color[c].dtype == np.uint8 and f.color[c].shape == (H, W, 3)
             np.testing.assert_array_equal(f.color[c], color_rgb(c, t))
@@ -318,3 +318,24 @@ def test_cli_bad_rig_exit_2_single_line(rig, damage):
     assert len(lines) == 1, res.stderr
     assert lines[0].startswith("spark: error: ") and str(culprit) in lines[0]
     assert "Traceback" not in res.stderr and res.stdout == ""
+
+
+def test_docs_worked_example_depth_pixel_to_world(tmp_path):
+    """docs/dataset-format.md: depth 1850 at (u, v) = (400, 300) -> world (2.85, 2.21319, 0.21633)."""
+    import torch
+
+    from spark_cli.geometry.projection import backproject, transform
+
+    root = tmp_path / "ex"
+    T = np.array([[0, 0, 1, 1.0], [0, 1, 0, 2.0], [-1, 0, 0, 0.5], [0, 0, 0, 1]])
+    save_rig(RigSpec("ex", 30.0, [CameraSpec("cam01", 640, 480, Intrinsics(525.0, 525.0, 319.5, 239.5), T)], 1000.0, root), root)
+    d = np.zeros((480, 640), np.uint16)
+    d[300, 400] = 1850
+    (root / "cam01/depth").mkdir(parents=True)
+    (root / "cam01/color").mkdir()
+    cv2.imwrite(str(root / "cam01/depth/000000.png"), d)
+    cv2.imwrite(str(root / "cam01/color/000000.png"), np.zeros((480, 640, 3), np.uint8))
+    f = RigReader(root)[0]
+    cam = f.cameras[0]
+    p = transform(torch.from_numpy(cam.T_world_cam).float()[None], backproject(torch.from_numpy(f.depth[0])[None], torch.from_numpy(cam.intrinsics.K).float()[None]))
+    np.testing.assert_allclose(p[0, 300, 400].numpy(), [2.85, 2.21319, 0.21633], atol=1e-5)

@@ -64,19 +64,22 @@ def detect(color: np.ndarray, depth: np.ndarray, K: np.ndarray, method: str = "s
     return Keypoints(uv[ok], desc[ok], xyz[ok])
 
 
-def match(a: Keypoints, b: Keypoints, ratio: float = 0.8) -> np.ndarray:
-    """Mutual nearest neighbours passing Lowe's ratio test: (M,2) index pairs into a and b."""
+def match(a: Keypoints, b: Keypoints, ratio: float = 0.95) -> np.ndarray:
+    """Nearest neighbours in both directions (union) passing a loose ratio test: (M,2) index pairs into a and b.
+
+    Wide baselines (cameras 45-90 deg apart) leave few correct matches and Lowe's 0.8 test or a mutual check
+    throws most of them away; outliers are left to the 3D compatibility + RANSAC stage (rigidfit.py).
+    """
     if len(a.desc) < 2 or len(b.desc) < 2:
         return np.zeros((0, 2), dtype=int)
     norm = cv2.NORM_L2 if a.desc.dtype == np.float32 else cv2.NORM_HAMMING
     bf = cv2.BFMatcher(norm)
-    ab = bf.knnMatch(a.desc, b.desc, k=2)
-    ba = bf.match(b.desc, a.desc)
-    back = np.full(len(b.desc), -1)
-    for m in ba:
-        back[m.queryIdx] = m.trainIdx
-    out = [(m[0].queryIdx, m[0].trainIdx) for m in ab if len(m) == 2 and m[0].distance < ratio * m[1].distance and back[m[0].trainIdx] == m[0].queryIdx]
-    return np.array(out, dtype=int).reshape(-1, 2)
+    out = []
+    for q, t, flip in ((a, b, False), (b, a, True)):
+        for m in bf.knnMatch(q.desc, t.desc, k=2):
+            if len(m) == 2 and m[0].distance < ratio * m[1].distance:
+                out.append((m[0].trainIdx, m[0].queryIdx) if flip else (m[0].queryIdx, m[0].trainIdx))
+    return np.unique(np.array(out, dtype=int).reshape(-1, 2), axis=0)
 
 
 def match_pair(a: Keypoints, b: Keypoints, i: int, j: int, ratio: float = 0.8) -> PairMatches:

@@ -61,7 +61,7 @@ def feature_edges(matches: list[PairMatches], cfg: CalibConfig) -> tuple[list[Ed
     for pm in matches:
         if len(pm) < cfg.min_inliers:
             continue
-        fit = ransac_rigid(pm.xyz_j, pm.xyz_i, cfg.ransac_threshold, cfg.ransac_iterations, rng, cfg.min_inliers)
+        fit = ransac_rigid(pm.xyz_j, pm.xyz_i, cfg.ransac_threshold, cfg.ransac_iterations, rng, cfg.min_inliers, cfg.ransac_seeds)
         if fit is None:
             continue
         # Require a spread-out support: inliers on a tiny patch do not fix rotation.

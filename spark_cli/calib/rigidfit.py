@@ -61,15 +61,33 @@ def fit_covariance(Q: np.ndarray, sigma: float) -> np.ndarray:
     return sigma**2 * np.linalg.pinv(H + 1e-12 * np.eye(6))
 
 
+def compatibility(P: np.ndarray, Q: np.ndarray, threshold: float) -> np.ndarray:
+    """Per correspondence: how many others keep their mutual distance (rigid motions preserve it).
+
+    Correct matches agree with each other, wrong ones only by chance, so the score ranks matches even at
+    1-5% inlier ratios (wide-baseline keypoints), where plain RANSAC would need 10^5+ hypotheses.
+    """
+    Dp = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    Dq = np.linalg.norm(Q[:, None] - Q[None], axis=-1)
+    return ((np.abs(Dp - Dq) < threshold * (1.0 + Dp)) & (Dp > 3 * threshold)).sum(1)
+
+
 def ransac_rigid(P: np.ndarray, Q: np.ndarray, threshold: float, iterations: int = 2000, rng: np.random.Generator | None = None,
-                 min_inliers: int = 6) -> RigidFit | None:
-    """Q ~ T P with outliers. threshold: inlier distance in metres. Returns None with < min_inliers support."""
+                 min_inliers: int = 6, seeds: int = 0) -> RigidFit | None:
+    """Q ~ T P with outliers. threshold: inlier distance in metres. Returns None with < min_inliers support.
+
+    seeds > 0: hypotheses are drawn only from the `seeds` most compatible correspondences (see compatibility),
+    and scored on all of them.
+    """
     P, Q = np.asarray(P, np.float64), np.asarray(Q, np.float64)
     M = len(P)
     if M < max(3, min_inliers):
         return None
     rng = rng or np.random.default_rng(0)
-    idx = rng.integers(0, M, size=(iterations, 3))
+    pool = np.arange(M)
+    if seeds and M > seeds:
+        pool = np.argsort(-compatibility(P, Q, threshold / 3.0), kind="stable")[:seeds]
+    idx = pool[rng.integers(0, len(pool), size=(iterations, 3))]
     ok = (idx[:, 0] != idx[:, 1]) & (idx[:, 1] != idx[:, 2]) & (idx[:, 0] != idx[:, 2])
     idx = idx[ok]
     # Reject near-collinear samples: they leave a rotation about their line undetermined.

@@ -47,11 +47,15 @@ def format_summary(s: dict) -> str:
 @click.argument("rig", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @click.option("--sample-frames", "reader__summary_frames", type=int, default=None, help="Frames sampled for depth statistics [3].")
+@click.option("--check", is_flag=True, help="Also decode every frame (finds truncated or mis-sized images anywhere).")
 @config_option
-def command(rig, as_json, reader__summary_frames, config_path) -> None:
+def command(rig, as_json, reader__summary_frames, check, config_path) -> None:
     """Summarize rig directory RIG: cameras, frames, depth range, calibration and ground truth."""
     from spark_cli.rig.summary import summarize_rig
+    from spark_cli.rig.validation import validate_rig
 
     cfg = make_config(config_path, reader__summary_frames=reader__summary_frames)
+    if check:
+        validate_rig(rig, deep=True, progress=True)
     s = summarize_rig(rig, cfg.reader.summary_frames)
     click.echo(json.dumps(s, indent=1) if as_json else format_summary(s))

@@ -19,6 +19,8 @@ Nothing is carried between frames.
 from __future__ import annotations
 
 import math
+import os
+import warnings
 
 import numpy as np
 import torch
@@ -72,8 +74,10 @@ class FuseFlow:
         self.cfg = cfg
         self.cameras = list(cameras)
         self.device = resolve_device(device if device not in (None, "auto") else cfg.device)
-        if cfg.threads > 0 and self.device.type == "cpu":
-            torch.set_num_threads(cfg.threads)
+        # CPU threads for the dense work: by default all cores but one, which stays free for the reader's
+        # image decoding and the PLY writer (on a 2-core machine: 1; two compute threads that fight the
+        # I/O threads for the cores make every op wait for the slower one).
+        self.threads = cfg.threads if cfg.threads > 0 else max(1, (os.cpu_count() or 2) - 1)
         N = len(self.cameras)
         if not 1 <= N <= KEY_CAM:
             raise SparkError(f"FUSE-Flow handles 1..{KEY_CAM} cameras, got {N}")
@@ -124,9 +128,16 @@ class FuseFlow:
         poses = np.asarray(poses, dtype=np.float64)
         if poses.shape != (self.N, 4, 4) or not np.all(np.isfinite(poses)):
             raise SparkError(f"poses must be finite ({self.N},4,4) T_world_cam, got shape {poses.shape}")
-        with torch.inference_mode():
-            D, rgb = self._stack(frame)
-            return self._fuse(D, rgb, torch.as_tensor(poses, dtype=torch.float32, device=self.device))
+        prev = torch.get_num_threads()
+        if self.device.type == "cpu" and prev != self.threads:
+            torch.set_num_threads(self.threads)
+        try:
+            with torch.inference_mode():
+                D, rgb = self._stack(frame)
+                return self._fuse(D, rgb, torch.as_tensor(poses, dtype=torch.float32, device=self.device))
+        finally:
+            if torch.get_num_threads() != prev:
+                torch.set_num_threads(prev)
 
     def _fuse(self, D: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
         cfg, dev, N, t = self.cfg, self.device, self.N, self.cfg.tile
@@ -135,6 +146,8 @@ class FuseFlow:
         # 1. Confidence and gate (Eq. 10, 14).
         C, slope = measurement_confidence(D, self.K, cfg)
         keep = C > cfg.tau
+        if cfg.max_depth > 0:
+            keep &= D <= cfg.max_depth
         Dg = D * keep
         Cg = C * keep
         key = (torch.round(Cg * KEY_Q) * KEY_CAM + self.cam_code) * keep
@@ -198,7 +211,9 @@ class FuseFlow:
                 S_c.index_add_(0, st, (w - wr)[:, None, :] * c_in_i[pi][:, :, None])
                 cj = torch.stack([col_tab[ch].take(idx) for ch in range(3)], dim=1).to(torch.float32)
                 S_rgb.index_add_(0, st, cj * w[:, None, :])
-                best.index_reduce_(0, st, kj, "amax")
+                with warnings.catch_warnings():  # "index_reduce is in beta": the amax reduction is what we need
+                    warnings.simplefilter("ignore", UserWarning)
+                    best.index_reduce_(0, st, kj, "amax")
         # 5. Owners and fused attributes (Eq. 15-16).
         own = (Ds > 0) & (Ks > best)
         if cfg.free_space == "drop":

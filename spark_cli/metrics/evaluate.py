@@ -115,7 +115,16 @@ def evaluate_rig(
     """Every metric of every method on one rig; the dict that becomes one column of the report."""
     ec = cfg.eval
     device = resolve_device(cfg.fuse.device)
-    reader = RigReader(root, frames=parse_frames(frames), threads=cfg.reader.threads)
+    full = load_rig(root)
+    cam_sel = None
+    if extrinsics is not None:
+        have = load_extrinsics(extrinsics).cam_ids
+        if any(c not in have for c in full.ids):
+            # A calibration can give up on a camera: evaluate the cameras the file places, and say so.
+            cam_sel = [c for c in full.ids if c in have]
+            if not cam_sel:
+                raise SparkError(f"extrinsics file has none of the rig's cameras ({', '.join(full.ids)})", extrinsics)
+    reader = RigReader(root, cams=cam_sel, frames=parse_frames(frames), threads=cfg.reader.threads)
     rig = reader.rig
     if len(reader) == 0:
         raise SparkError(f"no frames selected (--frames {frames})", root)
@@ -128,6 +137,7 @@ def evaluate_rig(
     gt_poses = gt.poses(ids) if gt.has_poses else None
     surf = SurfaceGT(gt.scene_mesh_path, ec.gt_samples, ec.seed) if gt.scene_mesh_path is not None and gt_poses is not None else None
     needs_gt = []
+    notes = [] if cam_sel is None else [f"cameras {', '.join(c for c in full.ids if c not in cam_sel)} left out: not in {extrinsics}"]
     if gt_poses is None:
         needs_gt.append("extrinsic rotation/translation error needs gt/poses.npz")
     if surf is None:
@@ -224,13 +234,14 @@ def evaluate_rig(
             else f"partner within {ec.temp_radius * 1000:.0f} mm (larger motion = dynamic)"
         ),
         "needs_gt": needs_gt,
+        "notes": notes,
         "methods": results,
         "extrinsics": extrinsics_section(rig, frame_ids, gt_poses, ref, ex),
     }
     if ablate:
         out["ablation"] = ablation(root, cfg, frames, frame_ids, gt_poses, ref, progress)
     if sweep_cams:
-        out["sweep"] = sweep(root, cfg, methods, fused, poses_at, sweep_cams, frames, device, progress)
+        out["sweep"] = sweep(root, cfg, methods, fused, poses_at, ids, sweep_cams, frames, device, progress)
     return out
 
 
@@ -278,17 +289,17 @@ def ablation(root: Path, cfg: SparkConfig, frames: str | None, frame_ids: list[i
     return out
 
 
-def sweep(root: Path, cfg: SparkConfig, methods: list[str], fused, poses_at, counts: list[int], frames, device: str, progress: bool) -> dict:
-    """FPS of each method with the first n cameras (paper Tables VI/VII)."""
-    n_all = len(load_rig(root).cameras)
+def sweep(root: Path, cfg: SparkConfig, methods: list[str], fused, poses_at, ids: list[str], counts: list[int], frames, device: str, progress: bool) -> dict:
+    """FPS of each method with the first n of the evaluated cameras `ids` (paper Tables VI/VII)."""
+    n_all = len(ids)
     runnable = [m for m in methods if not (m == "spark" and fused is not None)]
     out = {"cams": [], "skipped": [c for c in counts if c > n_all], "methods": {m: [] for m in runnable}}
     todo = [c for c in counts if c <= n_all]
     reader0 = RigReader(root, frames=parse_frames(frames), threads=cfg.reader.threads)
     bar = tqdm(total=len(todo) * len(runnable) * len(reader0), desc="fps sweep", unit="run", disable=not progress)
     for n in todo:
-        reader = RigReader(root, cams=n, frames=parse_frames(frames), threads=cfg.reader.threads)
-        cols = list(range(n))  # RigSpec.select(int) keeps the first n cameras
+        reader = RigReader(root, cams=ids[:n], frames=parse_frames(frames), threads=cfg.reader.threads)
+        cols = list(range(n))
         out["cams"].append(n)
         for m in runnable:
             run = make_method(m, cfg, reader.cameras, device)

@@ -80,6 +80,8 @@ def format_main_table(report: dict) -> str:
         out.append(_text_table(header, rows))
         for line in rig["needs_gt"]:
             out.append(f"  not computed: {line}")
+        for line in rig.get("notes", []):
+            out.append(f"  note: {line}")
         for label, e in rig.get("extrinsics", {}).items():
             out.append(f"  extrinsics {label}: {_ext_cell(e)}")
         for label, e in rig.get("ablation", {}).items():
@@ -91,10 +93,13 @@ def format_main_table(report: dict) -> str:
 
 def _ext_cell(e: dict) -> str:
     """'rot deg / trans mm / stability deg, mm' like the paper's Table I cells (means over cameras and frames)."""
+    if "error" in e:
+        return f"n/a ({e['error']})"
+    miss = f" (not estimated: {', '.join(e['missing_cameras'])})" if e.get("missing_cameras") else ""
     stab = f"{fmt(e['stability_deg']['mean'], '{:.3f}')}° {fmt(e['stability_mm']['mean'], '{:.2f}')} mm"
     if "rot_deg" not in e:
-        return f"stability {stab} (no gt: accuracy not computed)"
-    return f"{fmt(e['rot_deg']['mean'], '{:.3f}')}° / {fmt(e['trans_mm']['mean'], '{:.1f}')} mm / {stab}"
+        return f"stability {stab} (no gt: accuracy not computed){miss}"
+    return f"{fmt(e['rot_deg']['mean'], '{:.3f}')}° / {fmt(e['trans_mm']['mean'], '{:.1f}')} mm / {stab}{miss}"
 
 
 def _by_rig_table(report: dict, key: str, spec: str, scale: float) -> list[str]:
@@ -118,6 +123,8 @@ def format_markdown(report: dict, plots: dict[str, str]) -> str:
         L.append(f"- E_temp static points: {rig['static_rule']}")
         for line in rig["needs_gt"]:
             L.append(f"- not computed: {line}")
+        for line in rig.get("notes", []):
+            L.append(f"- note: {line}")
         L.append("")
         header, rows = main_rows(rig)
         L += _table(header, rows) + [""]

@@ -35,6 +35,11 @@ class Frame:
     def K(self) -> np.ndarray:
         return np.stack([c.intrinsics.K for c in self.cameras])
 
+    @property
+    def timestamps(self) -> list[float]:
+        """Per-camera capture time (s); the rig format is frame-synchronized, so all equal `timestamp`."""
+        return [self.timestamp] * len(self.cameras)
+
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _PNG_END = b"IEND\xaeB`\x82"

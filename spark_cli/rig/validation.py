@@ -57,11 +57,15 @@ def count_frames(root: Path, rig: RigSpec) -> int:
     return expected
 
 
-def validate_rig(root: str | Path, deep: bool = False) -> int:
-    """Check rig.yaml and the frame lists; `deep` decodes every image (sizes, bit depth, truncation)."""
+def validate_rig(root: str | Path, deep: bool = False, progress: bool = False) -> int:
+    """Check rig.yaml and the frame lists, and decode frame 0; `deep` decodes every frame (sizes, bit depth,
+    truncation), with a progress bar if `progress`. Returns the number of frames."""
+    from tqdm import tqdm
+
     from spark_cli.rig.reader import RigReader
 
     reader = RigReader(root)
-    for i in range(len(reader) if deep else min(1, len(reader))):
-        reader[i]
+    n = len(reader) if deep else min(1, len(reader))
+    for _ in tqdm(reader.stream(range(n)), total=n, desc="checking frames", unit="frame", disable=not progress or None, leave=False):
+        pass
     return len(reader)

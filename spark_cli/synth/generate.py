@@ -167,9 +167,67 @@ def _encode_write(path: Path, img: np.ndarray, params: list) -> None:
     path.write_bytes(buf.tobytes())
 
 
+def _boxes(mesh) -> list[np.ndarray]:
+    """(8,3) bounding-box corners of each dynamic object (object ids grouped by hundreds: person, arm, box)."""
+    group = mesh.obj // 100
+    out = []
+    for g in np.unique(group):
+        v = mesh.vertices[np.unique(mesh.triangles[group == g])]
+        lo, hi = v.min(0), v.max(0)
+        out.append(np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]))
+    return out
+
+
+def _cast_dynamic(caster: MeshRaycaster, mesh, rays: torch.Tensor, poses: np.ndarray, K: np.ndarray) -> Hits:
+    """Cast only the rays inside each camera's image rectangles of the dynamic objects' bounding boxes.
+
+    Rays outside miss the dynamic mesh anyway; rectangles may overlap (same rays, same answers).
+    """
+    B, H, W = rays.shape[:3]
+    rects = []
+    if mesh.n_faces:
+        for corners in _boxes(mesh):
+            for i in range(B):
+                pc = se3.apply(se3.inverse(poses[i]), corners)
+                if (pc[:, 2] <= 1e-3).any():  # the box reaches behind the camera: cast the whole image
+                    rects.append((i, 0, H, 0, W))
+                    continue
+                u = K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]
+                v = K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]
+                u0, u1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())) + 1, W)
+                v0, v1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())) + 1, H)
+                if u0 < u1 and v0 < v1:
+                    rects.append((i, v0, v1, u0, u1))
+    z = torch.zeros((B, H, W))
+    full = Hits(z, torch.zeros((B, H, W, 3), dtype=torch.uint8), z.clone(), torch.zeros((B, H, W), dtype=torch.bool))
+    if rects:
+        h = caster.cast(torch.cat([rays[i, v0:v1, u0:u1].reshape(-1, 6) for i, v0, v1, u0, u1 in rects]))
+        k = 0
+        for i, v0, v1, u0, u1 in rects:
+            n, shp = (v1 - v0) * (u1 - u0), (v1 - v0, u1 - u0)
+            full.depth[i, v0:v1, u0:u1] = h.depth[k : k + n].view(shp)
+            full.color[i, v0:v1, u0:u1] = h.color[k : k + n].view(shp + (3,))
+            full.cos[i, v0:v1, u0:u1] = h.cos[k : k + n].view(shp)
+            full.hit[i, v0:v1, u0:u1] = h.hit[k : k + n].view(shp)
+            k += n
+    return full
+
+
 def generate(out: Path, cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -> Path:
-    """Render cfg.frames synchronized frames of cfg.cams cameras into the rig directory `out`; returns `out`."""
-    out = Path(out)
+    """Render cfg.frames synchronized frames of cfg.cams cameras into the rig directory `out`; returns `out`.
+
+    Torch runs single-threaded meanwhile: the per-pixel ops are short, and on a shared 2-core machine extra
+    torch threads mostly wait for each other; the cores go to open3d's ray casting and the encoding threads.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _generate(Path(out), cfg, progress, overwrite)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> Path:
     check_config(cfg)
     bumps = parse_bumps(cfg.bump, cfg.cams, cfg.frames) if cfg.bump else []
     poses = gt_poses(cfg, bumps)
@@ -199,9 +257,9 @@ def generate(out: Path, cfg: SynthConfig, progress: bool = True, overwrite: bool
 
         static = MeshRaycaster(static_mesh, cfg.seed)
         cache_pose = np.full((cfg.cams, 4, 4), np.nan)
-        cache = Hits(
-            torch.zeros((cfg.cams, H, W)), torch.zeros((cfg.cams, H, W, 3), dtype=torch.uint8), torch.zeros((cfg.cams, H, W)), torch.zeros((cfg.cams, H, W), dtype=torch.bool)
-        )
+        shape = (cfg.cams, H, W)
+        rays = torch.zeros(shape + (6,))
+        cache = Hits(torch.zeros(shape), torch.zeros(shape + (3,), dtype=torch.uint8), torch.zeros(shape), torch.zeros(shape, dtype=torch.bool))
         color_bytes: dict[int, bytes] = {}  # encoded static-only color per camera (valid while its pose holds)
         _, zero_mask = cv2.imencode(".png", np.zeros((H, W), np.uint8), pparams)
         zero_mask = zero_mask.tobytes()
@@ -211,17 +269,17 @@ def generate(out: Path, cfg: SynthConfig, progress: bool = True, overwrite: bool
                 Pt = poses[t]
                 changed = [i for i in range(cfg.cams) if not np.array_equal(Pt[i], cache_pose[i])]
                 if changed:
-                    h = static.cast(make_rays(Pt[changed], K, H, W))
+                    rays[changed] = make_rays(Pt[changed], K, H, W)
+                    h = static.cast(rays[changed])
                     for j, i in enumerate(changed):
                         cache.depth[i], cache.color[i], cache.cos[i], cache.hit[i] = h.depth[j], h.color[j], h.cos[j], h.hit[j]
                         cache_pose[i] = Pt[i]
                         color_bytes.pop(i, None)
                 if dynamic_scene:
                     _, dyn_mesh = build_scene(cfg.scene, cfg.seed, t / cfg.fps)
-                    dyn = MeshRaycaster(dyn_mesh, cfg.seed).cast(make_rays(Pt, K, H, W))
-                    frame, mask = composite(cache, dyn)
+                    frame, mask = composite(cache, _cast_dynamic(MeshRaycaster(dyn_mesh, cfg.seed), dyn_mesh, rays, Pt, K))
                 else:
-                    frame, mask = cache, torch.zeros((cfg.cams, H, W), dtype=torch.bool)
+                    frame, mask = cache, torch.zeros(shape, dtype=torch.bool)
                 gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, 30, t]).generate_state(1, np.uint64)[0] >> 1))
                 noisy = apply_noise(frame.depth, cfg.noise, gen, frame.cos, K, flying=cfg.flying)
                 depth16 = to_uint16(noisy, cfg.depth_scale)

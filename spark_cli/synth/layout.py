@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from spark_cli.geometry import se3
 from spark_cli.rig.format import Intrinsics
 
-RING = (2.45, 1.95)  # ellipse semi-axes (x, y), metres: 0.55 m inside the 6 x 5 m room walls
+RING = (1.9, 1.6)  # ellipse semi-axes (x, y), metres: 0.6 m inside the 5 x 4.4 m room walls
 HEIGHTS = (1.5, 1.95, 1.25, 1.75)  # camera heights cycled around the ring, metres
 TARGET_JITTER = 0.35  # look-at point spread around the centre, metres
 ROLL_DEG = 3.0  # max |roll|, degrees

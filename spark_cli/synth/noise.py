@@ -6,7 +6,7 @@ kinect     Kinect v1 (structured light), Nguyen et al. 2012: axial sigma_z(z) = 
            step q(z) = z^2 / (f B) / 8; the Gaussian part is reduced to sqrt(sigma_z^2 - q^2/12) so that the total
            std after quantization still equals sigma_z (Sheppard's correction; exact to <1% because the Gaussian
            is always wider than q/2); lateral noise (edges move by a pixel in ~half the places, ~0.8 px std) and flying pixels at depth edges; dropouts at
-           grazing incidence (70-85 deg) and outside 0.4-4.5 m.
+           grazing incidence (rising linearly from 72 to 88 deg) and outside 0.4-5 m.
 realsense  active stereo (D4xx-like): RMS sigma_z(z) = z^2 s / (f B), s = 0.08 px subpixel error, B = 50 mm,
            f = the image's fx in px; no extra quantization (sub-pixel disparity is fine-grained); the same
            edge and dropout effects, range 0.3-6 m.
@@ -43,7 +43,7 @@ class Range:
     graze_end_deg: float  # ... and where every pixel drops
 
 
-RANGES = {"kinect": Range(0.4, 4.5, 70.0, 85.0), "realsense": Range(0.3, 6.0, 70.0, 85.0)}
+RANGES = {"kinect": Range(0.4, 5.0, 72.0, 88.0), "realsense": Range(0.3, 6.0, 72.0, 88.0)}
 
 
 def kinect_sigma_z(z):

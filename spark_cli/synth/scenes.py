@@ -1,6 +1,6 @@
 """The three synthetic scene types of the paper's experiments (Section IV.1), built from primitives.
 
-World frame: metres, z up, origin on the floor at the room centre. The room is ROOM = 6 x 5 x 2.8 m.
+World frame: metres, z up, origin on the floor at the room centre. The room is ROOM = 5 x 4.4 x 2.8 m.
     structured  room (walls, floor, ceiling), two tables, chairs, a cabinet, a corridor behind a doorway (+x)
     complex     the room (no corridor) filled with clutter: stacks, spheres, thin rods, a shelf, a fence, a tree
     dynamic     structured + a walking person (articulated primitives), a swinging arm on a table, a sliding box
@@ -21,7 +21,7 @@ from spark_cli.geometry import se3
 from spark_cli.synth.mesh import Mesh, box, concat, cylinder, ellipsoid, empty, sphere
 
 SCENES = ("structured", "complex", "dynamic")
-ROOM = (6.0, 5.0, 2.8)  # x, y, z extent in metres
+ROOM = (5.0, 4.4, 2.8)  # x, y, z extent in metres
 CENTER = np.array([0.0, 0.0, 0.75])  # what the cameras look at (table height)
 WALL = 0.1  # wall thickness, m
 
@@ -140,11 +140,11 @@ def _structured_static(seed: int) -> Mesh:
     parts.append(box((-X, -Y, 0), (-X + 0.5, -Y + 1.4, 1.1), ids()))  # cabinet
     for k in range(4):  # wall shelf boards with a few boxes
         z = 0.6 + 0.45 * k
-        parts.append(box((1.0, Y - 0.3, z), (2.4, Y, z + 0.03), ids()))
+        parts.append(box((0.6, Y - 0.3, z), (2.0, Y, z + 0.03), ids()))
         s = rng.uniform(0.1, 0.25)
-        x0 = rng.uniform(1.05, 2.4 - s)
+        x0 = rng.uniform(0.65, 2.0 - s)
         parts.append(box((x0, Y - 0.28, z + 0.03), (x0 + s, Y - 0.05, z + 0.03 + rng.uniform(0.1, 0.35)), ids()))
-    parts.append(box((-2.6, -2.45, 0.9), (-1.4, -2.4, 1.9), ids()))  # a picture on the wall
+    parts.append(box((-2.0, -Y + 0.0, 0.9), (-0.8, -Y + 0.05, 1.9), ids()))  # a picture on the wall
     return concat(parts)
 
 
@@ -155,7 +155,7 @@ def _complex_static(seed: int) -> Mesh:
     parts = _room(ids, corridor=False)
     # Stacks of boxes.
     for _ in range(6):
-        x, y = rng.uniform(-1.6, 1.6), rng.uniform(-1.3, 1.3)
+        x, y = rng.uniform(-1.2, 1.2), rng.uniform(-0.9, 0.9)
         z = 0.0
         for _ in range(rng.integers(1, 4)):
             s = rng.uniform(0.15, 0.5, size=3)
@@ -164,16 +164,16 @@ def _complex_static(seed: int) -> Mesh:
             x, y = x + rng.uniform(-0.05, 0.05), y + rng.uniform(-0.05, 0.05)
     # Spheres and cylinders of many sizes.
     for _ in range(10):
-        x, y = rng.uniform(-2.0, 2.0), rng.uniform(-1.6, 1.6)
+        x, y = rng.uniform(-1.3, 1.3), rng.uniform(-1.0, 1.0)
         r = rng.uniform(0.06, 0.3)
         parts.append(sphere((x, y, r + rng.choice([0.0, 0.4])), r, ids()))
     for _ in range(8):
-        x, y = rng.uniform(-2.0, 2.0), rng.uniform(-1.6, 1.6)
+        x, y = rng.uniform(-1.3, 1.3), rng.uniform(-1.0, 1.0)
         parts.append(cylinder((x, y, 0), (x, y, rng.uniform(0.2, 1.2)), rng.uniform(0.04, 0.2), ids()))
     # Thin parts: rods leaning at angles, a fence of thin bars, a shelf with thin boards.
     for _ in range(10):
-        p = np.array([rng.uniform(-2.0, 2.0), rng.uniform(-1.6, 1.6), 0.0])
-        d = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(0.6, 1.6)])
+        p = np.array([rng.uniform(-1.2, 1.2), rng.uniform(-0.9, 0.9), 0.0])
+        d = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(0.6, 1.5)])
         parts.append(cylinder(p, p + d, rng.uniform(0.008, 0.02), ids(), segments=10))
     fid = ids()
     y0 = rng.uniform(-1.0, 1.0)
@@ -181,14 +181,14 @@ def _complex_static(seed: int) -> Mesh:
         x = -1.0 + 0.12 * k
         parts.append(box((x, y0, 0), (x + 0.02, y0 + 0.02, 1.0), fid))
     parts.append(box((-1.0, y0, 0.95), (0.6, y0 + 0.02, 1.0), fid))
-    sh = _at(rng.uniform(-2.2, -1.6), rng.uniform(-1.0, 1.0), yaw_deg=90 + rng.uniform(-20, 20))
+    sh = _at(-2.3, rng.uniform(-1.0, 1.0), yaw_deg=90 + rng.uniform(-8, 8))  # against the x- wall
     sid = ids()
     for k in range(5):
         parts.append(box((-0.5, -0.15, 0.35 * k), (0.5, 0.15, 0.35 * k + 0.02), sid, sh))
     for sx in (-0.5, 0.48):
         parts.append(box((sx, -0.15, 0), (sx + 0.02, 0.15, 1.42), sid, sh))
     # A tree: trunk and recursive thin branches.
-    base = np.array([rng.uniform(0.8, 1.8), rng.uniform(-1.4, 1.4), 0.0])
+    base = np.array([rng.uniform(0.4, 0.9), rng.uniform(-0.6, 0.6), 0.0])
     stack = [(base, np.array([0, 0, 1.0]), 0.7, 0.05, 0)]
     tid = ids()
     while stack:
@@ -223,7 +223,7 @@ def _tr(x, y, z) -> np.ndarray:
 def _person(t: float, seed: int) -> Mesh:
     """A walking person: torso, head, arms and legs as primitives driven by a gait cycle (non-rigid as a whole)."""
     rng = np.random.default_rng([seed, 3])
-    y0, x_span, speed = -1.25 + rng.uniform(-0.1, 0.1), 1.7, 0.6  # walks back and forth along x at y0
+    y0, x_span, speed = -0.95 + rng.uniform(-0.05, 0.05), 1.6, 0.6  # walks back and forth along x at y0
     period = 4 * x_span / speed
     s = (t * speed / (2 * x_span) + rng.uniform(0, 1)) % 2.0  # 0..2: forward then back
     x = -x_span + (s if s < 1 else 2 - s) * 2 * x_span
@@ -276,7 +276,7 @@ def _swinging_arm(t: float, seed: int) -> Mesh:
 def _moving_box(t: float, seed: int) -> Mesh:
     rng = np.random.default_rng([seed, 4])
     x = 0.9 + 0.6 * np.sin(2 * np.pi * 0.25 * t + rng.uniform(0, 2 * np.pi))
-    T = _at(x, 1.45, 0.0, 15 * np.sin(2 * np.pi * 0.1 * t))
+    T = _at(x, 0.95, 0.0, 15 * np.sin(2 * np.pi * 0.1 * t))
     local = box((-0.2, -0.15, 0), (0.2, 0.15, 0.35), _DYNAMIC_ID + 200)
     m = local.transformed(T)
     return Mesh(m.vertices, m.triangles, local.vertices + (50, 0, 0), m.obj)

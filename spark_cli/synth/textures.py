@@ -78,18 +78,46 @@ def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int) -> torch.Tensor:
     uniq, inv = torch.unique(obj, return_inverse=True)
     offs = torch.stack([_hash(uniq, torch.full_like(uniq, k), torch.full_like(uniq, 7), torch.full_like(uniq, seed)) for k in range(3)], -1)
     offs = (offs * GRID)[inv]
-    n = torch.zeros(tex.shape[0], dtype=torch.float32, device=tex.device)
-    amp, total = 1.0, 0.0
-    for k, freq in enumerate(OCTAVES):
-        n += amp * value_noise(tex * freq + offs, seed, k)
-        total += amp
-        amp *= 0.7
-    n = n / total
-    n = torch.clamp((n - 0.5) * 3.0 + 0.5, 0, 1)  # stretch: fractal sums cluster around 0.5
-    spots = (value_noise(tex * 9.0 + offs, seed, len(OCTAVES)) > 0.62).to(torch.float32)  # sharp-edged blobs
+    import os
+    style = os.environ.get("STYLE", "A")
     c1, c2 = (c[inv] for c in _base_colors(uniq, seed))
-    col = c1 * n[:, None] + c2 * (1 - n[:, None])
-    col = col * (1 - 0.75 * spots[:, None]) + 0.05 * spots[:, None]
+    n = torch.zeros(tex.shape[0], dtype=torch.float32, device=tex.device)
+    if style == "orig":
+        amp, total = 1.0, 0.0
+        for k, freq in enumerate(OCTAVES):
+            n += amp * value_noise(tex * freq + offs, seed, k)
+            total += amp
+            amp *= 0.7
+        n = n / total
+        n = torch.clamp((n - 0.5) * 3.0 + 0.5, 0, 1)
+        spots = (value_noise(tex * 9.0 + offs, seed, len(OCTAVES)) > 0.62).to(torch.float32)
+        col = c1 * n[:, None] + c2 * (1 - n[:, None])
+        col = col * (1 - 0.75 * spots[:, None]) + 0.05 * spots[:, None]
+        return col.clamp(0, 1)
+    if style == "layers":
+        m = value_noise(tex * 2.0 + offs, seed, 7)[:, None]
+        col = (c1 * m + c2 * (1 - m)) * 0.6
+        octs = [float(x) for x in os.environ.get("OCTS", "3,6,12,24").split(",")]
+        thr = float(os.environ.get("THR", "0.6"))
+        levels = [0.08, 1.0, 0.3, 0.85, 0.05, 0.7]
+        for k, freq in enumerate(octs):
+            spot = (value_noise(tex * freq + offs, seed, k) > thr)[:, None]
+            tint = c1 if k % 2 else c2
+            col = torch.where(spot, tint * levels[k % len(levels)] + 0.1 * levels[k % len(levels)], col)
+        return col.clamp(0, 1)
+    sharp = float(os.environ.get("SHARP", "6"))
+    decay = float(os.environ.get("DECAY", "0.85"))
+    octs = [float(x) for x in os.environ.get("OCTS", "3,6,12,24,48").split(",")]
+    amp, total = 1.0, 0.0
+    for k, freq in enumerate(octs):
+        n += amp * torch.tanh(sharp * (value_noise(tex * freq + offs, seed, k) - 0.5))
+        total += amp
+        amp *= decay
+    n = (n / total) * 0.5 + 0.5
+    n = torch.clamp((n - 0.5) * float(os.environ.get("STRETCH", "1.5")) + 0.5, 0, 1)
+    m = value_noise(tex * 2.0 + offs, seed, 7)[:, None]
+    base = c1 * m + c2 * (1 - m)
+    col = base * (0.15 + 0.85 * n[:, None])
     return col.clamp(0, 1)
 
 

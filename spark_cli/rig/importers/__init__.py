@@ -37,9 +37,19 @@ def import_recording(
     seq = open_sequence(fmt, src, fx=fx, fy=fy, cx=cx, cy=cy)
     if (frames is None) == (cams is None):
         raise SparkError("give either --frames or --cams", src)
+    selection = None
     if frames is not None:
         chosen = parse_frame_list(frames, len(seq), seq.root) if isinstance(frames, str) else [int(i) for i in frames]
     else:
-        chosen = sorted(choose_frames(seq, int(cams), cfg)[0])  # camera ids follow time order
-    rig = write_virtual_rig(seq, chosen, out, extrinsics=extrinsics, overwrite=overwrite)
+        cfg = cfg or ImportConfig()
+        picked, ov = choose_frames(seq, int(cams), cfg)
+        order = sorted(range(len(picked)), key=lambda a: picked[a])  # camera ids follow time order
+        chosen = [picked[a] for a in order]
+        selection = {
+            "rule": "greedy farthest-point on poses among overlapping frames (docs/dataset-format.md)",
+            "min_overlap": cfg.min_overlap,
+            "angle_weight": cfg.angle_weight,
+            "overlap": [[round(float(ov[a, b]), 3) for b in order] for a in order],  # symmetric visible share
+        }
+    rig = write_virtual_rig(seq, chosen, out, extrinsics=extrinsics, overwrite=overwrite, selection=selection)
     return rig, chosen, seq

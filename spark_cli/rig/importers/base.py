@@ -20,6 +20,7 @@ from spark_cli.io.atomic import atomic_dir
 from spark_cli.rig.format import CameraSpec, Intrinsics, RigSpec, color_path, depth_path, save_rig
 from spark_cli.rig.groundtruth import save_poses
 from spark_cli.rig.reader import decode_image
+from spark_cli.rig.validation import validate_rig
 
 RIG_DEPTH_SCALE = 1000.0  # imported depth is always uint16 millimetres
 
@@ -112,7 +113,9 @@ def image_size(path: Path) -> tuple[int, int]:
     return img.shape[1], img.shape[0]
 
 
-def write_virtual_rig(seq: Sequence, frames: list[int], out: str | Path, extrinsics: bool = True, overwrite: bool = False, name: str | None = None) -> RigSpec:
+def write_virtual_rig(
+    seq: Sequence, frames: list[int], out: str | Path, extrinsics: bool = True, overwrite: bool = False, name: str | None = None, selection: dict | None = None
+) -> RigSpec:
     """Each chosen frame becomes a static camera camKK holding frame 000000; its pose goes to gt/poses.npz (T=1)
     and, unless `extrinsics` is False, to rig.yaml's T_world_cam. Depth is rewritten as uint16 millimetres."""
     out = Path(out)
@@ -130,6 +133,8 @@ def write_virtual_rig(seq: Sequence, frames: list[int], out: str | Path, extrins
         "note": "virtual rig: each camera is one frame of a single moving camera; gt/poses.npz holds the reference poses",
         "frames": {cid: {"index": int(i), "name": seq.frames[i].name, "timestamp": float(seq.frames[i].timestamp)} for cid, i in zip(ids, frames)},
     }
+    if selection:
+        source["selection"] = selection
     with atomic_dir(out, overwrite=overwrite) as tmp:
         for cid, i in tqdm(list(zip(ids, frames)), desc="import", unit="cam", leave=False, disable=None):
             f = seq.frames[i]
@@ -152,4 +157,5 @@ def write_virtual_rig(seq: Sequence, frames: list[int], out: str | Path, extrins
                 raise SparkError("cannot write depth image", dpath)
         save_rig(rig, tmp, extra={"source": source})
         save_poses(tmp / "gt", np.stack([seq.frames[i].pose for i in frames])[None], ids)
+        validate_rig(tmp, deep=True)  # never publish a rig the reader would refuse
     return rig

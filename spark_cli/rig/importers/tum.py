@@ -1,7 +1,8 @@
 """TUM RGB-D layout: rgb.txt and depth.txt (`timestamp filename` lines), groundtruth.txt (TUM trajectory).
 
 Depth PNGs are uint16 in 1/5000 m. Each rgb frame is paired with the nearest depth image and the nearest pose
-in time; a frame is kept only when both lie within MAX_DT (TUM's own associate.py uses 0.02 s).
+in time; a frame is kept only when both lie within MAX_DT (TUM's own associate.py uses 0.02 s), and each
+depth image serves one rgb frame (the closest).
 The intrinsics default to freiburg1's; give --fx/--fy/--cx/--cy for freiburg2/3.
 """
 
@@ -65,8 +66,13 @@ def open_tum(src: Path, fx=None, fy=None, cx=None, cy=None) -> Sequence:
     t_pose, poses = t_pose[order], poses[order]
     jd, dd = nearest(t_rgb, t_depth)
     jp, dp = nearest(t_rgb, t_pose)
+    keep = (dd <= MAX_DT) & (dp <= MAX_DT)
+    # one depth image per rgb frame: when two rgb frames pick the same depth image, the closer one keeps it
+    for j in np.unique(jd[keep]):
+        same = np.flatnonzero(keep & (jd == j))
+        keep[same[same != same[np.argmin(dd[same])]]] = False
     frames = []
-    for k in np.flatnonzero((dd <= MAX_DT) & (dp <= MAX_DT)):
+    for k in np.flatnonzero(keep):
         c, d = src / rgb[k], src / depth[jd[k]]
         for p in (c, d):
             if not p.is_file():

@@ -1,0 +1,117 @@
+"""FUSE-Flow end to end: accuracy against the gt surface, no duplicate layers, robustness to wrong extrinsics."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from fusion_synth import camera, frame_of, gt_distance, plane_depth, synth_rig, two_cameras_on_wall  # noqa: F401
+from spark_cli.baselines import METHODS
+from spark_cli.config import FuseConfig
+from spark_cli.fusion.fuseflow import FuseFlow
+from spark_cli.geometry import se3
+from spark_cli.rig.groundtruth import GroundTruth
+from spark_cli.rig.reader import RigReader
+from spark_cli.synth.noise import apply_noise
+
+# Kinect v1 noise beyond ~3 m (sigma_z > 1.4 cm) alone puts single-view points > 2 cm off; both methods get the
+# same range cut so that the comparison measures flying pixels and duplicate layers, not the sensor's far range.
+RANGE = 3.0
+
+
+def _frame_and_poses(root, i=0):
+    reader = RigReader(root)
+    frame = reader[i]
+    return reader, frame, GroundTruth(root).poses(reader.rig.ids)[frame.index]
+
+
+def _cut(frame, max_depth):
+    return replace(frame, depth=[np.where(d <= max_depth, d, 0).astype(np.float32) for d in frame.depth])
+
+
+def test_fused_closer_to_gt_and_far_fewer_outliers_than_raw(synth_rig):
+    reader, frame, poses = _frame_and_poses(synth_rig)
+    dist = gt_distance(synth_rig, frame.index)
+    raw = METHODS["raw"](_cut(frame, RANGE), poses)
+    fused = FuseFlow(FuseConfig(max_depth=RANGE), reader.cameras, "cpu").fuse_frame(frame, poses)
+    dr, df = dist(raw.points), dist(fused.points)
+    assert len(fused) > 0.4 * len(raw)  # not bought by emptiness
+    assert np.median(df) < np.median(dr)
+    out_raw, out_fused = int((dr > 0.02).sum()), int((df > 0.02).sum())
+    assert out_raw >= 5 * out_fused, (out_raw, out_fused)
+    assert fused.confidence.min() > FuseConfig().tau and fused.confidence.max() <= 1.0
+    assert (fused.views >= 2).mean() > 0.1  # overlapping views were associated
+
+
+def test_full_range_default_config_still_has_fewer_outliers(synth_rig):
+    reader, frame, poses = _frame_and_poses(synth_rig)
+    dist = gt_distance(synth_rig, frame.index)
+    dr = dist(METHODS["raw"](frame, poses).points)
+    df = dist(FuseFlow(FuseConfig(), reader.cameras, "cpu").fuse_frame(frame, poses).points)
+    assert (df > 0.02).sum() < 0.8 * (dr > 0.02).sum()
+
+
+def test_overlap_region_holds_one_views_worth_of_points_and_is_more_accurate():
+    poses = two_cameras_on_wall(30.0, 1.5)
+    cams = [camera("a", poses[0]), camera("b", poses[1])]
+    n, d = np.array([1.0, 0.0, 0.0]), 0.0  # the wall x = 0
+    depths = [apply_noise(plane_depth(T, n, d, c.intrinsics.K), "kinect", 10 + i, flying=0.0) for i, (T, c) in enumerate(zip(poses, cams))]
+    frame = frame_of(cams, depths)
+    raw_a = METHODS["raw"](frame_of(cams[:1], depths[:1]), poses[:1]).points
+    raw_b = METHODS["raw"](frame_of(cams[1:], depths[1:]), poses[1:]).points
+    fused = FuseFlow(FuseConfig(), cams, "cpu").fuse_frame(frame, poses)
+
+    def region(p):  # a patch of the wall that both cameras see
+        return (np.abs(p[:, 1]) < 0.25) & (np.abs(p[:, 2] - 1.0) < 0.2)
+
+    na, nb, nf = region(raw_a).sum(), region(raw_b).sum(), region(fused.points).sum()
+    assert min(na, nb) > 500
+    assert 0.8 * min(na, nb) <= nf <= 1.2 * max(na, nb), (na, nb, nf)
+    inside = region(fused.points)
+    assert (fused.views[inside] == 2).mean() > 0.9
+    # Averaging two views lowers the depth noise: fused points lie closer to the wall than either camera's.
+    err_f = np.median(np.abs(fused.points[inside, 0]))
+    err_a = np.median(np.abs(raw_a[region(raw_a), 0]))
+    err_b = np.median(np.abs(raw_b[region(raw_b), 0]))
+    assert err_f < 0.85 * min(err_a, err_b), (err_f, err_a, err_b)
+
+
+def test_wrong_extrinsics_run_and_find_fewer_agreeing_views(synth_rig):
+    reader, frame, poses = _frame_and_poses(synth_rig)
+    fuser = FuseFlow(FuseConfig(), reader.cameras, "cpu")
+    good = fuser.fuse_frame(frame, poses)
+    rng = np.random.default_rng(0)
+    bad_poses = np.stack([se3.perturb(T, 5.0, 0.10, rng) for T in poses])
+    bad = fuser.fuse_frame(frame, bad_poses)
+    assert len(bad) > 0
+    assert (bad.views >= 2).sum() < 0.5 * (good.views >= 2).sum()
+    garbage = np.stack([se3.from_rotvec_t(rng.normal(size=6) * [3, 3, 3, 5, 5, 5]) for _ in poses])
+    assert len(fuser.fuse_frame(frame, garbage)) > 0
+
+
+def test_frames_are_fused_statelessly(synth_rig):
+    reader, f0, p0 = _frame_and_poses(synth_rig, 0)
+    _, f1, p1 = _frame_and_poses(synth_rig, 1)
+    fuser = FuseFlow(FuseConfig(), reader.cameras, "cpu")
+    first = fuser.fuse_frame(f0, p0)
+    fuser.fuse_frame(f1, p1)
+    again = fuser.fuse_frame(f0, p0)
+    assert np.array_equal(first.points, again.points) and np.array_equal(first.views, again.views)
+
+
+def test_single_camera_is_the_gated_cloud():
+    poses = two_cameras_on_wall(0.0, 2.0)[:1]
+    cams = [camera("a", poses[0])]
+    d = plane_depth(poses[0], np.array([1.0, 0.0, 0.0]), 0.0, cams[0].intrinsics.K)
+    d[:, 80:] += 0.5  # a depth step: its edge pixels are gated out
+    out = FuseFlow(FuseConfig(), cams, "cpu").fuse_frame(frame_of(cams, [d]), poses)
+    assert 0.9 * d.size < len(out) < d.size and (out.views == 1).all()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu(synth_rig):
+    reader, frame, poses = _frame_and_poses(synth_rig)
+    a = FuseFlow(FuseConfig(), reader.cameras, "cpu").fuse_frame(frame, poses)
+    b = FuseFlow(FuseConfig(), reader.cameras, "cuda").fuse_frame(frame, poses)
+    assert abs(len(a) - len(b)) < 0.001 * len(a)

@@ -1,0 +1,63 @@
+"""Visibility (Eq. 11-12): field of view, occlusion by a nearer surface, free space, depth-dependent tolerance."""
+
+import numpy as np
+import torch
+
+from fusion_synth import F, H, W, plane_depth
+from spark_cli.config import FuseConfig
+from spark_cli.fusion.visibility import classify, tolerance, visibility
+from spark_cli.geometry import se3
+
+CFG = FuseConfig()
+K = np.array([[F, 0, W / 2 - 0.5], [0, F, H / 2 - 0.5], [0, 0, 1.0]])
+
+
+def setup():
+    """Camera j at (2,0,1) looking at -x onto the wall x = 0.5 (1.5 m away)."""
+    T = se3.look_at(np.array([2.0, 0.0, 1.0]), np.array([0.0, 0.0, 1.0]))
+    depth = plane_depth(T, np.array([1.0, 0.0, 0.0]), 0.5, K)
+    return T, depth
+
+
+def run(points):
+    T, depth = setup()
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)
+    V, free = visibility(t(points), t(T), t(K), t(depth), CFG)
+    return V.numpy(), free.numpy()
+
+
+def test_point_behind_nearer_surface_is_not_visible():
+    V, free = run([[0.0, 0.0, 1.0], [-1.0, 0.1, 1.1]])  # behind the wall, on camera j's optical axis
+    assert not V.any() and not free.any()
+
+
+def test_point_on_the_surface_is_visible():
+    V, free = run([[0.5, 0.0, 1.0], [0.5, 0.2, 0.9]])
+    assert V.all() and not free.any()
+
+
+def test_point_in_free_space_is_flagged():
+    V, free = run([[1.2, 0.0, 1.0]])  # 0.8 m in front of the wall: j looks through it
+    assert free.all() and V.all()  # Eq. 12 calls it visible (Z < D); the free-space flag is the evidence against it
+
+
+def test_outside_field_of_view_or_behind_camera():
+    V, free = run([[0.5, 3.0, 1.0], [3.0, 0.0, 1.0]])  # far to the side; behind the camera
+    assert not V.any() and not free.any()
+
+
+def test_no_measurement_means_no_visibility():
+    T, depth = setup()
+    depth[:] = 0.0
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)
+    V, free = visibility(t([[0.5, 0.0, 1.0]]), t(T), t(K), t(depth), CFG)
+    assert not V.any() and not free.any()
+
+
+def test_tolerance_grows_with_depth_and_classify():
+    d = torch.tensor([1.0, 4.0])
+    tol = tolerance(d, torch.zeros(2), CFG)
+    assert tol[1] > 3 * tol[0]  # sensor noise ~ z^2
+    z = torch.tensor([1.0 + 0.5 * float(tol[0]), 4.0 - 2.0 * float(tol[1])])
+    vis, agree, free = classify(z, d, tol, torch.ones(2, dtype=torch.bool))
+    assert agree.tolist() == [True, False] and free.tolist() == [False, True] and vis.all()
