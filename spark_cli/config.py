@@ -71,6 +71,7 @@ class FuseConfig:
     voxel: float = 0.0  # optional output voxel size in metres (0 = none)
     format: str = "ply"  # ply | npz
     threads: int = 0  # torch CPU threads for fusion (0 = all cores but one, left to decoding and writing)
+    compile: bool = False  # torch.compile the confidence and association kernels (CPU needs a C++ compiler; ~30 s once)
 
 
 @dataclass
@@ -105,7 +106,8 @@ class CalibConfig:
     depth_sigma0: float = 0.0012  # metres, depth noise at <= 0.4 m: sigma(z) = s0 + s2 (z - 0.4)^2
     depth_sigma2: float = 0.0019  # 1/metres, quadratic growth of depth noise
     robust_k: float = 2.0  # huber threshold in sigmas (dense: 2 x 1.2 mm near, more far)
-    max_nfev: int = 20  # least_squares evaluations per outer round
+    max_nfev: int = 20  # solver iterations per outer round
+    solver: str = "lm"  # lm (normal-equation Levenberg-Marquardt, fast) | scipy (least_squares trf): same robust cost
     # failure checks: a camera is reported failed, never silently placed
     min_valid_depth: float = 0.05  # fraction of pixels with depth
     min_dense_inliers: int = 300  # associations (all partners, all frames) at the final pose
@@ -126,8 +128,8 @@ class CalibConfig:
 @dataclass
 class EvalConfig:
     methods: str = "spark,raw,open3d-naive,open3d-tsdf"
-    assoc_radius: float = 0.01  # metres: E_geom, camera observation gamma_i(p) within this of output point p
-    temp_radius: float = 0.01  # metres: E_temp correspondence (nearest neighbour at t+1); without gt also the motion threshold
+    assoc_radius: float = 0.05  # metres: E_geom, camera i observes p if its depth along the ray to p is within this
+    temp_radius: float = 0.02  # metres: E_temp correspondence (nearest neighbour at t+1); without gt also the motion threshold
     dynamic_margin: float = 0.03  # metres: with gt, output points this close to the dynamic mesh (t or t+1) are not static
     outlier_dist: float = 0.02  # metres: output point farther than this from the gt surface = outlier
     completeness_dist: float = 0.01  # metres: gt sample counts as covered if an output point is this close

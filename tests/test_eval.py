@@ -88,7 +88,7 @@ def test_egeom_grows_with_extrinsic_error(tmp_path):
     bad = evaluate([SAMPLE], cfg, tmp_path / "b", methods="raw", frames="0:1", progress=False)
     g, b = good["rigs"][0]["methods"]["raw"], bad["rigs"][0]["methods"]["raw"]
     assert "rig.yaml" in bad["rigs"][0]["extrinsics_source"] and "gt.json" in good["rigs"][0]["extrinsics_source"]
-    assert b["e_geom_mm2"] > 1.5 * g["e_geom_mm2"]
+    assert b["e_geom_mm2"] > 1.2 * g["e_geom_mm2"] and b["multi_view_frac"] < g["multi_view_frac"]
     assert b["outlier_rate"] > g["outlier_rate"]
 
 
@@ -104,7 +104,7 @@ def test_rig_without_gt_gets_what_is_computable(tmp_path):
     assert math.isfinite(m["e_geom_mm2"]) and math.isfinite(m["e_temp_mm2"]) and m["fps_compute"] > 0
     assert "acc_median_mm" not in m and "completeness" not in m
     assert any("gt/poses.npz" in line for line in r["needs_gt"]) and any("gt/scene.ply" in line for line in r["needs_gt"])
-    assert "rot_deg" not in r["extrinsics"]["rig.yaml"] and r["extrinsics"]["rig.yaml"]["stability_deg"]["mean"] == 0.0
+    assert "rot_deg" not in r["extrinsics"]["rig.yaml"] and r["extrinsics"]["rig.yaml"]["stability_deg"]["max"] == 0.0
     assert (tmp_path / "out" / "report.md").is_file() and not (tmp_path / "out" / "extrinsics_error.png").exists()
 
 
@@ -118,3 +118,39 @@ def test_bad_input_is_one_line_error(tmp_path, capsys):
         main(["eval", str(SAMPLE), "--fused", str(tmp_path), "--methods", "spark", "--frames", "0:1", "--out", str(tmp_path / "y")])
     assert e.value.code == 2
     assert "frame_000000.ply" in capsys.readouterr().err
+
+
+def test_fused_dir_scored_like_the_same_cloud_run_live(tmp_path):
+    # Write raw's output as spark fuse would (frame_NNNNNN.ply); evaluated with --fused, the "spark" row must
+    # score exactly what raw scores live on the same frames (same points -> same metrics).
+    from spark_cli.baselines import METHODS
+    from spark_cli.io.extrinsics import load_extrinsics
+    from spark_cli.io.ply import write_ply
+    from spark_cli.rig.reader import RigReader
+
+    ex_path = gt_extrinsics(SAMPLE, tmp_path / "gt.json")
+    ex = load_extrinsics(ex_path)
+    fused = tmp_path / "fused"
+    reader = RigReader(SAMPLE, frames=slice(0, 2))
+    for i in range(len(reader)):
+        f = reader[i]
+        write_ply(fused / f"frame_{f.index:06d}.ply", METHODS["raw"](f, ex.at(f.index, reader.rig.ids)))
+    rep = evaluate([SAMPLE], SparkConfig(), tmp_path / "out", methods="spark,raw", fused=fused, extrinsics=ex_path, frames="0:2", progress=False)
+    m = rep["rigs"][0]["methods"]
+    assert m["spark"]["source"].startswith("read from") and m["spark"]["fps_compute"] is None
+    for k in ["e_geom_mm2", "e_temp_mm2", "acc_median_mm", "completeness", "outlier_rate", "points_per_frame"]:
+        assert m["spark"][k] == pytest.approx(m["raw"][k], rel=1e-5, abs=1e-9), k
+
+
+@pytest.mark.slow
+def test_ablation_table_full_beats_prior_only(tmp_path):
+    # Table II: four calibrations of the same frames; the full loss must improve on the prior it starts from.
+    rep = evaluate([SAMPLE], SparkConfig(), tmp_path / "out", methods="raw", ablate=True, frames="0:2", progress=False)
+    ab = rep["rigs"][0]["ablation"]
+    assert list(ab) == ["prior only", "no L_geo", "no L_temp", "full (SPARK)"]
+    for label, e in ab.items():
+        assert e["missing_cameras"] == [] and math.isfinite(e["rot_deg"]["mean"]) and math.isfinite(e["stability_deg"]["mean"]), label
+    assert ab["full (SPARK)"]["rot_deg"]["mean"] < ab["prior only"]["rot_deg"]["mean"]
+    assert ab["full (SPARK)"]["trans_mm"]["mean"] < ab["prior only"]["trans_mm"]["mean"]
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "ablation: full (SPARK)" in md

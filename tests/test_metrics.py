@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from spark_cli.geometry import se3
 from spark_cli.metrics.extrinsics import extrinsic_errors
-from spark_cli.metrics.geom import CameraObservations, camera_points, geometric_consistency
+from spark_cli.metrics.geom import CameraObservations, geometric_consistency
 from spark_cli.metrics.surface import FrameSurface, _scene, sample_surface, surface_metrics, visible
 from spark_cli.metrics.temporal import temporal_stability
 
@@ -21,42 +21,66 @@ def plane_grid(z: float, spacing: float = 0.002, half: float = 0.1) -> np.ndarra
 
 # ---------------------------------------------------------------- E_geom (Eq. 17)
 
+# A narrow camera (f = 5000 px, 11x11 px) at the origin looking down +z: every ray is within 1e-3 rad of the
+# axis, so distances along a ray equal depth differences to 1e-6 relative.
+K1 = np.array([[5000.0, 0, 5.0], [0, 5000.0, 5.0], [0, 0, 1]])
+
+
+def flat(z: float) -> np.ndarray:
+    return np.full((11, 11), z, dtype=np.float32)
+
+
+def cloud_at(z: float) -> np.ndarray:
+    """The points the narrow camera back-projects from a flat depth map at z."""
+    return camera_cloud(flat(z), K1, np.eye(4))
+
+
+def camera_cloud(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float64)
+    pc = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    return se3.apply(T, pc)
+
 
 def test_egeom_two_views_of_a_plane_offset_by_3mm():
-    # Camera A sees z=0, camera B sees z=3 mm; every output point has one observation in each,
-    # 1.5 mm either side of their mean: E_geom = (1.5 mm)^2 = 2.25 mm^2, RMS 1.5 mm.
-    a, b = plane_grid(0.0), plane_grid(0.003)
-    r = geometric_consistency(np.concatenate([a, b]), CameraObservations([a, b]), radius=0.01, max_points=0)
-    assert r.counted == r.queried == 2 * len(a)
-    assert r.mm2 == pytest.approx(2.25, abs=1e-9)
-    assert r.rms_mm == pytest.approx(1.5, abs=1e-9)
+    # Camera A measures the plane at 1.000 m, camera B (same pose) at 1.003 m. Every output point (both
+    # cameras' points) is reconstructed by A and by B 1.5 mm either side of their mean:
+    # E_geom = (1.5 mm)^2 = 2.25 mm^2, RMS 1.5 mm.
+    obs = CameraObservations([flat(1.0), flat(1.003)], np.stack([K1, K1]), np.stack([np.eye(4), np.eye(4)]))
+    out = np.concatenate([cloud_at(1.0), cloud_at(1.003)])
+    r = geometric_consistency(out, obs, radius=0.01, max_points=0)
+    assert r.counted == r.queried == 2 * 121
+    assert r.mm2 == pytest.approx(2.25, abs=1e-4)
+    assert r.rms_mm == pytest.approx(1.5, abs=1e-4)
 
 
-def test_egeom_three_views_and_single_observations_ignored():
-    # Observations at 0, 0, 3 mm: mean 1 mm, squared deviations 1, 1, 4 mm^2 -> 2 mm^2.
-    a, b = plane_grid(0.0), plane_grid(0.003)
-    far = plane_grid(0.5)  # seen by one camera only: no second observation, does not count
-    obs = CameraObservations([a, a.copy(), np.concatenate([b, far])])
-    r = geometric_consistency(np.concatenate([a, far]), obs, radius=0.01, max_points=0)
-    assert r.counted == len(a) and r.queried == len(a) + len(far)
-    assert r.mm2 == pytest.approx(2.0, abs=1e-9)
+def test_egeom_three_views_and_unobserved_points_ignored():
+    # Observations at 1.000, 1.000, 1.003 m: mean 1 mm beyond the first, squared deviations 1, 1, 4 mm^2 -> 2 mm^2.
+    obs = CameraObservations([flat(1.0), flat(1.0), flat(1.003)], np.stack([K1] * 3), np.stack([np.eye(4)] * 3))
+    outside = cloud_at(1.0) + [1.0, 0.0, 0.0]  # outside every image: no observation, does not count
+    r = geometric_consistency(np.concatenate([cloud_at(1.0), outside]), obs, radius=0.01, max_points=0)
+    assert r.counted == 121 and r.queried == 242
+    assert r.mm2 == pytest.approx(2.0, abs=1e-4)
 
 
-def test_egeom_beyond_radius_is_not_an_observation():
-    a, b = plane_grid(0.0), plane_grid(0.02)  # 2 cm apart, radius 1 cm: never two observations
-    r = geometric_consistency(a, CameraObservations([a, b]), radius=0.01, max_points=0)
+def test_egeom_beyond_radius_is_another_surface():
+    # 2 cm apart with a 1 cm radius: camera B sees something else there (occlusion), never a second observation.
+    obs = CameraObservations([flat(1.0), flat(1.02)], np.stack([K1, K1]), np.stack([np.eye(4), np.eye(4)]))
+    r = geometric_consistency(cloud_at(1.0), obs, radius=0.01, max_points=0)
     assert r.counted == 0 and np.isnan(r.mse_m2)
 
 
-def test_camera_points_backprojects_with_the_pose():
-    K = np.array([[[100.0, 0, 2.0], [0, 100.0, 1.5], [0, 0, 1]]])
-    depth = np.full((3, 4), 2.0, dtype=np.float32)
-    depth[0, 0] = 0.0  # no measurement: dropped
-    T = se3.make(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [1.0, 2.0, 3.0])
-    pts = camera_points([depth], K, T[None])[0]
-    assert pts.shape == (11, 3)
-    # pixel (u=3, v=2) -> camera ((3-2)/100*2, (2-1.5)/100*2, 2) = (0.02, 0.01, 2); rotated by 90 deg about z
-    assert np.allclose(pts[-1], [1.0 - 0.01, 2.0 + 0.02, 5.0])
+def test_egeom_own_camera_reconstructs_its_points_exactly():
+    # A tilted camera with varied depth: the back-projection of its own pixels is its own observation, exactly
+    # (checks projection, rounding to pixel centres and the pose convention against each other).
+    K = np.array([[300.0, 0, 31.5], [0, 300.0, 23.5], [0, 0, 1]])
+    T = se3.make(Rotation.from_euler("xyz", [20, -35, 110], degrees=True).as_matrix(), [0.4, -1.2, 2.0])
+    depth = np.random.default_rng(3).uniform(0.5, 4.0, (48, 64)).astype(np.float32)
+    depth[5, 7] = 0.0
+    pts = camera_cloud(depth, K, T)
+    gamma, valid = CameraObservations([depth], K[None], T[None]).observations(pts, radius=1e-6)
+    assert valid.all() and len(pts) == 48 * 64 - 1
+    assert np.abs(gamma[:, 0] - pts).max() < 1e-9
 
 
 # ---------------------------------------------------------------- E_temp (Eq. 18)
@@ -115,12 +139,12 @@ def test_extrinsic_errors_exact_and_gauge_free():
     ids = ["cam00", "cam01", "cam02", "cam03"]
     r = extrinsic_errors(est[None].repeat(3, 0), gt[None].repeat(3, 0), ids, ref=0)
     pc = r["per_camera"]
-    assert pc["cam01"]["rot_deg"]["max"] == pytest.approx(0.0, abs=1e-5) and pc["cam01"]["trans_mm"]["max"] == pytest.approx(0.0, abs=1e-5)
-    assert pc["cam02"]["rot_deg"]["mean"] == pytest.approx(2.0, abs=1e-5) and pc["cam02"]["trans_mm"]["max"] == pytest.approx(0.0, abs=1e-5)
-    assert pc["cam03"]["rot_deg"]["max"] == pytest.approx(0.0, abs=1e-5) and pc["cam03"]["trans_mm"]["mean"] == pytest.approx(5.0, abs=1e-5)
-    assert r["rot_deg"]["max"] == pytest.approx(2.0, abs=1e-5) and r["rot_deg"]["mean"] == pytest.approx(2.0 / 3, abs=1e-5)
-    assert r["trans_mm"]["median"] == pytest.approx(0.0, abs=1e-5) and r["trans_mm"]["mean"] == pytest.approx(5.0 / 3, abs=1e-5)
-    assert r["stability_deg"]["max"] == pytest.approx(0.0, abs=1e-5)
+    assert pc["cam01"]["rot_deg"]["max"] == pytest.approx(0.0, abs=1e-9) and pc["cam01"]["trans_mm"]["max"] == pytest.approx(0.0, abs=1e-9)
+    assert pc["cam02"]["rot_deg"]["mean"] == pytest.approx(2.0, abs=1e-9) and pc["cam02"]["trans_mm"]["max"] == pytest.approx(0.0, abs=1e-9)
+    assert pc["cam03"]["rot_deg"]["max"] == pytest.approx(0.0, abs=1e-9) and pc["cam03"]["trans_mm"]["mean"] == pytest.approx(5.0, abs=1e-9)
+    assert r["rot_deg"]["max"] == pytest.approx(2.0, abs=1e-9) and r["rot_deg"]["mean"] == pytest.approx(2.0 / 3, abs=1e-9)
+    assert r["trans_mm"]["median"] == pytest.approx(0.0, abs=1e-9) and r["trans_mm"]["mean"] == pytest.approx(5.0 / 3, abs=1e-9)
+    assert r["stability_deg"]["max"] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_extrinsic_stability_frame_to_frame():
@@ -133,8 +157,8 @@ def test_extrinsic_stability_frame_to_frame():
     series = np.stack([base, alt, base, alt, base])
     r = extrinsic_errors(series, None, ["a", "b", "c", "d"], ref=0)
     assert "rot_deg" not in r  # no gt: stability only
-    assert r["stability_deg"]["mean"] == pytest.approx(0.5 / 3, abs=1e-5) and r["stability_deg"]["max"] == pytest.approx(0.5, abs=1e-5)
-    assert r["stability_mm"]["mean"] == pytest.approx(2.0 / 3, abs=1e-5)
+    assert r["stability_deg"]["mean"] == pytest.approx(0.5 / 3, abs=1e-9) and r["stability_deg"]["max"] == pytest.approx(0.5, abs=1e-9)
+    assert r["stability_mm"]["mean"] == pytest.approx(2.0 / 3, abs=1e-9)
 
 
 # ---------------------------------------------------------------- surface accuracy / completeness / outliers

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from spark_cli.geometry.projection import backproject, project
 
@@ -47,26 +48,40 @@ def depth_sigma(z: torch.Tensor, s0: float, s2: float) -> torch.Tensor:
     return s0 + s2 * (z - 0.4).clamp(min=0) ** 2
 
 
-def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.random.Generator, max_edge: float = 0.05, device: str = "cpu") -> DepthViews:
+def _normals(D: torch.Tensor, P: torch.Tensor, r: int, max_edge: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normals (B,H,W,3) facing the camera, from a (2r+1)^2 box-smoothed point map, and their validity.
+
+    Kinect noise at 3 m (~1.4 cm) swamps 1-pixel differences, so the normal is taken over a patch; pixels on
+    holes or depth edges (depth range in the patch > max_edge * z) get none.
+    """
+    k = 2 * r + 1
+    m = (D > 0).float()[:, None]
+    cnt = F.avg_pool2d(m, k, 1, r, count_include_pad=False)
+    S = F.avg_pool2d(P.permute(0, 3, 1, 2) * m, k, 1, r, count_include_pad=False) / cnt.clamp(min=1e-6)
+    big = torch.where(D > 0, D, torch.full_like(D, 1e3))[:, None]
+    zmax = F.max_pool2d(D[:, None], k, 1, r)
+    zmin = -F.max_pool2d(-big, k, 1, r)
+    ok = (D > 0) & (cnt[:, 0] > 0.9) & ((zmax - zmin)[:, 0] < max_edge * D.clamp(min=1e-6))
+    S = S.permute(0, 2, 3, 1)
+    n = torch.zeros_like(P)
+    dx = S[:, r:-r, 2 * r :] - S[:, r:-r, : -2 * r]
+    dy = S[:, 2 * r :, r:-r] - S[:, : -2 * r, r:-r]
+    c = torch.cross(dx, dy, dim=-1)
+    c = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    c = torch.where(((c * P[:, r:-r, r:-r]).sum(-1) > 0)[..., None], -c, c)
+    n[:, r:-r, r:-r] = c
+    valid = torch.zeros_like(ok)
+    valid[:, r:-r, r:-r] = ok[:, r:-r, r:-r]
+    return torch.where(valid[..., None], n, torch.zeros_like(n)), valid
+
+
+def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.random.Generator, max_edge: float = 0.05, device: str = "cpu",
+            normal_radius: int = 3) -> DepthViews:
     """Back-project all cameras of one frame, estimate normals, and draw `samples` valid source pixels per camera."""
     D = torch.as_tensor(np.stack(depths), dtype=torch.float32, device=device)
     Kt = torch.as_tensor(K, dtype=torch.float32, device=device)
     P = backproject(D, Kt)
-    # Normals from central differences; invalid at holes and depth edges (relative jump > max_edge).
-    dx = P[:, 1:-1, 2:] - P[:, 1:-1, :-2]
-    dy = P[:, 2:, 1:-1] - P[:, :-2, 1:-1]
-    n = torch.cross(dx, dy, dim=-1)
-    n = n / n.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-    z = D[:, 1:-1, 1:-1]
-    neigh = torch.stack([D[:, 1:-1, 2:], D[:, 1:-1, :-2], D[:, 2:, 1:-1], D[:, :-2, 1:-1]], dim=0)
-    ok = (z > 0) & (neigh.min(0).values > 0) & ((neigh - z).abs().max(0).values < max_edge * z)
-    # Orient normals towards the camera.
-    flip = (n * P[:, 1:-1, 1:-1]).sum(-1) > 0
-    n = torch.where(flip[..., None], -n, n)
-    normals = torch.zeros_like(P)
-    normals[:, 1:-1, 1:-1] = torch.where(ok[..., None], n, torch.zeros_like(n))
-    valid = torch.zeros_like(D, dtype=torch.bool)
-    valid[:, 1:-1, 1:-1] = ok
+    normals, valid = _normals(D, P, normal_radius, max_edge)
     picks = []
     for c in range(len(depths)):
         idx = torch.nonzero(valid[c].reshape(-1)).squeeze(1)
@@ -77,46 +92,58 @@ def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.rando
     return DepthViews(P, normals, valid, Kt, picks)
 
 
-def associate(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], max_dist: float, s0: float, s2: float,
-              min_cos: float = 0.7) -> Associations:
-    """Projective association for ordered pairs (i -> j) at poses T (N,4,4) (T_ref_cam; None-free for used cams)."""
-    out = {k: [] for k in ("i", "j", "p", "q", "n", "sigma")}
+def _project_pairs(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]]):
+    """All pairs at once: source samples of i moved into j, their target pixel, and target validity.
+
+    Returns (I, J, p, pn_in_j, pj, flat_target, ok) with shapes (P,S) / (P,S,3), S = samples per camera
+    (cameras with fewer valid pixels repeat samples, masked out by `live`).
+    """
     N, H, W, _ = views.pts.shape
     dev = views.pts.device
-    Tt = torch.as_tensor(np.asarray(T), dtype=torch.float32, device=dev)
-    for i, j in pairs:
-        src = views.samples[i]
-        if not len(src):
-            continue
-        p = views.pts[i].reshape(-1, 3)[src]
-        pn = views.normals[i].reshape(-1, 3)[src]
-        Tji = torch.linalg.inv(Tt[j]) @ Tt[i]
-        pj = p @ Tji[:3, :3].T + Tji[:3, 3]
-        u, v, z = project(pj[None], views.K[j : j + 1])
-        u, v, z = u[0], v[0], z[0]
-        c, r = torch.round(u).long(), torch.round(v).long()
-        inside = (z > 0.05) & (c >= 0) & (c < W) & (r >= 0) & (r < H)
-        flat = (r.clamp(0, H - 1) * W + c.clamp(0, W - 1))
-        ok = inside & views.valid[j].reshape(-1)[flat]
-        q = views.pts[j].reshape(-1, 3)[flat]
-        n = views.normals[j].reshape(-1, 3)[flat]
-        d = pj - q
-        nrm = pn @ Tji[:3, :3].T
-        ok = ok & (d.norm(dim=-1) < max_dist) & ((nrm * n).sum(-1) > min_cos)
-        if not ok.any():
-            continue
-        sig = torch.sqrt(depth_sigma(p[ok, 2], s0, s2) ** 2 + depth_sigma(q[ok, 2], s0, s2) ** 2)
-        m = int(ok.sum())
-        out["i"].append(np.full(m, i))
-        out["j"].append(np.full(m, j))
-        out["p"].append(p[ok].double().cpu().numpy())
-        out["q"].append(q[ok].double().cpu().numpy())
-        out["n"].append(n[ok].double().cpu().numpy())
-        out["sigma"].append(sig.double().cpu().numpy())
-    if not out["i"]:
+    S = max(len(s) for s in views.samples)
+    idx = torch.zeros((N, S), dtype=torch.long, device=dev)
+    live = torch.zeros((N, S), dtype=torch.bool, device=dev)
+    for c, smp in enumerate(views.samples):
+        if len(smp):
+            idx[c, : len(smp)] = smp
+            live[c, : len(smp)] = True
+    I = torch.as_tensor([i for i, _ in pairs], device=dev)
+    J = torch.as_tensor([j for _, j in pairs], device=dev)
+    Tn = np.asarray(T, dtype=np.float64)
+    Tji = np.linalg.inv(Tn[[j for _, j in pairs]]) @ Tn[[i for i, _ in pairs]]
+    Tji = torch.as_tensor(Tji, dtype=torch.float32, device=dev)
+    HW = H * W
+    all_pts = views.pts.reshape(-1, 3)
+    all_nrm = views.normals.reshape(-1, 3)
+    src = I[:, None] * HW + idx[I]  # global flat indices: never copy whole images per pair
+    p, pn = all_pts[src], all_nrm[src]
+    R, t = Tji[:, :3, :3], Tji[:, :3, 3]
+    pj = p @ R.transpose(1, 2) + t[:, None]
+    pnj = pn @ R.transpose(1, 2)
+    u, v, z = project(pj, views.K[J])
+    c, r = torch.round(u).long(), torch.round(v).long()
+    inside = (z > 0.05) & (c >= 0) & (c < W) & (r >= 0) & (r < H) & live[I]
+    flat = r.clamp(0, H - 1) * W + c.clamp(0, W - 1)
+    dst = J[:, None] * HW + flat
+    ok = inside & views.valid.reshape(-1)[dst]
+    q, n = all_pts[dst], all_nrm[dst]
+    return I, J, p, pnj, pj, q, n, ok
+
+
+def associate(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], max_dist: float, s0: float, s2: float,
+              min_cos: float = 0.7) -> Associations:
+    """Projective association for ordered pairs (i -> j) at poses T (N,4,4) (T_ref_cam)."""
+    if not pairs or not any(len(s) for s in views.samples):
         z3 = np.zeros((0, 3))
         return Associations(np.zeros(0, int), np.zeros(0, int), z3, z3, z3, np.zeros(0))
-    return Associations(*(np.concatenate(out[k]) for k in ("i", "j", "p", "q", "n", "sigma")))
+    I, J, p, pnj, pj, q, n, ok = _project_pairs(views, T, pairs)
+    ok = ok & ((pj - q).norm(dim=-1) < max_dist) & ((pnj * n).sum(-1) > min_cos)
+    sel = torch.nonzero(ok)
+    a, b = sel[:, 0], sel[:, 1]
+    pp, qq = p[a, b], q[a, b]
+    sig = torch.sqrt(depth_sigma(pp[:, 2], s0, s2) ** 2 + depth_sigma(qq[:, 2], s0, s2) ** 2)
+    f = lambda x: x.double().cpu().numpy()
+    return Associations(I[a].cpu().numpy(), J[a].cpu().numpy(), f(pp), f(qq), f(n[a, b]), f(sig))
 
 
 def consistency(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], inlier: float) -> np.ndarray:
@@ -125,24 +152,11 @@ def consistency(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], 
     A camera that moved sees this drop with all its partners; its partners only with it (bump detection).
     Returns (len(pairs),) with NaN where too few samples land in the target view.
     """
-    N, H, W, _ = views.pts.shape
-    dev = views.pts.device
-    Tt = torch.as_tensor(np.asarray(T), dtype=torch.float32, device=dev)
-    res = np.full(len(pairs), np.nan)
-    for k, (i, j) in enumerate(pairs):
-        src = views.samples[i]
-        if not len(src):
-            continue
-        p = views.pts[i].reshape(-1, 3)[src]
-        Tji = torch.linalg.inv(Tt[j]) @ Tt[i]
-        pj = p @ Tji[:3, :3].T + Tji[:3, 3]
-        u, v, z = project(pj[None], views.K[j : j + 1])
-        c, r = torch.round(u[0]).long(), torch.round(v[0]).long()
-        inside = (z[0] > 0.05) & (c >= 0) & (c < W) & (r >= 0) & (r < H)
-        flat = r.clamp(0, H - 1) * W + c.clamp(0, W - 1)
-        ok = inside & views.valid[j].reshape(-1)[flat]
-        if ok.sum() < 20:
-            continue
-        d = (pj - views.pts[j].reshape(-1, 3)[flat]).norm(dim=-1)
-        res[k] = float(((d < inlier) & ok).sum()) / float(ok.sum())
-    return res
+    if not pairs:
+        return np.zeros(0)
+    I, J, p, pnj, pj, q, n, ok = _project_pairs(views, T, pairs)
+    good = ok & ((pj - q).norm(dim=-1) < inlier)
+    cnt = ok.sum(1).double()
+    frac = (good.sum(1).double() / cnt.clamp(min=1)).cpu().numpy()
+    frac[(cnt < 20).cpu().numpy()] = np.nan
+    return frac

@@ -111,7 +111,7 @@ class OnlineCalibrator:
             assoc = dense.associate(views, self.T, pairs, gate, cfg.depth_sigma0, cfg.depth_sigma2)
             pb = Problem(self.T, free, K, None, assoc, self.prior, self.L_prior, T_prev if use_temp else None, L_temp if use_temp else None,
                          lam=lam, mu=cfg.mu_temp, robust_k=cfg.robust_k)
-            self.T = solve(pb, cfg.max_nfev).T
+            self.T = solve(pb, cfg.max_nfev, cfg.solver).T
         if assoc is not None:
             Hf = information(Problem(self.T, free, K, None, assoc, lam=max(lam, 1.0), robust_k=cfg.robust_k))
             self.H = self.forget * self.H + Hf

@@ -96,7 +96,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
                          robust_k=cfg.robust_k)
             if variant == "prior":
                 break
-            sol = solve(pb, cfg.max_nfev)
+            sol = solve(pb, cfg.max_nfev, cfg.solver)
             T = sol.T
         return sol
 

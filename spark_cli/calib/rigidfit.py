@@ -67,8 +67,9 @@ def compatibility(P: np.ndarray, Q: np.ndarray, threshold: float) -> np.ndarray:
     Correct matches agree with each other, wrong ones only by chance, so the score ranks matches even at
     1-5% inlier ratios (wide-baseline keypoints), where plain RANSAC would need 10^5+ hypotheses.
     """
-    Dp = np.linalg.norm(P[:, None] - P[None], axis=-1)
-    Dq = np.linalg.norm(Q[:, None] - Q[None], axis=-1)
+    P, Q = P.astype(np.float32), Q.astype(np.float32)
+    Dp = np.sqrt(np.maximum((P**2).sum(1)[:, None] + (P**2).sum(1)[None] - 2 * P @ P.T, 0))
+    Dq = np.sqrt(np.maximum((Q**2).sum(1)[:, None] + (Q**2).sum(1)[None] - 2 * Q @ Q.T, 0))
     return ((np.abs(Dp - Dq) < threshold * (1.0 + Dp)) & (Dp > 3 * threshold)).sum(1)
 
 
@@ -86,7 +87,9 @@ def ransac_rigid(P: np.ndarray, Q: np.ndarray, threshold: float, iterations: int
     rng = rng or np.random.default_rng(0)
     pool = np.arange(M)
     if seeds and M > seeds:
-        pool = np.argsort(-compatibility(P, Q, threshold / 3.0), kind="stable")[:seeds]
+        # Compatibility is quadratic in M: rank a random subset of at most 1500 when there are more.
+        cand = np.sort(rng.choice(M, 1500, replace=False)) if M > 1500 else np.arange(M)
+        pool = cand[np.argsort(-compatibility(P[cand], Q[cand], threshold / 3.0), kind="stable")[:seeds]]
     idx = pool[rng.integers(0, len(pool), size=(iterations, 3))]
     ok = (idx[:, 0] != idx[:, 1]) & (idx[:, 1] != idx[:, 2]) & (idx[:, 0] != idx[:, 2])
     idx = idx[ok]
@@ -97,18 +100,20 @@ def ransac_rigid(P: np.ndarray, Q: np.ndarray, threshold: float, iterations: int
     if not len(idx):
         return None
     Ts = kabsch(P[idx], Q[idx])
-    # Score every hypothesis on every point in chunks to bound memory.
+    # Score every hypothesis on (at most 800 of) the points, in chunks to bound memory.
+    sc = np.sort(rng.choice(M, 800, replace=False)) if M > 800 else np.arange(M)
+    Ps, Qs = P[sc].astype(np.float32), Q[sc].astype(np.float32)
     best, best_count = None, -1
     for s in range(0, len(Ts), 512):
-        Tc = Ts[s : s + 512]
-        r = np.einsum("hij,mj->hmi", Tc[:, :3, :3], P) + Tc[:, None, :3, 3] - Q[None]
+        Tc = Ts[s : s + 512].astype(np.float32)
+        r = np.matmul(Ps[None], np.swapaxes(Tc[:, :3, :3], 1, 2)) + Tc[:, None, :3, 3] - Qs[None]
         counts = ((r**2).sum(-1) < threshold**2).sum(1)
         k = int(np.argmax(counts))
         if counts[k] > best_count:
             best_count, best = int(counts[k]), Tc[k]
-    if best_count < min_inliers:
+    if best_count < min_inliers * len(sc) / M:
         return None
-    T = best
+    T = best.astype(np.float64)
     # Refine: least squares on inliers, re-select, twice with a tightening threshold.
     for th in (threshold, threshold * 0.75, threshold * 0.75):
         d = np.linalg.norm(se3.apply(T, P) - Q, axis=1)

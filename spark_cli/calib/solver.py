@@ -26,6 +26,7 @@ from spark_cli.calib.dense import Associations
 from spark_cli.calib.features import PairMatches
 
 
+
 def skew(v: np.ndarray) -> np.ndarray:
     """Batched cross-product matrices: skew(a) @ b = a x b."""
     S = np.zeros(v.shape[:-1] + (3, 3))
@@ -215,44 +216,87 @@ class Solution:
     residual_count: int
 
 
-def solve(pb: Problem, max_nfev: int = 30) -> Solution:
-    """Run least_squares from the current estimate and return the refined poses with a covariance estimate."""
+def _huber(r: np.ndarray, k: float) -> tuple[float, np.ndarray]:
+    """Huber cost 0.5 * sum rho(r^2) (scipy's convention) and IRLS weights rho'(r^2)."""
+    a = np.abs(r)
+    small = a <= k
+    cost = 0.5 * float(np.sum(np.where(small, r**2, 2 * k * a - k**2)))
+    return cost, np.where(small, 1.0, k / np.maximum(a, 1e-300))
+
+
+def _solve_lm(pb: Problem, n: int, max_iter: int) -> tuple[np.ndarray, float, int]:
+    """Levenberg-Marquardt on the same robust cost as least_squares(loss='huber'), via the 6N x 6N normal equations.
+
+    Each iteration costs one residual + Jacobian evaluation and a tiny dense solve, so thousands of residuals
+    and 8+ cameras stay in the millisecond range (least_squares' trust-region SVD of the full Jacobian does not).
+    """
+    x = np.zeros(n)
+    r, J = residuals(pb, x)
+    cost, w = _huber(r, pb.robust_k)
+    lam, nfev = 1e-4, 1
+    for _ in range(max_iter):
+        JW = J.T.multiply(w) if sp.issparse(J) else J.T * w
+        H = np.asarray((JW @ J).todense() if sp.issparse(J) else JW @ J)
+        g = np.asarray(JW @ r).ravel()
+        improved = False
+        while lam < 1e8:
+            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+            r2, J2 = residuals(pb, x + step)
+            nfev += 1
+            c2, w2 = _huber(r2, pb.robust_k)
+            if c2 <= cost:
+                x, r, J, w = x + step, r2, J2, w2
+                done = cost - c2 < 1e-10 * max(cost, 1e-12) or np.abs(step).max() < 1e-10
+                cost, lam, improved = c2, max(lam / 10, 1e-9), True
+                break
+            lam *= 10
+        if not improved or done:
+            break
+    return x, cost, nfev
+
+
+def solve(pb: Problem, max_nfev: int = 30, method: str = "lm") -> Solution:
+    """Refine from the current estimate; method 'lm' (own normal-equation LM) or 'scipy' (least_squares, trf).
+
+    Both minimize the same cost: 0.5 sum huber(r_k) with unitless residuals r_k (see module doc).
+    """
     n = 6 * len(pb.free)
     if n == 0:
         return Solution(pb.T0.copy(), 0.0, np.zeros((len(pb.T0), 6, 6)), 0, 0)
-    cache = {}
+    if method == "lm":
+        x, cost, nfev = _solve_lm(pb, n, max_nfev)
+    elif method == "scipy":
+        cache = {}
 
-    def both(x):
-        key = x.tobytes()
-        if key not in cache:
-            cache.clear()
-            cache[key] = residuals(pb, x)
-        return cache[key]
+        def both(x):
+            key = x.tobytes()
+            if key not in cache:
+                cache.clear()
+                cache[key] = residuals(pb, x)
+            return cache[key]
 
-    r0, J0 = both(np.zeros(n))
-    dense_ok = J0.shape[0] * n < 4e6
-    jac = (lambda x: both(x)[1].toarray()) if dense_ok else (lambda x: both(x)[1])
-    res = least_squares(lambda x: both(x)[0], np.zeros(n), jac=jac, method="trf", loss="huber", f_scale=pb.robust_k,
-                        tr_solver="exact" if dense_ok else "lsmr", x_scale="jac", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
-    T = _poses(pb, res.x)
+        res = least_squares(lambda x: both(x)[0], np.zeros(n), jac=lambda x: both(x)[1].toarray(), method="trf", loss="huber",
+                            f_scale=pb.robust_k, tr_solver="exact", x_scale="jac", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
+        x, cost, nfev = res.x, float(res.cost), int(res.nfev)
+    else:
+        raise ValueError(f"unknown solver {method!r} (lm | scipy)")
+    T = _poses(pb, x)
     # Covariance from the robustly weighted normal matrix at the solution (unitless residuals: sigma = 1).
-    r, J = residuals(pb, res.x)
-    z = (r / pb.robust_k) ** 2
-    wts = np.where(z <= 1, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-12)))  # huber IRLS weights
+    r, J = residuals(pb, x)
+    _, wts = _huber(r, pb.robust_k)
     H = (J.T @ sp.diags(wts) @ J).toarray()
     cov_all = np.linalg.pinv(H + 1e-12 * np.eye(n))
     cov = np.zeros((len(pb.T0), 6, 6))
     for s, k in enumerate(pb.free):
         cov[k] = cov_all[6 * s : 6 * s + 6, 6 * s : 6 * s + 6]
-    return Solution(T, float(res.cost), cov, int(res.nfev), len(r))
+    return Solution(T, cost, cov, nfev, len(r))
 
 
 def information(pb: Problem, x: np.ndarray | None = None) -> np.ndarray:
     """Per-camera 6x6 information blocks of the geometric terms only (for degeneracy checks and L_temp)."""
     q = Problem(pb.T0, pb.free, pb.K, pb.matches, pb.dense, lam=pb.lam if pb.lam > 0 else 1.0, sigma_px=pb.sigma_px, robust_k=pb.robust_k)
     r, J = residuals(q, np.zeros(6 * len(pb.free)) if x is None else x)
-    z = (r / pb.robust_k) ** 2
-    wts = np.where(z <= 1, 1.0, 1.0 / np.sqrt(np.maximum(z, 1e-12)))
+    _, wts = _huber(r, pb.robust_k)
     H = (J.T @ sp.diags(wts) @ J).toarray()
     out = np.zeros((len(pb.T0), 6, 6))
     for s, k in enumerate(pb.free):

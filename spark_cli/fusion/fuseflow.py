@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 import warnings
 
 import numpy as np
@@ -29,9 +30,9 @@ from spark_cli.config import FuseConfig
 from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.confidence import measurement_confidence
-from spark_cli.fusion.device import resolve_device
+from spark_cli.fusion.device import resolve_device, synchronize, tune_malloc
 from spark_cli.fusion.overlap import neighbor_pairs, overlap_matrix, pair_tiles, sample_covisibility
-from spark_cli.fusion.visibility import classify, pixel_lookup, tolerance
+from spark_cli.fusion.visibility import classify, tolerance
 from spark_cli.rig.format import CameraSpec
 
 KEY_Q = 2**14  # confidence quantization of the ownership key
@@ -78,6 +79,8 @@ class FuseFlow:
         # image decoding and the PLY writer (on a 2-core machine: 1; two compute threads that fight the
         # I/O threads for the cores make every op wait for the slower one).
         self.threads = cfg.threads if cfg.threads > 0 else max(1, (os.cpu_count() or 2) - 1)
+        if self.device.type == "cpu":
+            tune_malloc()
         N = len(self.cameras)
         if not 1 <= N <= KEY_CAM:
             raise SparkError(f"FUSE-Flow handles 1..{KEY_CAM} cameras, got {N}")
@@ -97,10 +100,16 @@ class FuseFlow:
         fx, fy = self.K[:, 0, 0, None, None], self.K[:, 1, 1, None, None]
         cx, cy = self.K[:, 0, 2, None, None], self.K[:, 1, 2, None, None]
         rays = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones((N, self.Hp, self.Wp), device=dev)], dim=1)
-        self.rays_t = to_tiles(rays, t)  # (N*tiles, 3, t*t)
+        self.rays_t = to_tiles(rays, t).transpose(0, 1).contiguous()  # planar (3, N*tiles, t*t)
         self.centre = (t // 2) * t + t // 2  # tile-local index of the sample pixel
         self.cam_code = (KEY_CAM - 1 - torch.arange(N, device=dev, dtype=torch.float32)).view(N, 1, 1)
         self.last_stats: dict = {}
+        self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
+        self._associate = associate
+        self._confidence = measurement_confidence
+        if cfg.compile:  # fuse each kernel's elementwise ops into one loop (CPU: C++ codegen, ~30 s once)
+            self._associate = torch.compile(associate, dynamic=False)
+            self._confidence = torch.compile(measurement_confidence, dynamic=False)
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N,H,W) float32 and colour (N,3,H,W) uint8 on the device, zero-padded to the largest camera."""
@@ -142,108 +151,151 @@ class FuseFlow:
     def _fuse(self, D: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
         cfg, dev, N, t = self.cfg, self.device, self.N, self.cfg.tile
         TT, tiles = t * t, self.ty * self.tx
-        pad = (0, self.Wp - self.W, 0, self.Hp - self.H)
+        Nt = N * tiles
+        padding = (0, self.Wp - self.W, 0, self.Hp - self.H)
+
+        def pad(x):
+            return x if padding == (0, 0, 0, 0) else torch.nn.functional.pad(x, padding)
+
+        clock = _StageClock(dev, self.profile)
         # 1. Confidence and gate (Eq. 10, 14).
-        C, slope = measurement_confidence(D, self.K, cfg)
+        C, slope = self._confidence(D, self.K, cfg)
         keep = C > cfg.tau
         if cfg.max_depth > 0:
             keep &= D <= cfg.max_depth
-        Dg = D * keep
-        Cg = C * keep
-        key = (torch.round(Cg * KEY_Q) * KEY_CAM + self.cam_code) * keep
-        tol = tolerance(Dg, slope, cfg)
-        Dp, Tp, Kp, Cp = (torch.nn.functional.pad(x, pad) for x in (Dg, tol, key, Cg))
-        rgbp = torch.nn.functional.pad(rgb, pad)
-        # Target look-up tables (flat over cameras and padded pixels).
-        D_tab, tol_tab, key_tab = Dp.reshape(-1), Tp.reshape(-1), Kp.reshape(-1)
+        Dg = pad(D * keep)
+        Cg = pad(C * keep)
+        key = (torch.round(Cg * KEY_Q) * KEY_CAM + self.cam_code) * (Dg > 0)  # ownership key, 0 = no point
+        tol = pad(tolerance(D, slope, cfg))
+        rgbp = pad(rgb)
+        clock("confidence")
+        # Target look-up tables, flat over (camera, padded row, column).
+        D_tab, tol_tab, key_tab = Dg.reshape(-1), tol.reshape(-1), key.reshape(-1)
         col_tab = rgbp.permute(1, 0, 2, 3).reshape(3, -1)
-        # 2. Source side in tiles: gated depth, confidence, key, colour; camera-frame points (Eq. 13).
-        src = to_tiles(torch.cat([Dp[:, None], Cp[:, None], Kp[:, None], rgbp.to(torch.float32)], dim=1), t)
-        Ds, Cs, Ks, RGBs = src[:, 0], src[:, 1], src[:, 2], src[:, 3:6]
-        Pc = self.rays_t * Ds[:, None]  # (Nt, 3, TT)
+        # 2. Source side in tiles (planar: channel, tile, pixel); camera-frame points P = ray * depth (Eq. 13).
+        Ds = to_tiles(Dg[:, None], t)[:, 0]
+        Cs = to_tiles(Cg[:, None], t)[:, 0]
+        Ks = to_tiles(key[:, None], t)[:, 0]
+        Pc = self.rays_t * Ds  # (3, Nt, TT)
         # 3. Neighbour graph and co-visible tiles.
         depth_s = Ds[:, self.centre].view(N, tiles)
-        rays_s = self.rays_t[:, :, self.centre].view(N, tiles, 3).permute(0, 2, 1)
-        agree_s, free_s = sample_covisibility(depth_s, rays_s, self.K, Tw, Tp.view(N, -1), Dp.view(N, -1), self.sizes, row=self.Wp)
+        rays_s = self.rays_t[:, :, self.centre].view(3, N, tiles).transpose(0, 1)
+        agree_s, free_s = sample_covisibility(depth_s, rays_s, self.K, Tw, tol.view(N, -1), Dg.view(N, -1), self.sizes, row=self.Wp)
         O = overlap_matrix(agree_s, depth_s)
         pairs = neighbor_pairs(O, cfg.neighbors, cfg.min_overlap)
-        Nt = N * tiles
-        n_agree = torch.zeros((Nt, TT), device=dev)
-        n_free = torch.zeros((Nt, TT), device=dev)
-        S_w = torch.zeros((Nt, TT), device=dev)
-        S_wr = torch.zeros((Nt, TT), device=dev)
-        S_ww = torch.zeros((Nt, TT), device=dev)
-        S_c = torch.zeros((Nt, 3, TT), device=dev)
-        S_rgb = torch.zeros((Nt, 3, TT), device=dev)
-        best = torch.zeros((Nt, TT), device=dev)
+        clock("tiles+graph")
+        z2 = lambda *shape: torch.zeros(shape, device=dev)  # noqa: E731
+        acc = {k: z2(Nt, TT) for k in ("agree", "free", "w", "wr", "ww", "best")}
+        S_c, S_rgb = z2(3, Nt, TT), z2(3, Nt, TT)
         rows = 0
         if len(pairs):
             tm = pair_tiles(agree_s, free_s, pairs, (self.ty, self.tx)).view(len(pairs), -1)
             pidx, tloc = tm.nonzero(as_tuple=True)
             src_tile = pairs[pidx, 0] * tiles + tloc
-            tgt = pairs[pidx, 1]
             rows = len(pidx)
             # Per pair: X_j = A p_i + b (pixel-homogeneous in j), and j's centre in i's frame.
             Ri, ti = Tw[pairs[:, 0], :3, :3], Tw[pairs[:, 0], :3, 3]
             Rj, tj = Tw[pairs[:, 1], :3, :3], Tw[pairs[:, 1], :3, 3]
             Kj = self.K[pairs[:, 1]]
             A = Kj @ Rj.transpose(1, 2) @ Ri
-            b = (Kj @ (Rj.transpose(1, 2) @ (ti - tj)[:, :, None]))
+            b = (Kj @ (Rj.transpose(1, 2) @ (ti - tj)[:, :, None]))[:, :, 0]
             c_in_i = (Ri.transpose(1, 2) @ (tj - ti)[:, :, None])[:, :, 0]
-            plane = self.Hp * self.Wp
-            for s0 in range(0, rows, max(1, cfg.chunk_tiles)):  # bounded memory; not a loop over points
-                sl = slice(s0, s0 + cfg.chunk_tiles)
-                st, pi, j = src_tile[sl], pidx[sl], tgt[sl]
-                X = torch.baddbmm(b[pi], A[pi], Pc.index_select(0, st))
-                W_j, H_j = self.sizes[j, 0:1], self.sizes[j, 1:2]
-                idx, z, ok = pixel_lookup(X, W_j, H_j, Ds.index_select(0, st) > 0, row=self.Wp)
-                idx += (j * plane)[:, None]
-                d = D_tab.take(idx)
-                _, agree, free = classify(z, d, tol_tab.take(idx), ok)
-                kj = key_tab.take(idx) * agree
-                w = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j (Eq. 15 numerator)
-                wr = w * d / z.clamp(min=1e-6)
-                n_agree.index_add_(0, st, agree.to(torch.float32))
-                n_free.index_add_(0, st, free.to(torch.float32))
-                S_w.index_add_(0, st, w)
-                S_wr.index_add_(0, st, wr)
-                S_ww.index_add_(0, st, w * w)
-                S_c.index_add_(0, st, (w - wr)[:, None, :] * c_in_i[pi][:, :, None])
-                cj = torch.stack([col_tab[ch].take(idx) for ch in range(3)], dim=1).to(torch.float32)
-                S_rgb.index_add_(0, st, cj * w[:, None, :])
+            pair_off = pairs[:, 1] * (self.Hp * self.Wp)
+            pair_wh = self.sizes[pairs[:, 1]]
+            chunk = max(1, cfg.chunk_tiles)
+            for s0 in range(0, rows, chunk):  # bounded memory; not a loop over points
+                st, pi = src_tile[s0 : s0 + chunk], pidx[s0 : s0 + chunk]
+                n = len(st)
+                if cfg.compile and n < chunk:  # one static shape for the compiled kernel: pad with empty rows
+                    st = torch.cat([st, st.new_zeros(chunk - n)])
+                    pi = torch.cat([pi, pi.new_zeros(chunk - n)])
+                valid_row = torch.arange(len(st), device=dev) < n
+                out = self._associate(
+                    Pc.index_select(1, st), Ds.index_select(0, st) * valid_row[:, None],
+                    A[pi], b[pi], pair_wh[pi], pair_off[pi], c_in_i[pi], D_tab, tol_tab, key_tab, col_tab, self.Wp,
+                )
+                for name, val in zip(("agree", "free", "w", "wr", "ww"), out[:5]):
+                    acc[name].index_add_(0, st, val)
+                S_c.index_add_(1, st, out[5])
+                S_rgb.index_add_(1, st, out[6])
                 with warnings.catch_warnings():  # "index_reduce is in beta": the amax reduction is what we need
                     warnings.simplefilter("ignore", UserWarning)
-                    best.index_reduce_(0, st, kj, "amax")
-        # 5. Owners and fused attributes (Eq. 15-16).
-        own = (Ds > 0) & (Ks > best)
+                    acc["best"].index_reduce_(0, st, out[7], "amax")
+        clock("association")
+        # 5. Owners (highest key among the agreeing views) and their fused attributes (Eq. 15-16).
+        own = (Ds > 0) & (Ks > acc["best"])
         if cfg.free_space == "drop":
-            own &= n_free <= n_agree
-        Wsum = (Cs + S_w).clamp(min=1e-12)
-        Pf = (Pc * (Cs + S_wr)[:, None] + S_c) / Wsum[:, None]
-        col = (RGBs * Cs[:, None] + S_rgb) / Wsum[:, None]
-        conf = (Cs * Cs + S_ww) / Wsum
-        # Camera -> world, batched per camera.
-        Pf = Pf.view(N, tiles, 3, TT).permute(0, 2, 1, 3).reshape(N, 3, tiles * TT)
-        Pw = (Tw[:, :3, :3] @ Pf + Tw[:, :3, 3:4]).view(N, 3, tiles, TT).permute(0, 2, 1, 3).reshape(Nt, 3, TT)
+            own &= acc["free"] <= acc["agree"]
         sel = own.reshape(-1).nonzero().squeeze(1)
-        tile_of, pix = sel // TT, sel % TT
-
-        def gather(x):  # (Nt, C, TT) -> (M, C)
-            base = tile_of * (x.shape[1] * TT) + pix
-            return torch.stack([x.reshape(-1).take(base + ch * TT) for ch in range(x.shape[1])], dim=1)
-
-        pts = gather(Pw).cpu().numpy()
-        colors = gather(col).round_().clamp_(0, 255).to(torch.uint8).cpu().numpy()
-        confidence = conf.reshape(-1).take(sel).cpu().numpy()
-        views = (1 + n_agree.reshape(-1).take(sel)).clamp_(max=255).to(torch.uint8).cpu().numpy()
+        g = lambda x: x.reshape(-1).take(sel)  # noqa: E731
+        gp = lambda x: torch.stack([x[c].reshape(-1).take(sel) for c in range(3)], 1)  # noqa: E731
+        ci = g(Cs)
+        wsum = ci + g(acc["w"])
+        p = (gp(Pc) * (ci + g(acc["wr"]))[:, None] + gp(S_c)) / wsum[:, None]
+        rgb_s = to_tiles(rgbp, t).transpose(0, 1)  # uint8: a quarter of the memory traffic of float
+        col = (gp(rgb_s).to(torch.float32) * ci[:, None] + gp(S_rgb)) / wsum[:, None]
+        conf = (ci * ci + g(acc["ww"])) / wsum
+        views = 1 + g(acc["agree"])
+        # Camera -> world: points are camera-major (tiles are), one small matmul per camera.
+        counts = own.view(N, -1).sum(1).tolist()
+        pw = torch.cat([q @ Tw[i, :3, :3].T + Tw[i, :3, 3] for i, q in enumerate(torch.split(p, counts))]) if len(p) else p
+        clock("fusion+output")
+        views_np = views.clamp_(max=255).to(torch.uint8).cpu().numpy()
         self.last_stats = {
             "valid": int((D > 0).sum()),
             "gated": int(keep.sum()),
             "pairs": int(len(pairs)) // 2,
             "tiles_associated": int(rows),
-            "tiles_total": int(Nt * max(1, min(cfg.neighbors, N - 1))),
             "points": int(len(sel)),
-            "mean_views": float(views.mean()) if len(views) else 0.0,
+            "mean_views": float(views_np.mean()) if len(views_np) else 0.0,
+            "seconds": clock.times,
         }
-        cloud = FusedCloud(pts.astype(np.float32, copy=False), colors, confidence.astype(np.float32, copy=False), views)
+        cloud = FusedCloud(
+            pw.cpu().numpy().astype(np.float32, copy=False),
+            col.round_().clamp_(0, 255).to(torch.uint8).cpu().numpy(),
+            conf.cpu().numpy().astype(np.float32, copy=False),
+            views_np,
+        )
         return voxel_mean(cloud, cfg.voxel)
+
+
+class _StageClock:
+    """Seconds per stage of one frame (perf_counter; GPU synchronized only when profiling)."""
+
+    def __init__(self, device, sync: bool):
+        self.device, self.sync, self.times = device, sync, {}
+        self.t = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        if self.sync:
+            synchronize(self.device)
+        now = time.perf_counter()
+        self.times[name] = now - self.t
+        self.t = now
+
+
+def associate(P, src_depth, A, b, wh, offset, centre, D_tab, tol_tab, key_tab, col_tab, row: int):
+    """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
+
+    P (3,r,TT) source points in the source camera frame, src_depth (r,TT) (0 = no point), A (r,3,3) / b (r,3):
+    source frame -> pixel-homogeneous target coordinates, wh (r,2) target width/height, offset (r,) start of the
+    target camera in the flat tables, centre (r,3) target centre in the source frame; tables flat (N*Hp*Wp,).
+    Returns per source pixel: agree, free (0/1), w = C_j V_j, w * rho, w^2, w (1 - rho) centre (3,r,TT),
+    w * colour (3,r,TT), and the agreeing target's ownership key (0 if none). rho = D_j / z_j puts j's
+    observation on j's ray through the point, at the depth j measured.
+    """
+    X = [A[:, c, 0:1] * P[0] + A[:, c, 1:2] * P[1] + A[:, c, 2:3] * P[2] + b[:, c : c + 1] for c in range(3)]
+    z = X[2]
+    inv = 1.0 / z
+    u = torch.floor(X[0] * inv + 0.5)
+    v = torch.floor(X[1] * inv + 0.5)
+    ok = (z > 1e-6) & (u >= 0) & (v >= 0) & (u < wh[:, 0:1]) & (v < wh[:, 1:2]) & (src_depth > 0)
+    idx = torch.where(ok, v * row + u, torch.zeros_like(u)).to(torch.int64) + offset[:, None]
+    d = D_tab.take(idx)
+    _, agree, free = classify(z, d, tol_tab.take(idx), ok)
+    kj = key_tab.take(idx) * agree
+    w = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j (Eq. 15 numerator)
+    wr = w * d / z.clamp(min=1e-6)
+    sc = (w - wr)[None] * centre.T[:, :, None]
+    rgb = torch.stack([col_tab[c].take(idx) for c in range(3)]).to(torch.float32) * w[None]
+    return agree.to(torch.float32), free.to(torch.float32), w, wr, w * w, sc, rgb, kj

@@ -7,6 +7,7 @@ One rig = one column of the paper-style tables (its scene type); several rigs gi
 from __future__ import annotations
 
 import datetime
+import json
 import logging
 import time
 from dataclasses import asdict
@@ -24,10 +25,10 @@ from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.fuseflow import FuseFlow
 from spark_cli.io.extrinsics import Extrinsics, load_extrinsics
-from spark_cli.io.ply import read_ply
+from spark_cli.io.ply import read_cloud
 from spark_cli.metrics.extrinsics import extrinsic_errors
 from spark_cli.metrics.fps import FrameTimer, machine_info, resolve_device, stopwatch
-from spark_cli.metrics.geom import CameraObservations, camera_points, geometric_consistency
+from spark_cli.metrics.geom import CameraObservations, geometric_consistency
 from spark_cli.metrics.report import clean_json, write_report
 from spark_cli.metrics.surface import SurfaceGT, surface_metrics
 from spark_cli.metrics.temporal import temporal_stability
@@ -39,7 +40,7 @@ log = logging.getLogger(__name__)
 
 # Calibration variants of the ablation (paper Table II), in table order.
 ABLATION = {"prior": "prior only", "no_geo": "no L_geo", "no_temp": "no L_temp", "full": "full (SPARK)"}
-FUSED_NAME = "frame_{}.ply"
+FUSED_EXTS = (".ply", ".npz")  # what spark fuse writes: DIR/frame_NNNNNN.<fuse.format>
 
 Method = Callable[[Frame, np.ndarray], FusedCloud]
 
@@ -95,10 +96,23 @@ def _nan_mean(xs) -> float | None:
 
 
 def _read_fused(fused: Path, t: int) -> FusedCloud:
-    p = fused / FUSED_NAME.format(frame_name(t))
-    if not p.is_file():
-        raise SparkError(f"no fused output for frame {t} (expected {p.name}, as written by spark fuse)", p)
-    return read_ply(p)
+    for ext in FUSED_EXTS:
+        p = fused / f"frame_{frame_name(t)}{ext}"
+        if p.is_file():
+            return read_cloud(p)
+    raise SparkError(f"no fused output for frame {t} (expected frame_{frame_name(t)}.ply or .npz, as written by spark fuse)", fused / f"frame_{frame_name(t)}.ply")
+
+
+def _fuse_summary(fused: Path | None) -> dict:
+    """spark fuse's DIR/summary.json (extrinsics it used, its FPS), or {}."""
+    p = None if fused is None else fused / "summary.json"
+    if p is None or not p.is_file():
+        return {}
+    try:
+        doc = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise SparkError(f"unreadable summary.json ({e})", p) from None
+    return doc if isinstance(doc, dict) else {}
 
 
 def evaluate_rig(
@@ -116,6 +130,11 @@ def evaluate_rig(
     ec = cfg.eval
     device = resolve_device(cfg.fuse.device)
     full = load_rig(root)
+    fuse_summary = _fuse_summary(fused)
+    ex_note = ""
+    if extrinsics is None and str(fuse_summary.get("extrinsics", "")).endswith(".json") and Path(fuse_summary["extrinsics"]).is_file():
+        # Score the fused output with the extrinsics spark fuse used (E_geom back-projects with them).
+        extrinsics, ex_note = Path(fuse_summary["extrinsics"]), f" (what spark fuse used, from {fused / 'summary.json'})"
     cam_sel = None
     if extrinsics is not None:
         have = load_extrinsics(extrinsics).cam_ids
@@ -133,6 +152,7 @@ def evaluate_rig(
     if cfg.calib.ref and cfg.calib.ref not in ids:
         raise SparkError(f"calib.ref camera '{cfg.calib.ref}' not in the rig ({', '.join(ids)})", root / "rig.yaml")
     poses_at, source, ex = method_poses(rig, extrinsics)
+    source += ex_note
     gt = GroundTruth(root)
     gt_poses = gt.poses(ids) if gt.has_poses else None
     surf = SurfaceGT(gt.scene_mesh_path, ec.gt_samples, ec.seed) if gt.scene_mesh_path is not None and gt_poses is not None else None
@@ -150,7 +170,7 @@ def evaluate_rig(
     runners: dict[str, Method | None] = {}
     for m in methods:
         runners[m] = None if (m == "spark" and fused is not None) else make_method(m, cfg, rig.cameras, device)
-    per: dict[str, dict[str, list]] = {m: {k: [] for k in ("e_geom_mm2", "e_temp_mm2", "acc_median_mm", "acc_mean_mm", "completeness", "outlier_rate", "points", "views_frac")} for m in methods}
+    per: dict[str, dict[str, list]] = {m: {k: [] for k in ("e_geom_mm2", "e_temp_mm2", "acc_median_mm", "acc_mean_mm", "completeness", "outlier_rate", "points", "views_frac", "temp_matched_frac")} for m in methods}
     timers = {m: FrameTimer() for m in methods}
     prev_pts: dict[str, np.ndarray] = {}
     prev_fs = None
@@ -161,24 +181,20 @@ def evaluate_rig(
             frame = reader[i]
         t = frame.index
         poses = poses_at(t)
-        obs = CameraObservations(camera_points(frame.depth, frame.K, poses))
+        obs = CameraObservations(frame.depth, frame.K, poses)
         fs = surf.frame(gt.dynamic_mesh_path(t), frame.K, gt_poses[t], frame.depth, ec.visible_tol, t) if surf is not None else None
         for m in methods:
             bar.set_postfix_str(f"frame {t} {m}")
             run = runners[m]
             if run is None:
-                with stopwatch() as sw:
-                    cloud = _read_fused(fused, t)
-                compute_s = None
+                cloud = _read_fused(fused, t)
             else:
                 if m not in warmed:  # first call pays one-off set-up (allocation, kernels): not timed
                     run(frame, poses)
                     warmed.add(m)
                 with stopwatch(device) as sw:
                     cloud = run(frame, poses)
-                compute_s = sw.s
-            if compute_s is not None:
-                timers[m].add(sw_read.s, compute_s)
+                timers[m].add(sw_read.s, sw.s)
             pts = np.asarray(cloud.points, dtype=np.float64)
             g = geometric_consistency(pts, obs, ec.assoc_radius, ec.max_points, ec.seed + t)
             rec = per[m]
@@ -196,6 +212,7 @@ def evaluate_rig(
                     is_static = lambda q, a=a, b=b: (a.dynamic_distance(q) > ec.dynamic_margin) & (b.dynamic_distance(q) > ec.dynamic_margin)  # noqa: E731
                 r = temporal_stability(prev_pts[m], pts, ec.temp_radius, ec.max_points, ec.seed + t, is_static)
                 rec["e_temp_mm2"].append(r.mm2 if r.matched else None)
+                rec["temp_matched_frac"].append(r.matched / r.static if r.static else None)
             prev_pts[m] = pts
             bar.update(1)
         prev_fs = fs
@@ -210,12 +227,16 @@ def evaluate_rig(
             "e_geom_rms_mm": float(np.sqrt(np.mean(geom))) if geom else None,
             "e_temp_mm2": _nan_mean(rec["e_temp_mm2"]),
             "points_per_frame": float(np.mean(rec["points"])),
-            "multi_view_frac": _nan_mean(rec["views_frac"]),
+            "multi_view_frac": _nan_mean(rec["views_frac"]),  # share of output points with >= 2 observations
+            "temp_matched_frac": _nan_mean(rec["temp_matched_frac"]),  # share of static points with a partner at t+1
         }
         if surf is not None:
             for k in ("acc_median_mm", "acc_mean_mm", "completeness", "outlier_rate"):
                 summary[k] = _nan_mean(rec[k])
-        summary.update(timers[m].summary() if timers[m].compute_s else {"fps_compute": None, "fps_end_to_end": None, "note": f"read from {fused}: not timed"})
+        if timers[m].compute_s:
+            summary.update(timers[m].summary())
+        else:  # read from --fused: the timing spark fuse measured itself, if it left one
+            summary.update({"fps_compute": fuse_summary.get("compute_fps"), "fps_end_to_end": fuse_summary.get("end_to_end_fps"), "fps_source": f"{fused / 'summary.json'}" if fuse_summary else "not timed"})
         summary["source"] = f"read from {fused}" if runners[m] is None else "run by spark eval"
         summary["per_frame"] = rec
         results[m] = summary

@@ -17,6 +17,20 @@ def relative_series(series: np.ndarray, ref: int) -> np.ndarray:
     return se3.inverse(series[:, ref])[:, None] @ series
 
 
+def angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angle in degrees (batched), atan2 form: exact 0 for identical poses, where arccos of the
+    trace loses ~1e-6 deg to rounding."""
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arctan2(0.5 * np.linalg.norm(w, axis=-1), c))
+
+
+def pose_error(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation (deg) and translation (m) difference of poses (batched)."""
+    D = se3.inverse(T_gt) @ T_est
+    return angle_deg(D[..., :3, :3]), np.linalg.norm(T_est[..., :3, 3] - T_gt[..., :3, 3], axis=-1)
+
+
 def _summary(x: np.ndarray) -> dict:
     x = np.asarray(x, dtype=np.float64).ravel()
     if x.size == 0:
@@ -30,7 +44,7 @@ def stability(series: np.ndarray, ref: int) -> tuple[np.ndarray, np.ndarray]:
     if len(rel) < 2:
         n = rel.shape[1]
         return np.zeros((0, n)), np.zeros((0, n))
-    return se3.pose_error(rel[1:], rel[:-1])
+    return pose_error(rel[1:], rel[:-1])
 
 
 def extrinsic_errors(est: np.ndarray, gt: np.ndarray | None, cam_ids: list[str], ref: int = 0) -> dict:
@@ -51,7 +65,7 @@ def extrinsic_errors(est: np.ndarray, gt: np.ndarray | None, cam_ids: list[str],
     if gt is None:
         return out
     gt = np.asarray(gt, dtype=np.float64)
-    rot, tr = se3.pose_error(relative_series(est, ref), relative_series(gt, ref))  # (F,N) deg, m
+    rot, tr = pose_error(relative_series(est, ref), relative_series(gt, ref))  # (F,N) deg, m
     g_rot, g_tr = stability(gt, ref)
     out.update(
         {
@@ -65,6 +79,8 @@ def extrinsic_errors(est: np.ndarray, gt: np.ndarray | None, cam_ids: list[str],
             # The true rig motion over the same frames: stability above includes it (e.g. a bumped camera).
             "gt_motion_deg": _summary(g_rot[:, others]),
             "gt_motion_mm": _summary(g_tr[:, others] * 1000.0),
+            # positions k where some camera truly moved between evaluated frames k and k+1 (a bump)
+            "gt_moves": [int(k) for k in np.flatnonzero((g_rot[:, others] > 1e-4).any(axis=1) | (g_tr[:, others] > 1e-6).any(axis=1))],
         }
     )
     return out

@@ -215,6 +215,9 @@ def plot_extrinsics(report: dict, path: Path) -> bool:
                 continue
             axes[k, 0].plot(fr, rot[:, i], marker=".", label=c)
             axes[k, 1].plot(fr, tr[:, i], marker=".", label=c)
+        for ax in axes[k]:
+            for j, pos in enumerate(e.get("gt_moves", [])):
+                ax.axvline(fr[pos + 1], color="0.4", ls=":", label="gt camera moves" if j == 0 else None)
         axes[k, 0].set_ylabel("rotation error (deg)")
         axes[k, 1].set_ylabel("translation error (mm)")
         for ax in axes[k]:

@@ -14,8 +14,8 @@ from spark_cli.geometry import se3
 from spark_cli.rig.format import Intrinsics
 
 RING = (1.9, 1.6)  # ellipse semi-axes (x, y), metres: 0.6 m inside the 5 x 4.4 m room walls
-HEIGHTS = (1.5, 1.95, 1.25, 1.75)  # camera heights cycled around the ring, metres
-TARGET_JITTER = 0.35  # look-at point spread around the centre, metres
+HEIGHTS = (1.5, 1.85, 1.3, 1.7)  # camera heights cycled around the ring, metres
+TARGET_JITTER = 0.25  # look-at point spread around the centre, metres
 ROLL_DEG = 3.0  # max |roll|, degrees
 
 
@@ -32,7 +32,7 @@ def ring_layout(n: int, seed: int, center=(0.0, 0.0, 0.75)) -> np.ndarray:
     poses = np.zeros((n, 4, 4))
     phase = rng.uniform(0, 2 * np.pi)
     for i in range(n):
-        a = phase + 2 * np.pi * i / n + rng.uniform(-0.15, 0.15) * (2 * np.pi / max(n, 4))
+        a = phase + 2 * np.pi * i / n + rng.uniform(-0.05, 0.05) * (2 * np.pi / max(n, 4))
         eye = np.array([RING[0] * np.cos(a), RING[1] * np.sin(a), HEIGHTS[i % len(HEIGHTS)] + rng.uniform(-0.1, 0.1)])
         target = center + np.append(rng.uniform(-TARGET_JITTER, TARGET_JITTER, 2), rng.uniform(-0.15, 0.15))
         T = se3.look_at(eye, target)

@@ -96,13 +96,16 @@ def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int) -> torch.Tensor:
         return col.clamp(0, 1)
     if style == "layers":
         m = value_noise(tex * 2.0 + offs, seed, 7)[:, None]
-        col = (c1 * m + c2 * (1 - m)) * 0.6
+        col = (c1 * m + c2 * (1 - m)) * float(os.environ.get("BG", "0.6"))
         octs = [float(x) for x in os.environ.get("OCTS", "3,6,12,24").split(",")]
         thr = float(os.environ.get("THR", "0.6"))
         levels = [0.08, 1.0, 0.3, 0.85, 0.05, 0.7]
         for k, freq in enumerate(octs):
             spot = (value_noise(tex * freq + offs, seed, k) > thr)[:, None]
             tint = c1 if k % 2 else c2
+            if os.environ.get("BW"):
+                tint = 0.5 * tint + 0.5
+                levels = [0.05, 1.0, 0.3, 0.95, 0.1, 0.8]
             col = torch.where(spot, tint * levels[k % len(levels)] + 0.1 * levels[k % len(levels)], col)
         return col.clamp(0, 1)
     sharp = float(os.environ.get("SHARP", "6"))

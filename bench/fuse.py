@@ -1,0 +1,180 @@
+"""Benchmark: SPARK fuse vs Open3D naive vs Open3D TSDF on the same frames, and SPARK's scaling in cameras.
+
+    .venv/bin/python bench/fuse.py                       # 8-camera VGA dynamic Kinect-noise rig (rendered once)
+    .venv/bin/python bench/fuse.py --device cuda --frames 10 --cams-list 1,2,4,8,16,32
+
+Compute timings exclude disk (frames are decoded first); SPARK is also run end to end (decode + fuse + PLY write)
+through FusePipeline. Each method runs `--repeats` times over the frames and the best mean is reported, because
+the machine may be shared (its load average is printed). Results: OUT/fuse_bench.json, OUT/fuse_scaling.png and a
+markdown table on stdout (docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from spark_cli.baselines import METHODS  # noqa: E402
+from spark_cli.config import SparkConfig, SynthConfig  # noqa: E402
+from spark_cli.fusion.device import synchronize  # noqa: E402
+from spark_cli.fusion.fuseflow import FuseFlow  # noqa: E402
+from spark_cli.pipeline import FusePipeline, rig_poses  # noqa: E402
+from spark_cli.rig.reader import RigReader  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def ensure_rig(path: Path, cams: int, frames: int) -> Path:
+    if not (path / "rig.yaml").is_file():
+        from spark_cli.synth import generate
+
+        print(f"rendering {path} ({cams} cameras, {frames} frames, 640x480, dynamic, kinect noise) ...", flush=True)
+        generate(path, SynthConfig(scene="dynamic", cams=cams, frames=frames, width=640, height=480, noise="kinect", seed=0), progress=True)
+    return path
+
+
+def time_method(fn, frames, poses, repeats: int, sync=lambda: None) -> tuple[float, int]:
+    """Best (over repeats) mean seconds per frame, and mean points per frame."""
+    fn(frames[0], poses)  # warm-up (allocations, lazy init)
+    best, points = float("inf"), 0
+    for _ in range(repeats):
+        ts, pts = [], []
+        for f in frames:
+            sync()
+            t0 = time.perf_counter()
+            cloud = fn(f, poses)
+            sync()
+            ts.append(time.perf_counter() - t0)
+            pts.append(len(cloud))
+        best = min(best, float(np.mean(ts)))
+        points = int(np.mean(pts))
+    return best, points
+
+
+def spread(n: int, total: int) -> list[int]:
+    """n camera indices spread evenly around a ring of `total` (a subset that is itself a ring)."""
+    return sorted({int(round(i * total / n)) % total for i in range(n)})
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rig", type=Path, default=REPO / "out/bench/dynamic8-vga", help="8-camera rig (rendered if missing)")
+    ap.add_argument("--scaling-rig", type=Path, default=REPO / "out/bench/dynamic32-vga", help="rig for the scaling table (rendered if missing)")
+    ap.add_argument("--frames", type=int, default=4, help="frames timed per method")
+    ap.add_argument("--scaling-frames", type=int, default=2)
+    ap.add_argument("--cams-list", default="1,2,4,6,8,16,32")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--skip-baselines", action="store_true")
+    ap.add_argument("--out", type=Path, default=REPO / "out/bench")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    cfg = SparkConfig()
+    cfg.fuse.device = args.device
+
+    load = os.getloadavg()
+    print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (shared machine: timings are noisy)")
+    rig = ensure_rig(args.rig, 8, max(args.frames, 4))
+    reader = RigReader(rig)
+    frames = [reader[i] for i in range(min(args.frames, len(reader)))]
+    poses = rig_poses(reader)
+    fuser = FuseFlow(cfg.fuse, reader.cameras, args.device)
+    dev = fuser.device
+    sync = lambda: synchronize(dev)  # noqa: E731
+    res = {"machine": {"cores": os.cpu_count(), "loadavg": load, "device": str(dev), "threads": fuser.threads}, "rig": str(rig), "frames": len(frames), "cameras": len(reader.cameras)}
+
+    print(f"main comparison: {len(reader.cameras)} cameras {reader.cameras[0].width}x{reader.cameras[0].height}, {len(frames)} frames x {args.repeats} repeats, SPARK on {dev}")
+    methods = {"spark": lambda f, p: fuser.fuse_frame(f, p)}
+    if not args.skip_baselines:
+        methods["open3d-naive"] = METHODS["open3d-naive"]
+        methods["open3d-tsdf"] = METHODS["open3d-tsdf"]
+    table = {}
+    for name, fn in methods.items():
+        s, pts = time_method(fn, frames, poses, args.repeats, sync if name == "spark" else (lambda: None))
+        table[name] = {"seconds_per_frame": s, "fps": 1.0 / s, "points_per_frame": pts}
+        print(f"  {name:13s} {1.0 / s:7.2f} FPS  ({s * 1e3:7.1f} ms/frame, {pts} points)", flush=True)
+    res["compute"] = table
+    if "open3d-naive" in table:
+        res["ratios"] = {
+            "spark_vs_open3d_naive": table["spark"]["fps"] / table["open3d-naive"]["fps"],
+            "spark_vs_open3d_tsdf": table["spark"]["fps"] / table["open3d-tsdf"]["fps"],
+        }
+        print(f"  ratios: {res['ratios']['spark_vs_open3d_naive']:.1f}x Open3D naive, {res['ratios']['spark_vs_open3d_tsdf']:.1f}x Open3D TSDF")
+
+    # End to end: decode (prefetch threads) + fuse + PLY writer thread.
+    with tempfile.TemporaryDirectory(dir=args.out) as tmp:
+        s = FusePipeline(rig, cfg, frames=slice(0, len(reader)), out_dir=tmp).run(progress=False)
+    res["end_to_end"] = {k: s[k] for k in ("frames", "compute_fps", "end_to_end_fps", "mean_points_per_frame", "write_seconds")}
+    print(f"  spark end to end ({s['frames']} frames, PLY): {s['end_to_end_fps']:.2f} FPS (compute {s['compute_fps']:.2f} FPS)")
+
+    # Scaling in cameras (Table VI style): evenly spread subsets of the big ring.
+    counts = [int(c) for c in args.cams_list.split(",") if c.strip()]
+    big = ensure_rig(args.scaling_rig, max(counts), args.scaling_frames)
+    full = RigReader(big)
+    bframes = [full[i] for i in range(min(args.scaling_frames, len(full)))]
+    total = len(full.cameras)
+    rows = []
+    for n in counts:
+        if n > total:
+            continue
+        sel = spread(n, total)
+        sub = RigReader(big, cams=[str(i) for i in sel]) if n < total else full
+        fr = [type(f)(f.index, f.timestamp, [f.cameras[i] for i in sel], [f.color[i] for i in sel], [f.depth[i] for i in sel]) for f in bframes]
+        ff = FuseFlow(cfg.fuse, sub.cameras, args.device)
+        s, pts = time_method(lambda f, p: ff.fuse_frame(f, p), fr, rig_poses(sub), args.repeats, sync)
+        rows.append({"cameras": n, "fps": 1.0 / s, "ms_per_frame": s * 1e3, "ms_per_camera": s * 1e3 / n, "points_per_frame": pts, "pairs": ff.last_stats.get("pairs")})
+        print(f"  {n:3d} cams: {1.0 / s:7.2f} FPS  {s * 1e3:8.1f} ms/frame  {s * 1e3 / n:6.1f} ms/camera  {pts} points", flush=True)
+    res["scaling"] = rows
+    per = {r["cameras"]: r["ms_per_camera"] for r in rows}
+    if 4 in per and 32 in per:
+        res["per_camera_ratio_32_vs_4"] = per[32] / per[4]
+        print(f"  time per camera at 32 / at 4 cameras: {per[32] / per[4]:.2f}")
+
+    (args.out / "fuse_bench.json").write_text(json.dumps(res, indent=1))
+    plot(rows, args.out / "fuse_scaling.png", str(dev))
+    print(markdown(res))
+    return res
+
+
+def plot(rows, path: Path, device: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = [r["cameras"] for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].plot(n, [r["fps"] for r in rows], "o-")
+    ax[0].set(xlabel="cameras (640x480)", ylabel="compute FPS", title=f"SPARK fuse FPS ({device})", xscale="log", yscale="log")
+    ax[0].set_xticks(n, [str(x) for x in n])
+    ax[1].plot(n, [r["ms_per_camera"] for r in rows], "o-")
+    ax[1].set(xlabel="cameras (640x480)", ylabel="ms per camera", title="time per camera (flat = linear)", xscale="log", ylim=(0, None))
+    ax[1].set_xticks(n, [str(x) for x in n])
+    for a in ax:
+        a.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"plot: {path}")
+
+
+def markdown(res: dict) -> str:
+    lines = ["", "| method | FPS | ms/frame | points/frame |", "|---|---|---|---|"]
+    for k, v in res["compute"].items():
+        lines.append(f"| {k} | {v['fps']:.2f} | {v['seconds_per_frame'] * 1e3:.1f} | {v['points_per_frame']} |")
+    lines += ["", "| cameras | FPS | ms/frame | ms/camera | points/frame |", "|---|---|---|---|---|"]
+    for r in res["scaling"]:
+        lines.append(f"| {r['cameras']} | {r['fps']:.2f} | {r['ms_per_frame']:.1f} | {r['ms_per_camera']:.1f} | {r['points_per_frame']} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
