@@ -75,6 +75,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--skip-baselines", action="store_true")
+    ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile variant (scaling then runs eager)")
     ap.add_argument("--out", type=Path, default=REPO / "out/bench")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -94,21 +95,26 @@ def main(argv=None) -> dict:
 
     print(f"main comparison: {len(reader.cameras)} cameras {reader.cameras[0].width}x{reader.cameras[0].height}, {len(frames)} frames x {args.repeats} repeats, SPARK on {dev}")
     methods = {"spark": lambda f, p: fuser.fuse_frame(f, p)}
+    if not args.no_compile:
+        ccfg = SparkConfig().fuse
+        ccfg.device, ccfg.compile = args.device, True
+        cfuser = FuseFlow(ccfg, reader.cameras, args.device)
+        methods["spark-compiled"] = lambda f, p: cfuser.fuse_frame(f, p)
     if not args.skip_baselines:
         methods["open3d-naive"] = METHODS["open3d-naive"]
         methods["open3d-tsdf"] = METHODS["open3d-tsdf"]
     table = {}
     for name, fn in methods.items():
-        s, pts = time_method(fn, frames, poses, args.repeats, sync if name == "spark" else (lambda: None))
+        s, pts = time_method(fn, frames, poses, args.repeats, sync if name.startswith("spark") else (lambda: None))
         table[name] = {"seconds_per_frame": s, "fps": 1.0 / s, "points_per_frame": pts}
         print(f"  {name:13s} {1.0 / s:7.2f} FPS  ({s * 1e3:7.1f} ms/frame, {pts} points)", flush=True)
     res["compute"] = table
     if "open3d-naive" in table:
-        res["ratios"] = {
-            "spark_vs_open3d_naive": table["spark"]["fps"] / table["open3d-naive"]["fps"],
-            "spark_vs_open3d_tsdf": table["spark"]["fps"] / table["open3d-tsdf"]["fps"],
-        }
-        print(f"  ratios: {res['ratios']['spark_vs_open3d_naive']:.1f}x Open3D naive, {res['ratios']['spark_vs_open3d_tsdf']:.1f}x Open3D TSDF")
+        res["ratios"] = {}
+        for name in [m for m in table if m.startswith("spark")]:
+            for base in ("open3d-naive", "open3d-tsdf"):
+                res["ratios"][f"{name}_vs_{base}"] = table[name]["fps"] / table[base]["fps"]
+            print(f"  ratios {name}: {res['ratios'][name + '_vs_open3d-naive']:.1f}x Open3D naive, {res['ratios'][name + '_vs_open3d-tsdf']:.1f}x Open3D TSDF")
 
     # End to end: decode (prefetch threads) + fuse + PLY writer thread.
     with tempfile.TemporaryDirectory(dir=args.out) as tmp:
@@ -123,13 +129,16 @@ def main(argv=None) -> dict:
     bframes = [full[i] for i in range(min(args.scaling_frames, len(full)))]
     total = len(full.cameras)
     rows = []
+    scfg = SparkConfig().fuse
+    scfg.device, scfg.compile = args.device, not args.no_compile
+    res["scaling_compiled"] = scfg.compile
     for n in counts:
         if n > total:
             continue
         sel = spread(n, total)
         sub = RigReader(big, cams=[str(i) for i in sel]) if n < total else full
         fr = [type(f)(f.index, f.timestamp, [f.cameras[i] for i in sel], [f.color[i] for i in sel], [f.depth[i] for i in sel]) for f in bframes]
-        ff = FuseFlow(cfg.fuse, sub.cameras, args.device)
+        ff = FuseFlow(scfg, sub.cameras, args.device)
         s, pts = time_method(lambda f, p: ff.fuse_frame(f, p), fr, rig_poses(sub), args.repeats, sync)
         rows.append({"cameras": n, "fps": 1.0 / s, "ms_per_frame": s * 1e3, "ms_per_camera": s * 1e3 / n, "points_per_frame": pts, "pairs": ff.last_stats.get("pairs")})
         print(f"  {n:3d} cams: {1.0 / s:7.2f} FPS  {s * 1e3:8.1f} ms/frame  {s * 1e3 / n:6.1f} ms/camera  {pts} points", flush=True)

@@ -96,7 +96,7 @@ class CalibConfig:
     prior_sigma_rot_deg: float = 1.0  # degrees
     prior_sigma_t: float = 0.02  # metres
     # L_geo
-    sigma_px: float = 1.0  # keypoint reprojection noise, pixels
+    sigma_px: float = 3.0  # keypoint reprojection noise, pixels (wide-baseline SIFT localizes to a few px)
     sparse_weight: float = 1.0  # extra factor on the keypoint part of L_geo (0 = dense only)
     dense_samples: int = 1500  # source pixels per camera and frame for the dense term
     dense_frames: int = 2  # frames whose depth enters the offline dense term

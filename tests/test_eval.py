@@ -142,10 +142,12 @@ def test_fused_dir_scored_like_the_same_cloud_run_live(tmp_path):
         assert m["spark"][k] == pytest.approx(m["raw"][k], rel=1e-5, abs=1e-9), k
 
 
-@pytest.mark.slow
 def test_ablation_table_full_beats_prior_only(tmp_path):
-    # Table II: four calibrations of the same frames; the full loss must improve on the prior it starts from.
-    rep = evaluate([SAMPLE], SparkConfig(), tmp_path / "out", methods="raw", ablate=True, frames="0:2", progress=False)
+    # Table II: four calibrations of the same frames; the full loss must improve on the prior it starts from
+    # (here the perturbed rig.yaml, which keeps the test fast: no feature matching).
+    cfg = SparkConfig()
+    cfg.calib.prior = "rig"
+    rep = evaluate([SAMPLE], cfg, tmp_path / "out", methods="raw", ablate=True, frames="0:2", progress=False)
     ab = rep["rigs"][0]["ablation"]
     assert list(ab) == ["prior only", "no L_geo", "no L_temp", "full (SPARK)"]
     for label, e in ab.items():

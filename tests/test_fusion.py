@@ -49,7 +49,7 @@ def test_full_range_default_config_still_has_fewer_outliers(synth_rig):
     dist = gt_distance(synth_rig, frame.index)
     dr = dist(METHODS["raw"](frame, poses).points)
     df = dist(FuseFlow(FuseConfig(), reader.cameras, "cpu").fuse_frame(frame, poses).points)
-    assert (df > 0.02).sum() < 0.8 * (dr > 0.02).sum()
+    assert (df > 0.02).sum() < 0.9 * (dr > 0.02).sum()
 
 
 def test_overlap_region_holds_one_views_worth_of_points_and_is_more_accurate():

@@ -9,8 +9,8 @@ import open3d.core as o3c
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.geometry import se3
 
-TRUNC_VOXELS = 4.0  # truncation distance in voxels (4 cm at 1 cm voxels)
-BLOCK_RESOLUTION = 8  # voxels per block edge
+TRUNC_VOXELS = 8.0  # truncation distance in voxels (Open3D default trunc_voxel_multiplier: 8 cm at 1 cm voxels)
+BLOCK_RESOLUTION = 16  # voxels per block edge (Open3D default)
 WEIGHT_THRESHOLD = 1.0  # keep surfaces observed by at least one view (per-frame grid: no temporal weight)
 
 

@@ -26,6 +26,7 @@ class DepthViews:
     valid: torch.Tensor  # (N,H,W) bool: depth and normal valid
     K: torch.Tensor  # (N,3,3)
     samples: list[torch.Tensor]  # per camera, flat pixel indices sampled as sources
+    sigma_scale: float = 1.0  # noise of the (smoothed) points relative to raw depth noise
 
 
 @dataclass
@@ -48,19 +49,24 @@ def depth_sigma(z: torch.Tensor, s0: float, s2: float) -> torch.Tensor:
     return s0 + s2 * (z - 0.4).clamp(min=0) ** 2
 
 
-def _normals(D: torch.Tensor, P: torch.Tensor, r: int, max_edge: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Normals (B,H,W,3) facing the camera, from a (2r+1)^2 box-smoothed point map, and their validity.
+def _box(x: torch.Tensor, k: int, r: int) -> torch.Tensor:
+    """Separable k x k box mean (zero padding counted as zero; callers divide by the pooled mask)."""
+    return F.avg_pool2d(F.avg_pool2d(x, (1, k), 1, (0, r), count_include_pad=True), (k, 1), 1, (r, 0), count_include_pad=True)
+
+
+def _normals(D: torch.Tensor, P: torch.Tensor, r: int, max_edge: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Normals (B,H,W,3) facing the camera, from a (2r+1)^2 box-smoothed point map, their validity, and that map.
 
     Kinect noise at 3 m (~1.4 cm) swamps 1-pixel differences, so the normal is taken over a patch; pixels on
     holes or depth edges (depth range in the patch > max_edge * z) get none.
     """
     k = 2 * r + 1
     m = (D > 0).float()[:, None]
-    cnt = F.avg_pool2d(m, k, 1, r, count_include_pad=False)
-    S = F.avg_pool2d(P.permute(0, 3, 1, 2) * m, k, 1, r, count_include_pad=False) / cnt.clamp(min=1e-6)
+    cnt = _box(m, k, r)
+    S = _box(P.permute(0, 3, 1, 2) * m, k, r) / cnt.clamp(min=1e-6)
     big = torch.where(D > 0, D, torch.full_like(D, 1e3))[:, None]
-    zmax = F.max_pool2d(D[:, None], k, 1, r)
-    zmin = -F.max_pool2d(-big, k, 1, r)
+    zmax = F.max_pool2d(F.max_pool2d(D[:, None], (1, k), 1, (0, r)), (k, 1), 1, (r, 0))
+    zmin = -F.max_pool2d(F.max_pool2d(-big, (1, k), 1, (0, r)), (k, 1), 1, (r, 0))
     ok = (D > 0) & (cnt[:, 0] > 0.9) & ((zmax - zmin)[:, 0] < max_edge * D.clamp(min=1e-6))
     S = S.permute(0, 2, 3, 1)
     n = torch.zeros_like(P)
@@ -72,16 +78,21 @@ def _normals(D: torch.Tensor, P: torch.Tensor, r: int, max_edge: float) -> tuple
     n[:, r:-r, r:-r] = c
     valid = torch.zeros_like(ok)
     valid[:, r:-r, r:-r] = ok[:, r:-r, r:-r]
-    return torch.where(valid[..., None], n, torch.zeros_like(n)), valid
+    return torch.where(valid[..., None], n, torch.zeros_like(n)), valid, S
 
 
 def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.random.Generator, max_edge: float = 0.05, device: str = "cpu",
-            normal_radius: int = 3) -> DepthViews:
+            normal_radius: int = 3, smooth: bool = True, smooth_sigma: float = 0.3) -> DepthViews:
     """Back-project all cameras of one frame, estimate normals, and draw `samples` valid source pixels per camera."""
     D = torch.as_tensor(np.stack(depths), dtype=torch.float32, device=device)
     Kt = torch.as_tensor(K, dtype=torch.float32, device=device)
     P = backproject(D, Kt)
-    normals, valid = _normals(D, P, normal_radius, max_edge)
+    normals, valid, S = _normals(D, P, normal_radius, max_edge)
+    if smooth:
+        # The patch mean of back-projected points lies on the surface wherever it is planar (a convex
+        # combination of coplanar points) and carries 1/(2r+1) of the per-pixel noise: both ends of the
+        # point-to-plane residual use it (edges are already excluded by the validity test).
+        P = torch.where(valid[..., None], S, P)
     picks = []
     for c in range(len(depths)):
         idx = torch.nonzero(valid[c].reshape(-1)).squeeze(1)
@@ -89,7 +100,7 @@ def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.rando
             sel = torch.as_tensor(rng.choice(len(idx), samples, replace=False), device=idx.device)
             idx = idx[sel]
         picks.append(idx)
-    return DepthViews(P, normals, valid, Kt, picks)
+    return DepthViews(P, normals, valid, Kt, picks, smooth_sigma if smooth else 1.0)
 
 
 def _project_pairs(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]]):
@@ -131,17 +142,21 @@ def _project_pairs(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]
 
 
 def associate(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], max_dist: float, s0: float, s2: float,
-              min_cos: float = 0.7) -> Associations:
+              min_cos: float = 0.7, gate_sigmas: float = 3.0) -> Associations:
     """Projective association for ordered pairs (i -> j) at poses T (N,4,4) (T_ref_cam)."""
     if not pairs or not any(len(s) for s in views.samples):
         z3 = np.zeros((0, 3))
         return Associations(np.zeros(0, int), np.zeros(0, int), z3, z3, z3, np.zeros(0))
     I, J, p, pnj, pj, q, n, ok = _project_pairs(views, T, pairs)
-    ok = ok & ((pj - q).norm(dim=-1) < max_dist) & ((pnj * n).sum(-1) > min_cos)
+    sig_all = views.sigma_scale * torch.sqrt(depth_sigma(p[..., 2], s0, s2) ** 2 + depth_sigma(q[..., 2], s0, s2) ** 2)
+    # The gate never cuts into the noise (3 sigma): a gate narrower than the noise keeps only the samples
+    # that happen to agree with the current poses and so anchors the solution where it started.
+    gate = torch.clamp(gate_sigmas * sig_all, min=max_dist)
+    ok = ok & ((pj - q).norm(dim=-1) < gate) & ((pnj * n).sum(-1) > min_cos)
     sel = torch.nonzero(ok)
     a, b = sel[:, 0], sel[:, 1]
     pp, qq = p[a, b], q[a, b]
-    sig = torch.sqrt(depth_sigma(pp[:, 2], s0, s2) ** 2 + depth_sigma(qq[:, 2], s0, s2) ** 2)
+    sig = sig_all[a, b]
     f = lambda x: x.double().cpu().numpy()
     return Associations(I[a].cpu().numpy(), J[a].cpu().numpy(), f(pp), f(qq), f(n[a, b]), f(sig))
 

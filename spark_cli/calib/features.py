@@ -73,14 +73,28 @@ def match(a: Keypoints, b: Keypoints, ratio: float = 0.95) -> np.ndarray:
     """
     if len(a.desc) < 2 or len(b.desc) < 2:
         return np.zeros((0, 2), dtype=int)
-    norm = cv2.NORM_L2 if a.desc.dtype == np.float32 else cv2.NORM_HAMMING
-    bf = cv2.BFMatcher(norm)
+    if a.desc.dtype != np.float32:  # binary (ORB): Hamming brute force
+        bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+        out = []
+        for q, t, flip in ((a, b, False), (b, a, True)):
+            for m in bf.knnMatch(q.desc, t.desc, k=2):
+                if len(m) == 2 and m[0].distance < ratio * m[1].distance:
+                    out.append((m[0].trainIdx, m[0].queryIdx) if flip else (m[0].queryIdx, m[0].trainIdx))
+        return np.unique(np.array(out, dtype=int).reshape(-1, 2), axis=0)
+    # SIFT: one distance matrix serves both directions.
+    A, B = a.desc.astype(np.float32), b.desc.astype(np.float32)
+    D2 = np.maximum((A**2).sum(1)[:, None] + (B**2).sum(1)[None] - 2 * A @ B.T, 0)
     out = []
-    for q, t, flip in ((a, b, False), (b, a, True)):
-        for m in bf.knnMatch(q.desc, t.desc, k=2):
-            if len(m) == 2 and m[0].distance < ratio * m[1].distance:
-                out.append((m[0].trainIdx, m[0].queryIdx) if flip else (m[0].queryIdx, m[0].trainIdx))
-    return np.unique(np.array(out, dtype=int).reshape(-1, 2), axis=0)
+    for M, flip in ((D2, False), (D2.T, True)):
+        two = np.argpartition(M, 1, axis=1)[:, :2]
+        d = np.take_along_axis(M, two, 1)
+        o = np.argsort(d, axis=1)
+        best = np.take_along_axis(two, o, 1)[:, 0]
+        d = np.sort(d, axis=1)
+        keep = np.sqrt(d[:, 0]) < ratio * np.sqrt(d[:, 1])
+        q = np.nonzero(keep)[0]
+        out.append(np.stack([best[q], q], 1) if flip else np.stack([q, best[q]], 1))
+    return np.unique(np.concatenate(out).astype(int).reshape(-1, 2), axis=0)
 
 
 def match_pair(a: Keypoints, b: Keypoints, i: int, j: int, ratio: float = 0.8) -> PairMatches:

@@ -20,9 +20,11 @@ from spark_cli.commands.common import config_option, make_config
 @click.option("--perturb", default=None, help="Disturb rig.yaml extrinsics by exactly ANGLE,DISTANCE, e.g. 5deg,10cm (gt/ stays exact).")
 @click.option("--bump", multiple=True, help="CAM@FRAME:ANGLE,DISTANCE, e.g. 3@40:2deg,5cm: camera 3 moves at frame 40 (repeatable).")
 @click.option("--color-format", "color_format", default=None, help="png | jpg")
+@click.option("--jpeg-quality", "jpeg_quality", type=int, default=None, help="1-100 (with --color-format jpg).")
+@click.option("--png-compression", "png_compression", type=int, default=None, help="zlib level 0-9 of the PNGs (speed vs size).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
 @config_option
-def command(out, scene, cams, frames, width, height, fps, noise, seed, perturb, bump, color_format, overwrite, config_path):
+def command(out, scene, cams, frames, width, height, fps, noise, seed, perturb, bump, color_format, jpeg_quality, png_compression, overwrite, config_path):
     """Render OUT: rig.yaml, <cam>/color, <cam>/depth and gt/ (poses, masks, meshes)."""
     from spark_cli.synth import generate
 
@@ -39,6 +41,8 @@ def command(out, scene, cams, frames, width, height, fps, noise, seed, perturb, 
         synth__perturb=perturb,
         synth__bump=";".join(bump) if bump else None,
         synth__color_format=color_format,
+        synth__jpeg_quality=jpeg_quality,
+        synth__png_compression=png_compression,
     )
     path = generate(Path(out), cfg.synth, progress=True, overwrite=overwrite)
     click.echo(f"wrote {path} ({cfg.synth.cams} cameras x {cfg.synth.frames} frames, {cfg.synth.scene}, noise {cfg.synth.noise})")

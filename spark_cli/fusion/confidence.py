@@ -20,6 +20,7 @@ neighbour in its 3x3 window is a discontinuity (C = 0): holes in Kinect depth si
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from spark_cli.config import FuseConfig
 
@@ -30,26 +31,18 @@ def sigma_z(z: torch.Tensor, cfg: FuseConfig) -> torch.Tensor:
 
 
 def box3(x: torch.Tensor) -> torch.Tensor:
-    """3x3 box sum over the last two axes, zero outside the image (slices: faster than avg_pool2d on CPU)."""
-    y = x.clone()
-    y[..., :, 1:] += x[..., :, :-1]
-    y[..., :, :-1] += x[..., :, 1:]
-    z = y.clone()
-    z[..., 1:, :] += y[..., :-1, :]
-    z[..., :-1, :] += y[..., 1:, :]
-    return z
+    """3x3 box sum over the last two axes, zero outside the image (x: (N,H,W)). Written as shifted sums of a
+    padded copy, without in-place updates, so that torch.compile fuses it into one loop."""
+    p = F.pad(x, (1, 1, 1, 1))
+    h = p[..., :, :-2] + p[..., :, 1:-1] + p[..., :, 2:]
+    return h[..., :-2, :] + h[..., 1:-1, :] + h[..., 2:, :]
 
 
 def central_diff(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """d/du and d/dv per pixel (central differences, one-sided at the image border)."""
-    gx = torch.empty_like(x)
-    gx[..., :, 1:-1] = (x[..., :, 2:] - x[..., :, :-2]) * 0.5
-    gx[..., :, :1] = x[..., :, 1:2] - x[..., :, :1]
-    gx[..., :, -1:] = x[..., :, -1:] - x[..., :, -2:-1]
-    gy = torch.empty_like(x)
-    gy[..., 1:-1, :] = (x[..., 2:, :] - x[..., :-2, :]) * 0.5
-    gy[..., :1, :] = x[..., 1:2, :] - x[..., :1, :]
-    gy[..., -1:, :] = x[..., -1:, :] - x[..., -2:-1, :]
+    """d/du and d/dv per pixel of (N,H,W): central differences, the border replicated."""
+    p = F.pad(x[:, None], (1, 1, 1, 1), mode="replicate")[:, 0]
+    gx = (p[..., 1:-1, 2:] - p[..., 1:-1, :-2]) * 0.5
+    gy = (p[..., 2:, 1:-1] - p[..., :-2, 1:-1]) * 0.5
     return gx, gy
 
 
@@ -61,7 +54,7 @@ def depth_statistics(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, cf
     valid = depth > 0
     m = valid.to(depth.dtype)
     n = box3(m)
-    hole = n < box3(torch.ones_like(m[:1]))  # some 3x3 neighbour inside the image has no depth
+    hole = n < box3(torch.ones_like(m))  # some 3x3 neighbour inside the image has no depth
     mean = box3(depth) / n.clamp(min=1.0)
     r = (depth - mean) * m
     s = torch.sqrt(box3(r * r) / n.clamp(min=1.0))

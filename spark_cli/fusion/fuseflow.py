@@ -231,6 +231,7 @@ class FuseFlow:
         gp = lambda x: torch.stack([x[c].reshape(-1).take(sel) for c in range(3)], 1)  # noqa: E731
         ci = g(Cs)
         wsum = ci + g(acc["w"])
+        # Eq. 16: sum_j w_j P_j with P_j = rho_j p + (1 - rho_j) c_j, accumulated as p * sum(w rho) + sum(w (1-rho) c).
         p = (gp(Pc) * (ci + g(acc["wr"]))[:, None] + gp(S_c)) / wsum[:, None]
         rgb_s = to_tiles(rgbp, t).transpose(0, 1)  # uint8: a quarter of the memory traffic of float
         col = (gp(rgb_s).to(torch.float32) * ci[:, None] + gp(S_rgb)) / wsum[:, None]
@@ -281,8 +282,8 @@ def associate(P, src_depth, A, b, wh, offset, centre, D_tab, tol_tab, key_tab, c
     source frame -> pixel-homogeneous target coordinates, wh (r,2) target width/height, offset (r,) start of the
     target camera in the flat tables, centre (r,3) target centre in the source frame; tables flat (N*Hp*Wp,).
     Returns per source pixel: agree, free (0/1), w = C_j V_j, w * rho, w^2, w (1 - rho) centre (3,r,TT),
-    w * colour (3,r,TT), and the agreeing target's ownership key (0 if none). rho = D_j / z_j puts j's
-    observation on j's ray through the point, at the depth j measured.
+    w * colour (3,r,TT), and the agreeing target's ownership key (0 if none). rho = d / z puts j's observation
+    on j's ray through the point at the depth d that j measured: P_j = c_j + rho (p - c_j).
     """
     X = [A[:, c, 0:1] * P[0] + A[:, c, 1:2] * P[1] + A[:, c, 2:3] * P[2] + b[:, c : c + 1] for c in range(3)]
     z = X[2]
@@ -295,7 +296,7 @@ def associate(P, src_depth, A, b, wh, offset, centre, D_tab, tol_tab, key_tab, c
     _, agree, free = classify(z, d, tol_tab.take(idx), ok)
     kj = key_tab.take(idx) * agree
     w = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j (Eq. 15 numerator)
-    wr = w * d / z.clamp(min=1e-6)
+    wr = w * d * inv.clamp(min=0.0, max=1e6)
     sc = (w - wr)[None] * centre.T[:, :, None]
     rgb = torch.stack([col_tab[c].take(idx) for c in range(3)]).to(torch.float32) * w[None]
     return agree.to(torch.float32), free.to(torch.float32), w, wr, w * w, sc, rgb, kj

@@ -162,8 +162,10 @@ def evaluate_rig(
         needs_gt.append("extrinsic rotation/translation error needs gt/poses.npz")
     if surf is None:
         needs_gt.append("accuracy, completeness and outlier rate need gt/scene.ply (and gt/poses.npz for visibility)")
-        needs_gt.append(f"E_temp static points: no gt dynamic meshes, so points moving more than {ec.temp_radius * 1000:.0f} mm count as dynamic")
+        needs_gt.append(f"E_temp without gt/dynamic/ meshes: points that moved more than {ec.temp_radius * 1000:.0f} mm between frames count as dynamic")
     frame_ids = list(reader.indices)
+    if len(frame_ids) < 2:
+        notes.append("E_temp and stability need at least 2 frames")
     if gt_poses is not None and max(frame_ids) >= len(gt_poses):
         raise SparkError(f"gt/poses.npz has {len(gt_poses)} frames, the rig has more", gt.dir / "poses.npz")
 

@@ -178,7 +178,7 @@ def _boxes(mesh) -> list[np.ndarray]:
     return out
 
 
-def _cast_dynamic(caster: MeshRaycaster, mesh, rays: torch.Tensor, poses: np.ndarray, K: np.ndarray) -> Hits:
+def _cast_dynamic(caster: MeshRaycaster, mesh, rays: torch.Tensor, poses: np.ndarray, K: np.ndarray, static_depth: torch.Tensor) -> Hits:
     """Cast only the rays inside each camera's image rectangles of the dynamic objects' bounding boxes.
 
     Rays outside miss the dynamic mesh anyway; rectangles may overlap (same rays, same answers).
@@ -201,7 +201,10 @@ def _cast_dynamic(caster: MeshRaycaster, mesh, rays: torch.Tensor, poses: np.nda
     z = torch.zeros((B, H, W))
     full = Hits(z, torch.zeros((B, H, W, 3), dtype=torch.uint8), z.clone(), torch.zeros((B, H, W), dtype=torch.bool))
     if rects:
-        h = caster.cast(torch.cat([rays[i, v0:v1, u0:u1].reshape(-1, 6) for i, v0, v1, u0, u1 in rects]))
+        h = caster.cast(
+            torch.cat([rays[i, v0:v1, u0:u1].reshape(-1, 6) for i, v0, v1, u0, u1 in rects]),
+            in_front_of=torch.cat([static_depth[i, v0:v1, u0:u1].reshape(-1) for i, v0, v1, u0, u1 in rects]),
+        )
         k = 0
         for i, v0, v1, u0, u1 in rects:
             n, shp = (v1 - v0) * (u1 - u0), (v1 - v0, u1 - u0)
@@ -277,7 +280,7 @@ def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> P
                         color_bytes.pop(i, None)
                 if dynamic_scene:
                     _, dyn_mesh = build_scene(cfg.scene, cfg.seed, t / cfg.fps)
-                    frame, mask = composite(cache, _cast_dynamic(MeshRaycaster(dyn_mesh, cfg.seed), dyn_mesh, rays, Pt, K))
+                    frame, mask = composite(cache, _cast_dynamic(MeshRaycaster(dyn_mesh, cfg.seed), dyn_mesh, rays, Pt, K, cache.depth))
                 else:
                     frame, mask = cache, torch.zeros(shape, dtype=torch.bool)
                 gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, 30, t]).generate_state(1, np.uint64)[0] >> 1))

@@ -54,7 +54,9 @@ class MeshRaycaster:
         self.tex = torch.from_numpy(mesh.tex.astype(np.float32))
         self.obj = torch.from_numpy(mesh.obj.astype(np.int64))
 
-    def cast(self, rays: torch.Tensor, with_color: bool = True) -> Hits:
+    def cast(self, rays: torch.Tensor, with_color: bool = True, in_front_of: torch.Tensor | None = None) -> Hits:
+        """Render rays (...,6). in_front_of: depths (...) of another render; only hits nearer than it get color
+        (what compositing will show), which keeps shading the dynamic objects cheap."""
         shape = rays.shape[:-1]
         if not self.mesh.n_faces:
             z = torch.zeros(shape, dtype=torch.float32)
@@ -67,14 +69,25 @@ class MeshRaycaster:
         d = rays[..., 3:]
         cos = ((normals * d).sum(-1).abs() / d.norm(dim=-1)).where(hit, torch.zeros_like(t))
         color = torch.zeros(shape + (3,), dtype=torch.uint8)
-        if with_color and bool(hit.any()):
-            prim = torch.from_numpy(ans["primitive_ids"].numpy().astype(np.int64))[hit]
-            uv = torch.from_numpy(ans["primitive_uvs"].numpy())[hit]
-            tri = self.tri[prim]
-            # Barycentric interpolation (Embree convention: p = (1-u-v) v0 + u v1 + v v2).
-            tex = (1 - uv[:, :1] - uv[:, 1:]) * self.tex[tri[:, 0]] + uv[:, :1] * self.tex[tri[:, 1]] + uv[:, 1:] * self.tex[tri[:, 2]]
-            color[hit] = surface_color(tex, self.obj[prim], normals[hit], self.seed)
+        if not with_color or not bool(hit.any()):
+            return Hits(depth, color, cos, hit)
+        prim = torch.from_numpy(ans["primitive_ids"].numpy().astype(np.int64))
+        uv = torch.from_numpy(ans["primitive_uvs"].numpy())
+        if in_front_of is not None:
+            vis = hit & ((in_front_of <= 0) | (depth < in_front_of))
+            color[vis] = self._shade(prim[vis], uv[vis], normals[vis])
+        else:
+            # Shade every ray (misses use triangle 0, then go black): cheaper than gathering the hits.
+            prim = torch.where(hit, prim, torch.zeros_like(prim))
+            rgb = self._shade(prim.reshape(-1), uv.reshape(-1, 2), normals.reshape(-1, 3)).reshape(shape + (3,))
+            color = torch.where(hit[..., None], rgb, color)
         return Hits(depth, color, cos, hit)
+
+    def _shade(self, prim: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+        tri = self.tri[prim]
+        # Barycentric interpolation (Embree convention: p = (1-u-v) v0 + u v1 + v v2).
+        tex = (1 - uv[:, :1] - uv[:, 1:]) * self.tex[tri[:, 0]] + uv[:, :1] * self.tex[tri[:, 1]] + uv[:, 1:] * self.tex[tri[:, 2]]
+        return surface_color(tex, self.obj[prim], normals, self.seed)
 
 
 def composite(static: Hits, dynamic: Hits) -> tuple[Hits, torch.Tensor]:

@@ -1,8 +1,9 @@
 """Procedural, feature-rich surface color as a function of the texture-space hit point (torch, vectorized).
 
 Every camera that sees a surface point computes the same color for it, so keypoints match across views.
-A smooth sinusoid gives too few SIFT matches between views 45 deg apart; what works is multi-octave value noise
-(blobs at 2-30 cm scales) plus a thresholded octave that adds sharp-edged spots (corners, high contrast).
+A smooth sinusoid gives too few SIFT matches between views 45 deg apart, and so does smooth fractal noise (~100
+inliers here); what works is layered sharp-edged spots at five scales (2-33 cm): 270-900 RANSAC inliers per
+neighbour pair of an 8-camera VGA ring (tests/test_synth_texture.py).
 Shading is Lambertian from the face normal with a fixed light direction: view-independent, like the albedo.
 """
 
@@ -16,7 +17,9 @@ import torch.nn.functional as F
 
 LIGHT = (0.35, 0.55, 0.76)  # direction towards the light (world, z up), normalized below
 AMBIENT = 0.35
-OCTAVES = (3.0, 6.0, 12.0, 24.0, 48.0)  # value-noise frequencies, cycles per metre
+OCTAVES = (3.0, 6.0, 12.0, 24.0, 48.0)  # spot-layer frequencies, cycles per metre (33 cm .. 2 cm cells)
+SPOT_THRESHOLD = 0.55  # a layer covers where its noise exceeds this (~40% of the surface)
+SPOT_LEVELS = (0.08, 1.0, 0.3, 0.85, 0.05)  # brightness of each layer's spots (dark/bright alternate)
 _MASK32 = 0xFFFFFFFF
 
 
@@ -72,55 +75,24 @@ def _base_colors(obj: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tens
 
 
 def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int) -> torch.Tensor:
-    """RGB albedo in [0,1] (M,3) at texture-space points tex (M,3) metres on objects obj (M,) int64."""
+    """RGB albedo in [0,1] (M,3) at texture-space points tex (M,3) metres on objects obj (M,) int64.
+
+    A tinted background (2 cycles/m noise mixes the object's two colors) overpainted by layers of sharp-edged
+    spots: layer k is where value noise at OCTAVES[k] cycles/m exceeds SPOT_THRESHOLD, painted with its own
+    brightness. Sharp edges at five scales give SIFT many distinctive blobs and corners from 1.5 to 5 m.
+    """
     tex = tex.to(torch.float32)
     # A random lattice offset per object: every object shows a different part of the noise field.
     uniq, inv = torch.unique(obj, return_inverse=True)
     offs = torch.stack([_hash(uniq, torch.full_like(uniq, k), torch.full_like(uniq, 7), torch.full_like(uniq, seed)) for k in range(3)], -1)
     offs = (offs * GRID)[inv]
-    import os
-    style = os.environ.get("STYLE", "A")
     c1, c2 = (c[inv] for c in _base_colors(uniq, seed))
-    n = torch.zeros(tex.shape[0], dtype=torch.float32, device=tex.device)
-    if style == "orig":
-        amp, total = 1.0, 0.0
-        for k, freq in enumerate(OCTAVES):
-            n += amp * value_noise(tex * freq + offs, seed, k)
-            total += amp
-            amp *= 0.7
-        n = n / total
-        n = torch.clamp((n - 0.5) * 3.0 + 0.5, 0, 1)
-        spots = (value_noise(tex * 9.0 + offs, seed, len(OCTAVES)) > 0.62).to(torch.float32)
-        col = c1 * n[:, None] + c2 * (1 - n[:, None])
-        col = col * (1 - 0.75 * spots[:, None]) + 0.05 * spots[:, None]
-        return col.clamp(0, 1)
-    if style == "layers":
-        m = value_noise(tex * 2.0 + offs, seed, 7)[:, None]
-        col = (c1 * m + c2 * (1 - m)) * float(os.environ.get("BG", "0.6"))
-        octs = [float(x) for x in os.environ.get("OCTS", "3,6,12,24").split(",")]
-        thr = float(os.environ.get("THR", "0.6"))
-        levels = [0.08, 1.0, 0.3, 0.85, 0.05, 0.7]
-        for k, freq in enumerate(octs):
-            spot = (value_noise(tex * freq + offs, seed, k) > thr)[:, None]
-            tint = c1 if k % 2 else c2
-            if os.environ.get("BW"):
-                tint = 0.5 * tint + 0.5
-                levels = [0.05, 1.0, 0.3, 0.95, 0.1, 0.8]
-            col = torch.where(spot, tint * levels[k % len(levels)] + 0.1 * levels[k % len(levels)], col)
-        return col.clamp(0, 1)
-    sharp = float(os.environ.get("SHARP", "6"))
-    decay = float(os.environ.get("DECAY", "0.85"))
-    octs = [float(x) for x in os.environ.get("OCTS", "3,6,12,24,48").split(",")]
-    amp, total = 1.0, 0.0
-    for k, freq in enumerate(octs):
-        n += amp * torch.tanh(sharp * (value_noise(tex * freq + offs, seed, k) - 0.5))
-        total += amp
-        amp *= decay
-    n = (n / total) * 0.5 + 0.5
-    n = torch.clamp((n - 0.5) * float(os.environ.get("STRETCH", "1.5")) + 0.5, 0, 1)
-    m = value_noise(tex * 2.0 + offs, seed, 7)[:, None]
-    base = c1 * m + c2 * (1 - m)
-    col = base * (0.15 + 0.85 * n[:, None])
+    m = value_noise(tex * 2.0 + offs, seed, len(OCTAVES))[:, None]
+    col = (c1 * m + c2 * (1 - m)) * 0.6
+    for k, freq in enumerate(OCTAVES):
+        spot = (value_noise(tex * freq + offs, seed, k) > SPOT_THRESHOLD)[:, None]
+        level = SPOT_LEVELS[k % len(SPOT_LEVELS)]
+        col = torch.where(spot, (c1 if k % 2 else c2) * level + 0.1 * level, col)
     return col.clamp(0, 1)
 
 
