@@ -115,6 +115,7 @@ class CalibConfig:
     max_sigma_t: float = 0.02  # metres, same for translation
     # online (Eq. 7)
     online_samples: int = 600  # source pixels per camera and frame
+    online_downsample: int = 0  # per-frame depth taken every f-th pixel (0 = auto: about 320 px wide; VGA -> 2, 4x less work)
     online_iters: int = 2  # re-association rounds per frame
     online_dist: float = 0.02  # metres, association gate per frame
     temp_window: float = 30.0  # frames: information of the past decays with factor 1 - 1/window

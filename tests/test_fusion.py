@@ -115,3 +115,19 @@ def test_cuda_matches_cpu(synth_rig):
     a = FuseFlow(FuseConfig(), reader.cameras, "cpu").fuse_frame(frame, poses)
     b = FuseFlow(FuseConfig(), reader.cameras, "cuda").fuse_frame(frame, poses)
     assert abs(len(a) - len(b)) < 0.001 * len(a)
+
+
+@pytest.mark.slow
+def test_compiled_kernels_match_eager():
+    """fuse.compile runs the same math through torch.compile (C++ codegen on CPU): same points."""
+    poses = two_cameras_on_wall(30.0, 1.5)
+    cams = [camera("a", poses[0]), camera("b", poses[1])]
+    depths = [apply_noise(plane_depth(T, np.array([1.0, 0.0, 0.0]), 0.0, c.intrinsics.K), "kinect", 20 + i, flying=0.0) for i, (T, c) in enumerate(zip(poses, cams))]
+    frame = frame_of(cams, depths)
+    a = FuseFlow(FuseConfig(), cams, "cpu").fuse_frame(frame, poses)
+    try:
+        b = FuseFlow(FuseConfig(compile=True), cams, "cpu").fuse_frame(frame, poses)
+    except Exception as e:  # no C++ toolchain: torch.compile cannot build CPU kernels here
+        pytest.skip(f"torch.compile unavailable: {type(e).__name__}")
+    assert len(a) == len(b) and np.array_equal(a.views, b.views)
+    assert np.abs(a.points - b.points).max() < 1e-5 and np.abs(a.confidence - b.confidence).max() < 1e-5

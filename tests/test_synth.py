@@ -247,3 +247,14 @@ def test_cli_writes_rig_and_refuses_overwrite(tmp_path, capsys):
     assert e.value.code == 2 and "--overwrite" in capsys.readouterr().err
     main(argv + ["--overwrite"])
     assert cv2.imread(str(out / "cam01" / "depth" / "000001.png"), cv2.IMREAD_UNCHANGED).dtype == np.uint16
+
+
+def test_config_file_with_several_bumps(tmp_path):
+    cfg_file = tmp_path / "synth.yaml"
+    cfg_file.write_text("synth:\n  cams: 3\n  frames: 3\n  width: 64\n  height: 48\n  noise: none\n  bump: '1@1:1deg,1cm; 0@2:2deg,3cm'\n")
+    out = tmp_path / "r"
+    main(["synth", str(out), "--config", str(cfg_file)])
+    P = GroundTruth(out).poses()
+    assert P.shape == (3, 3, 4, 4)
+    assert se3.pose_error(P[1, 1], P[0, 1])[0] == pytest.approx(1.0) and se3.pose_error(P[2, 0], P[1, 0])[1] == pytest.approx(0.03)
+    assert np.array_equal(P[:, 2], np.repeat(P[:1, 2], 3, axis=0))

@@ -64,10 +64,17 @@ def _normals(D: torch.Tensor, P: torch.Tensor, r: int, max_edge: float) -> tuple
     m = (D > 0).float()[:, None]
     cnt = _box(m, k, r)
     S = _box(P.permute(0, 3, 1, 2) * m, k, r) / cnt.clamp(min=1e-6)
-    big = torch.where(D > 0, D, torch.full_like(D, 1e3))[:, None]
-    zmax = F.max_pool2d(F.max_pool2d(D[:, None], (1, k), 1, (0, r)), (k, 1), 1, (r, 0))
-    zmin = -F.max_pool2d(F.max_pool2d(-big, (1, k), 1, (0, r)), (k, 1), 1, (r, 0))
-    ok = (D > 0) & (cnt[:, 0] > 0.9) & ((zmax - zmin)[:, 0] < max_edge * D.clamp(min=1e-6))
+    # Depth edges: the largest jump between adjacent pixels anywhere in the patch, relative to depth (a slanted
+    # floor has many small steps and passes; an occlusion boundary or a flying pixel has one big one).
+    jump = torch.zeros_like(D)
+    jx = (D[:, :, 1:] - D[:, :, :-1]).abs()
+    jy = (D[:, 1:, :] - D[:, :-1, :]).abs()
+    jump[:, :, 1:] = torch.maximum(jump[:, :, 1:], jx)
+    jump[:, :, :-1] = torch.maximum(jump[:, :, :-1], jx)
+    jump[:, 1:, :] = torch.maximum(jump[:, 1:, :], jy)
+    jump[:, :-1, :] = torch.maximum(jump[:, :-1, :], jy)
+    jmax = F.max_pool2d(F.max_pool2d(jump[:, None], (1, k), 1, (0, r)), (k, 1), 1, (r, 0))[:, 0]
+    ok = (D > 0) & (cnt[:, 0] > 0.9) & (jmax < max_edge * D.clamp(min=1e-6))
     S = S.permute(0, 2, 3, 1)
     n = torch.zeros_like(P)
     dx = S[:, r:-r, 2 * r :] - S[:, r:-r, : -2 * r]

@@ -85,13 +85,14 @@ def match(a: Keypoints, b: Keypoints, ratio: float = 0.95) -> np.ndarray:
     A, B = a.desc.astype(np.float32), b.desc.astype(np.float32)
     D2 = np.maximum((A**2).sum(1)[:, None] + (B**2).sum(1)[None] - 2 * A @ B.T, 0)
     out = []
-    for M, flip in ((D2, False), (D2.T, True)):
-        two = np.argpartition(M, 1, axis=1)[:, :2]
-        d = np.take_along_axis(M, two, 1)
-        o = np.argsort(d, axis=1)
-        best = np.take_along_axis(two, o, 1)[:, 0]
-        d = np.sort(d, axis=1)
-        keep = np.sqrt(d[:, 0]) < ratio * np.sqrt(d[:, 1])
+    for M, flip in ((D2, False), (np.ascontiguousarray(D2.T), True)):
+        rows = np.arange(len(M))
+        best = M.argmin(1)
+        d1 = M[rows, best].copy()
+        M[rows, best] = np.inf  # second nearest: mask the best (M is a scratch copy)
+        d2 = M.min(1)
+        M[rows, best] = d1
+        keep = np.sqrt(d1) < ratio * np.sqrt(d2)
         q = np.nonzero(keep)[0]
         out.append(np.stack([best[q], q], 1) if flip else np.stack([q, best[q]], 1))
     return np.unique(np.concatenate(out).astype(int).reshape(-1, 2), axis=0)

@@ -23,6 +23,15 @@ from spark_cli.geometry import se3
 from spark_cli.rig.reader import Frame
 
 
+def downsample(depths: list[np.ndarray], K: np.ndarray, f: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """Every f-th pixel of each depth map (raw values: block means would mix depths across edges), intrinsics to match."""
+    if f <= 1:
+        return depths, K
+    K2 = K.copy()
+    K2[:, :2, :] /= f  # pixel j of the strided map is pixel f*j of the original
+    return [np.ascontiguousarray(d[::f, ::f]) for d in depths], K2
+
+
 class OnlineCalibrator:
     def __init__(self, T: np.ndarray, active: list[int], ref: int, prior_poses: np.ndarray, prior_covs: list, H0: np.ndarray,
                  cfg: CalibConfig, variant: str, use_features: bool, cam_ids: list[str]):
@@ -79,8 +88,9 @@ class OnlineCalibrator:
         cfg = self.cfg
         if self.variant == "prior":
             return self.T.copy()
-        K = frame.K
-        views = dense.prepare(frame.depth, K, cfg.online_samples, self.rng)
+        f = cfg.online_downsample or max(1, frame.depth[0].shape[1] // 320)
+        depths, K = downsample(frame.depth, frame.K, f)
+        views = dense.prepare(depths, K, cfg.online_samples, self.rng)
         t = frame.index
         sc = self.scores(views)
         moved = []
@@ -126,11 +136,10 @@ class OnlineCalibrator:
                                     "detail": f"camera {self.ids[k]} settled at frame {t} ({t - self.settling[k]} frames after it moved)"})
                 del self.settling[k]
                 self.baseline.pop(k, None)
-        # Baselines follow slow changes (scene content), measured after the solve.
-        after = self.scores(views)
+        # Baselines follow slow changes (scene content); a settling camera starts a fresh one once released.
         for k in self.active:
-            if k in self.settling or not np.isfinite(after[k]):
+            if k in self.settling or k in moved or not np.isfinite(sc[k]):
                 continue
             b = self.baseline.get(k)
-            self.baseline[k] = after[k] if b is None else 0.9 * b + 0.1 * after[k]
+            self.baseline[k] = sc[k] if b is None else 0.9 * b + 0.1 * sc[k]
         return self.T.copy()

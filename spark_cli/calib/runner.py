@@ -9,6 +9,7 @@ poses are estimated; the anchor itself is taken on trust.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -38,11 +39,10 @@ def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig
     if kind == "file":
         if not prior_file:
             raise SparkError("--prior file needs --prior-file FILE (npz/json with 'extrinsic')")
-        matches = P.feature_matches(frames, cams, cfg) if registered else None
-        pr = P.file_prior(prior_file, frames, ref, cams, cfg, matches)
-        if matches:
-            # Keypoint matches consistent with the scaled file poses feed L_geo.
-            _, pr.matches = P.feature_edges(matches, cfg)
+        # RANSAC-inlier keypoint matches (lifted by metric depth) give the scale and feed L_geo.
+        inl = P.feature_edges(P.feature_matches(frames, cams, cfg), cfg)[1] if registered else None
+        pr = P.file_prior(prior_file, frames, ref, cams, cfg, inl)
+        pr.matches = inl or []
         return pr
     if kind == "geometric":
         pr = P.from_edges(n, ref, P.geometric_edges(frames[0], cams, ordered_pairs_unique(cams), cfg), cams)
@@ -183,3 +183,61 @@ def calibrate(reader: RigReader, cfg: CalibConfig, online: bool = False, variant
         "timing": timing,
     }
     return Extrinsics([ids[k] for k in keep], poses, frames_out, ser, report)
+
+
+def format_report(ex: Extrinsics) -> str:
+    """The report as a table (one row per camera), then events and failures."""
+    rep = ex.report
+    lines = [f"reference {rep['reference']}   world: {rep['world']}   prior: {rep['prior']}   variant: {rep['variant']}"
+             + ("   online" if rep.get("online") else "")]
+    lines += [f"  {n}" for n in rep.get("notes", [])]
+    lines.append(f"{'camera':<10}{'prior':<12}{'residual mm':>12}{'rms mm':>9}{'inliers':>9}{'matches':>9}{'sigma deg':>11}{'sigma mm':>10}")
+    fmt = lambda v, spec: "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+    for cid, r in rep["cameras"].items():
+        lines.append(f"{cid:<10}{r['prior']:<12}{fmt(r['residual_mm'], '12.2f')}{fmt(r['rms_mm'], '9.2f')}{r['inliers']:>9d}{r['matches']:>9d}"
+                     f"{fmt(r['sigma_rot_deg'], '11.3f')}{fmt(r['sigma_t_mm'], '10.2f')}")
+    for e in rep.get("events", []):
+        lines.append(f"event: {e['detail']}")
+    if "reference_check" in rep:
+        rc = rep["reference_check"]
+        lines.append(f"COLMAP reference: {rc.get('summary', '')}")
+        for cid, d in rc.get("cameras", {}).items():
+            lines.append(f"  {cid:<10} rotation {d['rot_deg']:.3f} deg  translation {d['trans_mm']:.1f} mm")
+    t = rep.get("timing", {})
+    if t:
+        lines.append("time: " + ", ".join(f"{k[:-2] if k.endswith('_s') else k} {v:.2f}{'s' if k.endswith('_s') else ''}" for k, v in t.items()))
+    return "\n".join(lines)
+
+
+def calibrate_rig(rig: str | Path, cfg: CalibConfig, cams=None, frames: str | None = None, online: bool = False, prior_file: str | None = None,
+                  reference: str | None = None, out: str | Path | None = None, export_colmap: str | Path | None = None,
+                  export_log: str | Path | None = None, threads: int = 4, progress: bool = True) -> tuple[Extrinsics, Path]:
+    """What `spark calibrate` does: calibrate, optionally check against COLMAP, write the extrinsics and exports.
+
+    Exits with SparkError unless the reference and at least one more camera were calibrated.
+    """
+    from spark_cli.io.colmap import write_colmap_text
+    from spark_cli.io.extrinsics import save_extrinsics
+    from spark_cli.io.trajectory import write_log
+    from spark_cli.rig.reader import parse_frames
+
+    rig = Path(rig)
+    reader = RigReader(rig, cams=cams, frames=parse_frames(frames), threads=threads)
+    ex = calibrate(reader, cfg, online=online, progress=progress, prior_file=prior_file)
+    if len(ex.cam_ids) < 2:
+        raise SparkError(f"only the reference camera could be calibrated; failed: {'; '.join(f'{c}: {r}' for c, r in ex.report['failed'].items())}", rig)
+    if reference:
+        if reference != "colmap":
+            raise SparkError(f"--reference must be 'colmap', got {reference!r}")
+        from spark_cli.calib.colmap_ref import colmap_check
+
+        ex.report["reference_check"] = colmap_check(reader, ex, cfg, progress=progress)
+    out = Path(out) if out else rig / "calib" / "extrinsics.json"
+    save_extrinsics(ex, out)
+    cams_by_id = {c.id: c for c in reader.cameras}
+    if export_colmap:
+        write_colmap_text(export_colmap, [cams_by_id[c] for c in ex.cam_ids], ex.poses)
+    if export_log:
+        # One entry per calibrated camera, in the order of the extrinsics file; ids are those positions.
+        write_log(export_log, ex.poses)
+    return ex, out

@@ -123,13 +123,16 @@ class _Assembler:
 
     def __init__(self, pb: Problem):
         self.pb, self.r, self.rows, self.cols, self.vals, self.n = pb, [], [], [], [], 0
+        self.lut = np.full(len(pb.T0), -1)  # camera -> parameter slot (-1: fixed)
+        for k, s in pb.slot.items():
+            self.lut[k] = s
 
     def add(self, r: np.ndarray, cams: list[tuple[np.ndarray, np.ndarray]]):
         """r (M,d); cams: list of (camera index per residual (M,), Jacobian (M,d,6))."""
         M, d = r.shape
         base = self.n + np.arange(M * d).reshape(M, d)
         for cam, J in cams:
-            slot = np.array([self.pb.slot.get(int(c), -1) for c in cam]) if len(cam) else np.zeros(0, int)
+            slot = self.lut[np.asarray(cam, dtype=int)] if len(cam) else np.zeros(0, int)
             keep = slot >= 0
             if not keep.any():
                 continue

@@ -105,11 +105,11 @@ class FuseFlow:
         self.cam_code = (KEY_CAM - 1 - torch.arange(N, device=dev, dtype=torch.float32)).view(N, 1, 1)
         self.last_stats: dict = {}
         self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
-        self._associate = associate
-        self._confidence = measurement_confidence
+        self._associate, self._prepare, self._finish = associate, prepare, finish
         if cfg.compile:  # fuse each kernel's elementwise ops into one loop (CPU: C++ codegen, ~30 s once)
             self._associate = torch.compile(associate, dynamic=False)
-            self._confidence = torch.compile(measurement_confidence, dynamic=False)
+            self._prepare = torch.compile(prepare, dynamic=False)
+            self._finish = torch.compile(finish, dynamic=True)  # the number of points varies per frame
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N,H,W) float32 and colour (N,3,H,W) uint8 on the device, zero-padded to the largest camera."""
@@ -158,25 +158,13 @@ class FuseFlow:
             return x if padding == (0, 0, 0, 0) else torch.nn.functional.pad(x, padding)
 
         clock = _StageClock(dev, self.profile)
-        # 1. Confidence and gate (Eq. 10, 14).
-        C, slope = self._confidence(D, self.K, cfg)
-        keep = C > cfg.tau
-        if cfg.max_depth > 0:
-            keep &= D <= cfg.max_depth
-        Dg = pad(D * keep)
-        Cg = pad(C * keep)
-        key = (torch.round(Cg * KEY_Q) * KEY_CAM + self.cam_code) * (Dg > 0)  # ownership key, 0 = no point
-        tol = pad(tolerance(D, slope, cfg))
+        # 1-2. Confidence, gate (Eq. 10, 14), look-up tables and tiled back-projection (Eq. 13).
+        Dg, tol, key, Ds, Cs, Ks, Pc, keep = self._prepare(D, self.K, self.cam_code, self.rays_t, cfg, padding, t)
         rgbp = pad(rgb)
         clock("confidence")
         # Target look-up tables, flat over (camera, padded row, column).
         D_tab, tol_tab, key_tab = Dg.reshape(-1), tol.reshape(-1), key.reshape(-1)
         col_tab = rgbp.permute(1, 0, 2, 3).reshape(3, -1)
-        # 2. Source side in tiles (planar: channel, tile, pixel); camera-frame points P = ray * depth (Eq. 13).
-        Ds = to_tiles(Dg[:, None], t)[:, 0]
-        Cs = to_tiles(Cg[:, None], t)[:, 0]
-        Ks = to_tiles(key[:, None], t)[:, 0]
-        Pc = self.rays_t * Ds  # (3, Nt, TT)
         # 3. Neighbour graph and co-visible tiles.
         depth_s = Ds[:, self.centre].view(N, tiles)
         rays_s = self.rays_t[:, :, self.centre].view(3, N, tiles).transpose(0, 1)
@@ -211,8 +199,7 @@ class FuseFlow:
                     pi = torch.cat([pi, pi.new_zeros(chunk - n)])
                 valid_row = torch.arange(len(st), device=dev) < n
                 out = self._associate(
-                    Pc.index_select(1, st), Ds.index_select(0, st) * valid_row[:, None],
-                    A[pi], b[pi], pair_wh[pi], pair_off[pi], c_in_i[pi], D_tab, tol_tab, key_tab, col_tab, self.Wp,
+                    Pc, Ds, st, valid_row, A[pi], b[pi], pair_wh[pi], pair_off[pi], c_in_i[pi], D_tab, tol_tab, key_tab, col_tab, self.Wp
                 )
                 for name, val in zip(("agree", "free", "w", "wr", "ww"), out[:5]):
                     acc[name].index_add_(0, st, val)
@@ -227,16 +214,8 @@ class FuseFlow:
         if cfg.free_space == "drop":
             own &= acc["free"] <= acc["agree"]
         sel = own.reshape(-1).nonzero().squeeze(1)
-        g = lambda x: x.reshape(-1).take(sel)  # noqa: E731
-        gp = lambda x: torch.stack([x[c].reshape(-1).take(sel) for c in range(3)], 1)  # noqa: E731
-        ci = g(Cs)
-        wsum = ci + g(acc["w"])
-        # Eq. 16: sum_j w_j P_j with P_j = rho_j p + (1 - rho_j) c_j, accumulated as p * sum(w rho) + sum(w (1-rho) c).
-        p = (gp(Pc) * (ci + g(acc["wr"]))[:, None] + gp(S_c)) / wsum[:, None]
-        rgb_s = to_tiles(rgbp, t).transpose(0, 1)  # uint8: a quarter of the memory traffic of float
-        col = (gp(rgb_s).to(torch.float32) * ci[:, None] + gp(S_rgb)) / wsum[:, None]
-        conf = (ci * ci + g(acc["ww"])) / wsum
-        views = 1 + g(acc["agree"])
+        rgb_s = to_tiles(rgbp, t).transpose(0, 1)
+        p, col, conf, views = self._finish(sel, Pc, Cs, acc["w"], acc["wr"], acc["ww"], acc["agree"], S_c, S_rgb, rgb_s)
         # Camera -> world: points are camera-major (tiles are), one small matmul per camera.
         counts = own.view(N, -1).sum(1).tolist()
         pw = torch.cat([q @ Tw[i, :3, :3].T + Tw[i, :3, 3] for i, q in enumerate(torch.split(p, counts))]) if len(p) else p
@@ -275,16 +254,59 @@ class _StageClock:
         self.t = now
 
 
-def associate(P, src_depth, A, b, wh, offset, centre, D_tab, tol_tab, key_tab, col_tab, row: int):
+def prepare(D, K, cam_code, rays_t, cfg: FuseConfig, padding: tuple, t: int):
+    """Per-pixel work before the association, for depth D (N,H,W) m: confidence and gate (Eq. 10, 14), the
+    target tables (gated depth, tolerance, ownership key; zero-padded to whole tiles, (N,Hp,Wp)) and the
+    source side in tiles: depth, confidence, key (Nt,TT) and camera-frame points P = ray * depth (3,Nt,TT)."""
+    C, slope = measurement_confidence(D, K, cfg)
+    keep = C > cfg.tau
+    if cfg.max_depth > 0:
+        keep &= D <= cfg.max_depth
+    pad = (lambda x: x) if padding == (0, 0, 0, 0) else (lambda x: torch.nn.functional.pad(x, padding))
+    Dg = pad(D * keep)
+    Cg = pad(C * keep)
+    key = (torch.round(Cg * KEY_Q) * KEY_CAM + cam_code) * (Dg > 0)  # ownership key, 0 = no point
+    tol = pad(tolerance(D, slope, cfg))
+    Ds = to_tiles(Dg[:, None], t)[:, 0]
+    Cs = to_tiles(Cg[:, None], t)[:, 0]
+    Ks = to_tiles(key[:, None], t)[:, 0]
+    return Dg, tol, key, Ds, Cs, Ks, rays_t * Ds, keep
+
+
+def finish(sel, Pc, Cs, S_w, S_wr, S_ww, n_agree, S_c, S_rgb, rgb_s):
+    """Fused attributes of the owner pixels `sel` (flat tile-pixel indices), Eq. 15-16, in the source frame.
+
+    Eq. 16: sum_j w_j P_j with P_j = rho_j p + (1 - rho_j) c_j, accumulated as p sum(w rho) + sum(w (1 - rho) c).
+    Returns points (M,3), colours (M,3) float, confidence (M,) = sum_j w_j C_j / sum_j w_j, views (M,).
+    """
+
+    def g(x):
+        return x.reshape(-1).take(sel)
+
+    def gp(x):
+        return torch.stack([x[c].reshape(-1).take(sel) for c in range(3)], 1)
+
+    ci = g(Cs)
+    wsum = ci + g(S_w)
+    p = (gp(Pc) * (ci + g(S_wr))[:, None] + gp(S_c)) / wsum[:, None]
+    col = (gp(rgb_s).to(torch.float32) * ci[:, None] + gp(S_rgb)) / wsum[:, None]
+    conf = (ci * ci + g(S_ww)) / wsum
+    return p, col, conf, 1 + g(n_agree)
+
+
+def associate(Pc, Ds, tiles, valid_row, A, b, wh, offset, centre, D_tab, tol_tab, key_tab, col_tab, row: int):
     """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
 
-    P (3,r,TT) source points in the source camera frame, src_depth (r,TT) (0 = no point), A (r,3,3) / b (r,3):
+    Pc (3,Nt,TT) source points in their camera frame and Ds (Nt,TT) their depth (0 = no point), of which rows
+    `tiles` (r,) are associated (valid_row (r,): False = padding row); A (r,3,3) / b (r,3):
     source frame -> pixel-homogeneous target coordinates, wh (r,2) target width/height, offset (r,) start of the
     target camera in the flat tables, centre (r,3) target centre in the source frame; tables flat (N*Hp*Wp,).
     Returns per source pixel: agree, free (0/1), w = C_j V_j, w * rho, w^2, w (1 - rho) centre (3,r,TT),
     w * colour (3,r,TT), and the agreeing target's ownership key (0 if none). rho = d / z puts j's observation
     on j's ray through the point at the depth d that j measured: P_j = c_j + rho (p - c_j).
     """
+    P = Pc[:, tiles]
+    src_depth = Ds[tiles] * valid_row[:, None]
     X = [A[:, c, 0:1] * P[0] + A[:, c, 1:2] * P[1] + A[:, c, 2:3] * P[2] + b[:, c : c + 1] for c in range(3)]
     z = X[2]
     inv = 1.0 / z

@@ -258,7 +258,7 @@ def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> P
         if dynamic_scene:
             (gt / "dynamic").mkdir()
 
-        static = MeshRaycaster(static_mesh, cfg.seed)
+        static = MeshRaycaster(static_mesh, cfg.seed, intr.fx)
         cache_pose = np.full((cfg.cams, 4, 4), np.nan)
         shape = (cfg.cams, H, W)
         rays = torch.zeros(shape + (6,))
@@ -280,7 +280,7 @@ def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> P
                         color_bytes.pop(i, None)
                 if dynamic_scene:
                     _, dyn_mesh = build_scene(cfg.scene, cfg.seed, t / cfg.fps)
-                    frame, mask = composite(cache, _cast_dynamic(MeshRaycaster(dyn_mesh, cfg.seed), dyn_mesh, rays, Pt, K, cache.depth))
+                    frame, mask = composite(cache, _cast_dynamic(MeshRaycaster(dyn_mesh, cfg.seed, intr.fx), dyn_mesh, rays, Pt, K, cache.depth))
                 else:
                     frame, mask = cache, torch.zeros(shape, dtype=torch.bool)
                 gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, 30, t]).generate_state(1, np.uint64)[0] >> 1))

@@ -41,9 +41,10 @@ def make_rays(poses: np.ndarray, K: np.ndarray, height: int, width: int) -> torc
 class MeshRaycaster:
     """One mesh in a RaycastingScene plus what shading needs (texture coordinates, object ids)."""
 
-    def __init__(self, mesh: Mesh, seed: int):
+    def __init__(self, mesh: Mesh, seed: int, focal_px: float | None = None):
         self.mesh = mesh
         self.seed = seed
+        self.focal_px = focal_px  # for the texture's level of detail (pixel footprint = range / f)
         self.scene = o3d.t.geometry.RaycastingScene()
         if mesh.n_faces:
             self.scene.add_triangles(
@@ -75,19 +76,27 @@ class MeshRaycaster:
         uv = torch.from_numpy(ans["primitive_uvs"].numpy())
         if in_front_of is not None:
             vis = hit & ((in_front_of <= 0) | (depth < in_front_of))
-            color[vis] = self._shade(prim[vis], uv[vis], normals[vis])
+            color[vis] = self._shade(prim[vis], uv[vis], normals[vis], self._footprint(t, d, cos)[vis])
         else:
             # Shade every ray (misses use triangle 0, then go black): cheaper than gathering the hits.
             prim = torch.where(hit, prim, torch.zeros_like(prim))
-            rgb = self._shade(prim.reshape(-1), uv.reshape(-1, 2), normals.reshape(-1, 3)).reshape(shape + (3,))
+            fp = self._footprint(t, d, cos)
+            rgb = self._shade(prim.reshape(-1), uv.reshape(-1, 2), normals.reshape(-1, 3), None if fp is None else fp.reshape(-1)).reshape(shape + (3,))
             color = torch.where(hit[..., None], rgb, color)
         return Hits(depth, color, cos, hit)
 
-    def _shade(self, prim: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    def _footprint(self, t: torch.Tensor, d: torch.Tensor, cos: torch.Tensor) -> torch.Tensor | None:
+        """Pixel size on the surface (m): range / f, stretched by 1/sqrt(cos) at slant (geometric mean of axes)."""
+        if self.focal_px is None:
+            return None
+        rng = torch.where(torch.isfinite(t), t, torch.zeros_like(t)) * d.norm(dim=-1)
+        return rng / self.focal_px / cos.clamp(min=0.05).sqrt()
+
+    def _shade(self, prim: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, footprint: torch.Tensor | None = None) -> torch.Tensor:
         tri = self.tri[prim]
         # Barycentric interpolation (Embree convention: p = (1-u-v) v0 + u v1 + v v2).
         tex = (1 - uv[:, :1] - uv[:, 1:]) * self.tex[tri[:, 0]] + uv[:, :1] * self.tex[tri[:, 1]] + uv[:, 1:] * self.tex[tri[:, 2]]
-        return surface_color(tex, self.obj[prim], normals, self.seed)
+        return surface_color(tex, self.obj[prim], normals, self.seed, footprint)
 
 
 def composite(static: Hits, dynamic: Hits) -> tuple[Hits, torch.Tensor]:

@@ -133,7 +133,7 @@ def _structured_static(seed: int) -> Mesh:
             yaw = (90 if sx < 0 else -90) + rng.uniform(-20, 20)
             p = Tt[:3, :3] @ np.array([sx * (0.85 + rng.uniform(0, 0.15)), yy, 0]) + Tt[:3, 3]
             parts += _chair(ids, _at(p[0], p[1], yaw_deg=yaw))
-    T2 = _at(-1.5 + j[3], 1.2, yaw_deg=rng.uniform(-15, 15))
+    T2 = _at(-1.9 + 0.3 * j[3], 1.6, yaw_deg=rng.uniform(-10, 10))  # in a corner, outside the camera ring
     parts += _table(ids, T2, size=(0.8, 0.6), height=0.7)
     parts += _tabletop_things(ids, rng, T2, 0.7, half=(0.3, 0.2))
     X, Y = ROOM[0] / 2, ROOM[1] / 2
@@ -188,7 +188,7 @@ def _complex_static(seed: int) -> Mesh:
     for sx in (-0.5, 0.48):
         parts.append(box((sx, -0.15, 0), (sx + 0.02, 0.15, 1.42), sid, sh))
     # A tree: trunk and recursive thin branches.
-    base = np.array([rng.uniform(0.4, 0.9), rng.uniform(-0.6, 0.6), 0.0])
+    base = np.array([rng.uniform(0.2, 0.6), rng.uniform(-0.5, 0.5), 0.0])
     stack = [(base, np.array([0, 0, 1.0]), 0.7, 0.05, 0)]
     tid = ids()
     while stack:
@@ -223,7 +223,7 @@ def _tr(x, y, z) -> np.ndarray:
 def _person(t: float, seed: int) -> Mesh:
     """A walking person: torso, head, arms and legs as primitives driven by a gait cycle (non-rigid as a whole)."""
     rng = np.random.default_rng([seed, 3])
-    y0, x_span, speed = -0.95 + rng.uniform(-0.05, 0.05), 1.6, 0.6  # walks back and forth along x at y0
+    y0, x_span, speed = -0.8 + rng.uniform(-0.03, 0.03), 1.1, 0.6  # back and forth along x at y0, inside the camera ring
     period = 4 * x_span / speed
     s = (t * speed / (2 * x_span) + rng.uniform(0, 1)) % 2.0  # 0..2: forward then back
     x = -x_span + (s if s < 1 else 2 - s) * 2 * x_span
@@ -261,7 +261,7 @@ def _person(t: float, seed: int) -> Mesh:
 def _swinging_arm(t: float, seed: int) -> Mesh:
     """A two-link arm on the small table, swinging at 0.5 Hz with a lagging elbow."""
     ids = _Ids(_DYNAMIC_ID + 100)
-    base = _at(-1.5, 1.2, 0.7, 20.0)
+    base = _at(-1.9, 1.6, 0.7, -45.0)  # on the side table, swinging towards the room
     parts = [cylinder(base[:3, 3], base[:3, 3] + [0, 0, 0.1], 0.08, ids())]
     a = 0.8 * np.sin(2 * np.pi * 0.5 * t)
     b = 0.6 * np.sin(2 * np.pi * 0.5 * t - 0.8)

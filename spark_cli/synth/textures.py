@@ -74,8 +74,11 @@ def _base_colors(obj: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tens
     return cols[0], cols[1]
 
 
-def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int) -> torch.Tensor:
+def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int, footprint: torch.Tensor | None = None) -> torch.Tensor:
     """RGB albedo in [0,1] (M,3) at texture-space points tex (M,3) metres on objects obj (M,) int64.
+
+    footprint: (M,) pixel size on the surface, metres. A layer whose cells span fewer than ~2 pixels fades out
+    (like mip-mapping): one ray per pixel would otherwise alias it into view-dependent noise.
 
     A tinted background (2 cycles/m noise mixes the object's two colors) overpainted by layers of sharp-edged
     spots: layer k is where value noise at OCTAVES[k] cycles/m exceeds SPOT_THRESHOLD, painted with its own
@@ -92,7 +95,12 @@ def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int) -> torch.Tensor:
     for k, freq in enumerate(OCTAVES):
         spot = (value_noise(tex * freq + offs, seed, k) > SPOT_THRESHOLD)[:, None]
         level = SPOT_LEVELS[k % len(SPOT_LEVELS)]
-        col = torch.where(spot, (c1 if k % 2 else c2) * level + 0.1 * level, col)
+        paint = (c1 if k % 2 else c2) * level + 0.1 * level
+        if footprint is None:
+            col = torch.where(spot, paint, col)
+        else:
+            alpha = (2.0 * (0.5 / freq) / footprint - 1.0).clamp(0, 1)[:, None]  # half a cycle: 0.5 px -> 0, 1 px -> 1
+            col = torch.where(spot, col + alpha * (paint - col), col)
     return col.clamp(0, 1)
 
 
@@ -103,7 +111,7 @@ def shade(normals: torch.Tensor) -> torch.Tensor:
     return AMBIENT + (1 - AMBIENT) * (normals @ light).abs()
 
 
-def surface_color(tex: torch.Tensor, obj: torch.Tensor, normals: torch.Tensor, seed: int) -> torch.Tensor:
+def surface_color(tex: torch.Tensor, obj: torch.Tensor, normals: torch.Tensor, seed: int, footprint: torch.Tensor | None = None) -> torch.Tensor:
     """Shaded RGB uint8 (M,3)."""
-    rgb = albedo(tex, obj, seed) * shade(normals.to(torch.float32))[:, None]
+    rgb = albedo(tex, obj, seed, footprint) * shade(normals.to(torch.float32))[:, None]
     return (rgb * 255 + 0.5).clamp(0, 255).to(torch.uint8)

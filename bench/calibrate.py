@@ -1,0 +1,195 @@
+"""Benchmark of `spark calibrate` (GMAC): accuracy, ablation, online jitter, bump recovery, real virtual rigs, speed.
+
+    .venv/bin/python bench/calibrate.py --work /tmp/gmac-bench [--quick] [--skip-real] [--json out.json]
+
+Synthetic rigs (8 cameras, 640x480, Kinect noise; structured / complex / dynamic) are rendered into --work once
+and reused. Errors are relative to the reference camera (cam00), against exact gt/poses.npz:
+  from nothing      --prior features, no initial extrinsics
+  rig 10deg/20cm    --prior rig with every rig.yaml pose disturbed by exactly 10 deg / 20 cm
+  prior / no_geo    ablation (paper Table II): the prior alone, Eq. 8 without L_geo
+  online            per-frame series; jitter = mean frame-to-frame change of each camera (static rig); no_temp = without L_temp
+  bump              camera 3 bumped by 3 deg / 8 cm at frame 5: detection frame and frames until it is under the target
+Real virtual rigs (6 frames chosen by `spark import --cams 6`) are compared with their reference poses and by the
+median cross-view surface gap (1 cm voxels, overlapping points only), ours vs reference.
+Timings are wall-clock on this machine (shared with other jobs while measured: noisy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from spark_cli.calib.runner import calibrate  # noqa: E402
+from spark_cli.config import CalibConfig, SynthConfig  # noqa: E402
+from spark_cli.geometry import se3  # noqa: E402
+from spark_cli.rig.format import load_rig, save_rig  # noqa: E402
+from spark_cli.rig.groundtruth import GroundTruth  # noqa: E402
+from spark_cli.rig.reader import RigReader  # noqa: E402
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def synth(work: Path, name: str, **kw) -> Path:
+    from spark_cli.synth import generate
+
+    out = work / name
+    if not (out / "rig.yaml").is_file():
+        generate(out, SynthConfig(**kw), progress=False, overwrite=True)
+    return out
+
+
+def perturbed_copy(root: Path, rot_deg: float, trans_m: float) -> Path:
+    """The same rig with every rig.yaml pose disturbed by exactly rot_deg / trans_m (images linked, not copied)."""
+    out = root.parent / f"{root.name}-perturbed"
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir()
+    for p in root.iterdir():
+        if p.name != "rig.yaml":
+            (out / p.name).symlink_to(p.resolve())
+    rig = load_rig(root)
+    rng = np.random.default_rng(7)
+    gt = GroundTruth(root).poses(rig.ids)[0]
+    for c, T in zip(rig.cameras, gt):
+        c.T_world_cam = se3.perturb(T, rot_deg, trans_m, rng)
+    save_rig(rig, out)
+    return out
+
+
+def errors(ex, root: Path, frame_pos: int | None = None) -> tuple[float, float]:
+    gt = GroundTruth(root).poses(ex.cam_ids)
+    if ex.series is None:
+        t = 0
+        P = ex.poses
+    else:
+        k = len(ex.frames) - 1 if frame_pos is None else frame_pos
+        t, P = ex.frames[k], ex.series[k]
+    r, d = se3.pose_error(se3.relative_to(P, 0), se3.relative_to(gt[t], 0))
+    return float(r[1:].mean()), float(1000 * d[1:].mean())
+
+
+def run(root: Path, cfg: CalibConfig, **kw):
+    t0 = time.perf_counter()
+    ex = calibrate(RigReader(root, frames=kw.pop("frames", None)), cfg, progress=False, **kw)
+    return ex, time.perf_counter() - t0
+
+
+def jitter(ex, cams=None) -> tuple[float, float]:
+    S = ex.series if cams is None else ex.series[:, cams]
+    r, d = se3.pose_error(S[1:], S[:-1])
+    return float(r.mean()), float(1000 * d.mean())
+
+
+def surface_gap(root: Path, poses: np.ndarray, ids: list[str], voxel: float = 0.01, near: float = 0.05) -> float:
+    """Median distance (mm) from each camera's voxelized points to every other camera's, over overlapping points (< near)."""
+    reader = RigReader(root, color=False)
+    fr = reader[0]
+    col = [reader.rig.ids.index(c) for c in ids]
+    clouds = []
+    for k, T in zip(col, poses):
+        d, K = fr.depth[k][::2, ::2], fr.cameras[k].intrinsics.K.copy()
+        K[:2] /= 2
+        v, u = np.nonzero(d > 0)
+        z = d[v, u]
+        p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+        p = se3.apply(T, p)
+        _, keep = np.unique(np.floor(p / voxel).astype(np.int64), axis=0, return_index=True)
+        clouds.append(p[keep])
+    trees = [cKDTree(c) for c in clouds]
+    gaps = []
+    for i in range(len(clouds)):
+        for j in range(len(clouds)):
+            if i != j:
+                dist, _ = trees[j].query(clouds[i], distance_upper_bound=near)
+                gaps.append(dist[np.isfinite(dist)])
+    g = np.concatenate(gaps)
+    return float(1000 * np.median(g)) if len(g) else float("nan")
+
+
+def real_rig(work: Path, fmt: str, src: Path, name: str) -> Path | None:
+    from spark_cli.rig.importers import import_recording
+
+    if not src.is_dir():
+        return None
+    out = work / name
+    if not (out / "rig.yaml").is_file():
+        import_recording(fmt, src, out, cams=6, extrinsics=False)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--quick", action="store_true", help="structured scene only")
+    ap.add_argument("--skip-real", action="store_true")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    a.work.mkdir(parents=True, exist_ok=True)
+    res: dict = {"synthetic": {}, "real": {}}
+    rows = []
+    scenes = ["structured"] if a.quick else ["structured", "complex", "dynamic"]
+    for scene in scenes:
+        root = synth(a.work, f"{scene}8", scene=scene, cams=8, frames=8, width=640, height=480, noise="kinect", seed=1)
+        cfg = CalibConfig(prior="features")
+        r = {}
+        ex, s = run(root, cfg)
+        r["from nothing"] = (*errors(ex, root), s, ex.report["timing"])
+        for variant in ("prior", "no_geo"):
+            ex, s = run(root, cfg, variant=variant)
+            r[variant] = (*errors(ex, root), s)
+        pr = perturbed_copy(root, 10.0, 0.20)
+        ex, s = run(pr, CalibConfig(prior="rig"))
+        r["rig 10deg/20cm"] = (*errors(ex, pr), s)
+        ex, s = run(root, cfg, online=True)
+        r["online"] = (*errors(ex, root), s, *jitter(ex), ex.report["timing"]["online_ms_per_frame"])
+        ex, s = run(root, cfg, online=True, variant="no_temp")
+        r["online no_temp"] = (*errors(ex, root), s, *jitter(ex), ex.report["timing"]["online_ms_per_frame"])
+        res["synthetic"][scene] = r
+        for k, v in r.items():
+            rows.append(f"| {scene} | {k} | {v[0]:.3f} | {v[1]:.2f} | {v[2]:.1f} |" + (f" jitter {v[3]:.4f} deg / {v[4]:.3f} mm, {v[5]:.0f} ms/frame |" if k.startswith("online") else " |"))
+        print("\n".join(rows[-len(r):]), flush=True)
+    # Bump: detection and recovery.
+    root = synth(a.work, "bump8", scene="structured", cams=8, frames=14, width=640, height=480, noise="kinect", seed=2, bump="3@5:3deg,8cm")
+    ex, s = run(root, CalibConfig(prior="features"), online=True)
+    moved = [e for e in ex.report["events"] if e["event"] == "moved"]
+    gt = GroundTruth(root).poses(ex.cam_ids)
+    back = None
+    for k, t in enumerate(ex.frames):
+        if t >= 5:
+            rr, dd = se3.pose_error(se3.relative_to(ex.series[k], 0)[3], se3.relative_to(gt[t], 0)[3])
+            if rr <= 0.1 and dd <= 0.005 and back is None:
+                back = t - 5
+    res["bump"] = {"events": moved, "frames_to_target": back, "seconds": s}
+    rows.append(f"| bump cam03 3deg/8cm @5 | detected {[(e['camera'], e['frame']) for e in moved]} | under 0.1 deg / 5 mm after {back} frames | | {s:.1f} |")
+    print(rows[-1], flush=True)
+    if not a.skip_real:
+        for fmt, src, name, prior in (("redwood", SHARED / "livingroom1-part", "livingroom6", "features"), ("7scenes", SHARED / "7scenes-part", "7scenes6", "geometric")):
+            root = real_rig(a.work, fmt, src, name)
+            if root is None:
+                continue
+            ex, s = run(root, CalibConfig(prior=prior))
+            gt = GroundTruth(root).poses(ex.cam_ids)[0]
+            rr, dd = se3.pose_error(se3.relative_to(ex.poses, 0), se3.relative_to(gt, 0))
+            ours = surface_gap(root, se3.relative_to(ex.poses, 0), ex.cam_ids)
+            ref = surface_gap(root, se3.relative_to(gt, 0), ex.cam_ids)
+            res["real"][name] = {"rot_deg_max": float(rr.max()), "trans_mm_max": float(1000 * dd.max()), "gap_ours_mm": ours, "gap_ref_mm": ref,
+                                 "seconds": s, "failed": ex.report["failed"]}
+            rows.append(f"| {name} ({prior}) | vs reference poses: max {rr.max():.2f} deg / {1000 * dd.max():.1f} mm | surface gap ours {ours:.2f} mm, reference {ref:.2f} mm | | {s:.1f} |")
+            print(rows[-1], flush=True)
+    print("\n| rig | run | rot err deg | trans err mm | seconds | online |\n|---|---|---|---|---|---|")
+    print("\n".join(rows))
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,101 @@
+"""GMAC calibration on small synthetic rigs (6 cameras, 320x240, Kinect noise), checked against exact gt poses."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from spark_cli.calib.runner import calibrate
+from spark_cli.config import CalibConfig, SynthConfig
+from spark_cli.geometry import se3
+from spark_cli.geometry.conventions import pose_to_w2c, scale_poses, sim3_apply_to_poses
+from spark_cli.rig.format import depth_path, color_path
+from spark_cli.rig.groundtruth import GroundTruth
+from spark_cli.rig.reader import RigReader
+from spark_cli.synth import generate
+
+BUMP_CAM, BUMP_FRAME = 2, 6
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    """6-camera ring, 12 frames; camera 2 is bumped by 3 deg / 6 cm at frame 6."""
+    out = tmp_path_factory.mktemp("calib") / "rig"
+    cfg = SynthConfig(scene="structured", cams=6, frames=12, width=320, height=240, noise="kinect", seed=0, bump=f"{BUMP_CAM}@{BUMP_FRAME}:3deg,6cm")
+    return generate(out, cfg, progress=False)
+
+
+def fast_cfg(**kw) -> CalibConfig:
+    return CalibConfig(**{"prior": "features", "frames": 1, "dense_frames": 1, **kw})
+
+
+def errors(ex, root, t: int):
+    """Mean rotation (deg) / translation (m) error of the non-reference cameras, relative to the reference."""
+    gt = GroundTruth(root).poses(ex.cam_ids)[t]
+    poses = ex.poses if ex.series is None else ex.series[ex.frames.index(t)]
+    r, d = se3.pose_error(se3.relative_to(poses, 0), se3.relative_to(gt, 0))
+    return float(r[1:].mean()), float(d[1:].mean())
+
+
+def test_static_from_nothing_and_ablation(rig):
+    # Frames before the bump: a static rig. No initial extrinsics are used (features prior).
+    full = calibrate(RigReader(rig, frames=slice(0, BUMP_FRAME)), fast_cfg(), progress=False)
+    assert full.cam_ids == [f"cam{i:02d}" for i in range(6)] and not full.report["failed"]
+    r, t = errors(full, rig, 0)
+    assert r < 0.15 and t < 0.008, (r, t)  # looser than the 8-camera VGA target (0.1 deg / 5 mm)
+    # Without L_geo only the prior is left: measurably worse (paper Table II).
+    no_geo = calibrate(RigReader(rig, frames=slice(0, BUMP_FRAME)), fast_cfg(), variant="no_geo", progress=False)
+    r0, t0 = errors(no_geo, rig, 0)
+    assert r0 > 3 * r and t0 > 3 * t, (r0, t0, r, t)
+    # Report: per-camera residual, inliers and an uncertainty estimate.
+    row = full.report["cameras"]["cam03"]
+    assert row["inliers"] > 300 and 0 < row["sigma_rot_deg"] < 0.2 and np.isfinite(row["residual_mm"])
+
+
+def test_online_bump_detected_and_corrected(rig):
+    ex = calibrate(RigReader(rig), fast_cfg(), online=True, progress=False)
+    moved = [e for e in ex.report["events"] if e["event"] == "moved"]
+    assert [(e["camera"], e["frame"]) for e in moved] == [(f"cam{BUMP_CAM:02d}", BUMP_FRAME)]
+    # Back under the (test-size) targets within 10 frames: here already at the last frame of the sequence.
+    gt = GroundTruth(rig).poses(ex.cam_ids)
+    for t in range(BUMP_FRAME + 1, 12):
+        r, d = se3.pose_error(se3.relative_to(ex.series[t], 0), se3.relative_to(gt[t], 0))
+        assert r[BUMP_CAM] < 0.2 and d[BUMP_CAM] < 0.01, (t, r[BUMP_CAM], d[BUMP_CAM])
+    # Static cameras stay put: frame-to-frame jitter of the non-bumped cameras.
+    others = [k for k in range(1, 6) if k != BUMP_CAM]
+    jr, jt = se3.pose_error(ex.series[1:, others], ex.series[:-1, others])
+    assert jr.mean() < 0.03 and jt.mean() < 0.001, (jr.mean(), jt.mean())
+
+
+def test_file_prior_scaled_world_to_camera(rig, tmp_path):
+    """A network's poses: world-to-camera, arbitrary world frame, scale 0.37 -> metric poses recovered."""
+    gt = GroundTruth(rig).poses()[0]
+    rng = np.random.default_rng(3)
+    W = se3.perturb(np.eye(4), 40.0, 1.0, rng)
+    net = sim3_apply_to_poses(1.0, W[:3, :3], W[:3, 3], scale_poses(gt, 0.37))
+    np.savez(tmp_path / "vggt.npz", extrinsic=pose_to_w2c(net), convention="w2c", cams=np.array([f"cam{i:02d}" for i in range(6)]))
+    ex = calibrate(RigReader(rig, frames=slice(0, BUMP_FRAME)), fast_cfg(prior="file"), variant="prior", progress=False,
+                   prior_file=str(tmp_path / "vggt.npz"))
+    r, t = errors(ex, rig, 0)
+    assert r < 1e-4 and t < 0.01, (r, t)  # rotations exact, scale from depth-lifted keypoints
+    assert "scale" in " ".join(ex.report["notes"])
+
+
+def test_camera_without_overlap_is_reported(rig, tmp_path):
+    """Camera 5 looks at a wall nobody else sees: it must be reported failed, never placed."""
+    bad = tmp_path / "rig"
+    shutil.copytree(rig, bad)
+    rng = np.random.default_rng(0)
+    for t in range(3):
+        tex = cv2.resize(rng.integers(0, 255, (30, 40, 3)).astype(np.uint8), (320, 240), interpolation=cv2.INTER_NEAREST)
+        cv2.imwrite(str(color_path(bad, "cam05", t)), tex)
+        wall = (1500 + rng.normal(0, 2, (240, 320))).astype(np.uint16)
+        cv2.imwrite(str(depth_path(bad, "cam05", t)), wall)
+    ex = calibrate(RigReader(bad, frames=slice(0, 3)), fast_cfg(), progress=False)
+    assert "cam05" in ex.report["failed"] and "cam05" not in ex.cam_ids
+    assert len(ex.cam_ids) == 5 and np.all(np.isfinite(ex.poses))
+    r, t = errors(ex, bad, 0)
+    assert r < 0.15 and t < 0.008
