@@ -117,10 +117,16 @@ def main(argv=None) -> dict:
             print(f"  ratios {name}: {res['ratios'][name + '_vs_open3d-naive']:.1f}x Open3D naive, {res['ratios'][name + '_vs_open3d-tsdf']:.1f}x Open3D TSDF")
 
     # End to end: decode (prefetch threads) + fuse + PLY writer thread.
-    with tempfile.TemporaryDirectory(dir=args.out) as tmp:
-        s = FusePipeline(rig, cfg, frames=slice(0, len(reader)), out_dir=tmp).run(progress=False)
-    res["end_to_end"] = {k: s[k] for k in ("frames", "compute_fps", "end_to_end_fps", "mean_points_per_frame", "write_seconds")}
-    print(f"  spark end to end ({s['frames']} frames, PLY): {s['end_to_end_fps']:.2f} FPS (compute {s['compute_fps']:.2f} FPS)")
+    res["end_to_end"] = {}
+    for name, comp in [("spark", False)] + ([] if args.no_compile else [("spark-compiled", True)]):
+        ecfg = SparkConfig()
+        ecfg.fuse.device, ecfg.fuse.compile = args.device, comp
+        if comp:  # compile outside the timed run (FusePipeline builds its own FuseFlow: warm the kernel cache)
+            FuseFlow(ecfg.fuse, reader.cameras, args.device).fuse_frame(frames[0], poses)
+        with tempfile.TemporaryDirectory(dir=args.out) as tmp:
+            s = FusePipeline(rig, ecfg, frames=slice(0, len(reader)), out_dir=tmp).run(progress=False)
+        res["end_to_end"][name] = {k: s[k] for k in ("frames", "compute_fps", "end_to_end_fps", "mean_points_per_frame", "write_seconds")}
+        print(f"  {name} end to end ({s['frames']} frames, decode + fuse + PLY write): {s['end_to_end_fps']:.2f} FPS (compute {s['compute_fps']:.2f} FPS)")
 
     # Scaling in cameras (Table VI style): evenly spread subsets of the big ring.
     counts = [int(c) for c in args.cams_list.split(",") if c.strip()]
@@ -140,8 +146,13 @@ def main(argv=None) -> dict:
         fr = [type(f)(f.index, f.timestamp, [f.cameras[i] for i in sel], [f.color[i] for i in sel], [f.depth[i] for i in sel]) for f in bframes]
         ff = FuseFlow(scfg, sub.cameras, args.device)
         s, pts = time_method(lambda f, p: ff.fuse_frame(f, p), fr, rig_poses(sub), args.repeats, sync)
-        rows.append({"cameras": n, "fps": 1.0 / s, "ms_per_frame": s * 1e3, "ms_per_camera": s * 1e3 / n, "points_per_frame": pts, "pairs": ff.last_stats.get("pairs")})
-        print(f"  {n:3d} cams: {1.0 / s:7.2f} FPS  {s * 1e3:8.1f} ms/frame  {s * 1e3 / n:6.1f} ms/camera  {pts} points", flush=True)
+        st = ff.last_stats
+        rows.append({
+            "cameras": n, "fps": 1.0 / s, "ms_per_frame": s * 1e3, "ms_per_camera": s * 1e3 / n, "points_per_frame": pts,
+            "pairs": st.get("pairs"), "tiles_associated_per_camera": st.get("tiles_associated", 0) / n, "mean_views": st.get("mean_views"),
+        })
+        print(f"  {n:3d} cams: {1.0 / s:7.2f} FPS  {s * 1e3:8.1f} ms/frame  {s * 1e3 / n:6.1f} ms/camera  {pts} points"
+              f"  (mean views {st.get('mean_views', 0):.2f}, associated tiles/camera {st.get('tiles_associated', 0) / n:.0f})", flush=True)
     res["scaling"] = rows
     per = {r["cameras"]: r["ms_per_camera"] for r in rows}
     if 4 in per and 32 in per:
@@ -179,9 +190,12 @@ def markdown(res: dict) -> str:
     lines = ["", "| method | FPS | ms/frame | points/frame |", "|---|---|---|---|"]
     for k, v in res["compute"].items():
         lines.append(f"| {k} | {v['fps']:.2f} | {v['seconds_per_frame'] * 1e3:.1f} | {v['points_per_frame']} |")
-    lines += ["", "| cameras | FPS | ms/frame | ms/camera | points/frame |", "|---|---|---|---|---|"]
+    lines += ["", "| cameras | FPS | ms/frame | ms/camera | points/frame | mean views | assoc. tiles/camera |", "|---|---|---|---|---|---|---|"]
     for r in res["scaling"]:
-        lines.append(f"| {r['cameras']} | {r['fps']:.2f} | {r['ms_per_frame']:.1f} | {r['ms_per_camera']:.1f} | {r['points_per_frame']} |")
+        lines.append(
+            f"| {r['cameras']} | {r['fps']:.2f} | {r['ms_per_frame']:.1f} | {r['ms_per_camera']:.1f} | {r['points_per_frame']} "
+            f"| {r.get('mean_views') or 0:.2f} | {r.get('tiles_associated_per_camera') or 0:.0f} |"
+        )
     return "\n".join(lines)
 
 

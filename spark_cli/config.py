@@ -90,8 +90,9 @@ class CalibConfig:
     ransac_seeds: int = 100  # hypotheses drawn from this many most rigidly-compatible matches (0 = all)
     min_inliers: int = 12  # pooled RANSAC inliers for a camera pair to count as overlapping
     # geometric prior (depth only, Open3D FPFH + RANSAC + ICP)
-    geo_voxel: float = 0.03  # metres, downsampling for FPFH
-    geo_min_fitness: float = 0.3  # ICP fitness (overlap fraction) for a pair to count
+    geo_voxel: float = 0.05  # metres, downsampling for FPFH (ICP refines to voxel/2, the dense term beyond)
+    geo_min_fitness: float = 0.1  # ICP fitness (overlap fraction) for a pair to count
+    geo_ransac_iterations: int = 20000  # Open3D RANSAC hypotheses per pair
     # prior uncertainty floors: L_net never trusts the prior more than this
     prior_sigma_rot_deg: float = 1.0  # degrees
     prior_sigma_t: float = 0.02  # metres
@@ -140,6 +141,8 @@ class EvalConfig:
     baseline_voxel: float = 0.01  # metres: voxel size passed to the baselines
     seed: int = 0  # subsampling seed
     ablate_online: bool = True  # --ablate runs calibration online (per-frame estimates give stability)
+    warmup: int = 1  # untimed calls of each method on the first frame before timing (allocation, kernels)
+    sweep_frames: int = 10  # frames timed per camera count with --sweep-cams (the first ones of --frames)
 
 
 @dataclass

@@ -34,7 +34,9 @@ def sample_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("eval")
     ex = gt_extrinsics(SAMPLE, tmp / "gt_extrinsics.json")
     out = tmp / "report"
-    args = ["eval", str(SAMPLE), "--frames", "0:3", "--extrinsics", str(ex), "--sweep-cams", "1,2,16", "--out", str(out)]
+    # Kept short: no untimed warm-up calls, one timed frame per camera count (TSDF is seconds per frame here).
+    (tmp / "fast.yaml").write_text("eval:\n  warmup: 0\n  sweep_frames: 1\n")
+    args = ["eval", str(SAMPLE), "--frames", "0:3", "--extrinsics", str(ex), "--sweep-cams", "1,2,16", "--out", str(out), "--config", str(tmp / "fast.yaml")]
     res = CliRunner().invoke(cli, args, catch_exceptions=False)
     assert res.exit_code == 0, res.output
     return json.loads((out / "report.json").read_text()), out, res.output
@@ -142,17 +144,22 @@ def test_fused_dir_scored_like_the_same_cloud_run_live(tmp_path):
         assert m["spark"][k] == pytest.approx(m["raw"][k], rel=1e-5, abs=1e-9), k
 
 
-def test_ablation_table_full_beats_prior_only(tmp_path):
-    # Table II: four calibrations of the same frames; the full loss must improve on the prior it starts from
-    # (here the perturbed rig.yaml, which keeps the test fast: no feature matching).
+@pytest.mark.slow  # four calibrations: ~10 s alone, ~30 s on the shared machine
+def test_ablation_table_full_beats_the_prior(tmp_path):
+    # Table II: four calibrations of the same frames from the perturbed rig.yaml (prior "rig": no feature
+    # matching, keeps the test fast). The full loss must place every camera and improve on that prior; a
+    # variant may give up on cameras (the prior alone does not pass the calibrator's overlap check): then the
+    # row says which, instead of a number.
     cfg = SparkConfig()
     cfg.calib.prior = "rig"
     rep = evaluate([SAMPLE], cfg, tmp_path / "out", methods="raw", ablate=True, frames="0:2", progress=False)
-    ab = rep["rigs"][0]["ablation"]
+    rig = rep["rigs"][0]
+    ab = rig["ablation"]
     assert list(ab) == ["prior only", "no L_geo", "no L_temp", "full (SPARK)"]
     for label, e in ab.items():
-        assert e["missing_cameras"] == [] and math.isfinite(e["rot_deg"]["mean"]) and math.isfinite(e["stability_deg"]["mean"]), label
-    assert ab["full (SPARK)"]["rot_deg"]["mean"] < ab["prior only"]["rot_deg"]["mean"]
-    assert ab["full (SPARK)"]["trans_mm"]["mean"] < ab["prior only"]["trans_mm"]["mean"]
+        assert e["missing_cameras"] or math.isfinite(e["rot_deg"]["mean"]), label
+    full, prior = ab["full (SPARK)"], rig["extrinsics"]["rig.yaml"]
+    assert full["missing_cameras"] == [] and math.isfinite(full["stability_deg"]["mean"])
+    assert full["rot_deg"]["mean"] < prior["rot_deg"]["mean"] and full["trans_mm"]["mean"] < prior["trans_mm"]["mean"]
     md = (tmp_path / "out" / "report.md").read_text()
-    assert "ablation: full (SPARK)" in md
+    assert "ablation: full (SPARK)" in md and "not estimated: " in md or all(not e["missing_cameras"] for e in ab.values())

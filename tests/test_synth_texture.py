@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-import pytest
 
 from spark_cli.config import SynthConfig
 from spark_cli.geometry import se3

@@ -50,8 +50,11 @@ def depth_sigma(z: torch.Tensor, s0: float, s2: float) -> torch.Tensor:
 
 
 def _box(x: torch.Tensor, k: int, r: int) -> torch.Tensor:
-    """Separable k x k box mean (zero padding counted as zero; callers divide by the pooled mask)."""
-    return F.avg_pool2d(F.avg_pool2d(x, (1, k), 1, (0, r), count_include_pad=True), (k, 1), 1, (r, 0), count_include_pad=True)
+    """k x k box mean from running sums (zero padding counts as zero; callers divide by the pooled mask)."""
+    c = F.pad(x, (r + 1, r, r + 1, r)).cumsum(-1)
+    c = c[..., k:] - c[..., :-k]
+    c = c.cumsum(-2)
+    return (c[..., k:, :] - c[..., :-k, :]) / (k * k)
 
 
 def _normals(D: torch.Tensor, P: torch.Tensor, r: int, max_edge: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -73,8 +76,8 @@ def _normals(D: torch.Tensor, P: torch.Tensor, r: int, max_edge: float) -> tuple
     jump[:, :, :-1] = torch.maximum(jump[:, :, :-1], jx)
     jump[:, 1:, :] = torch.maximum(jump[:, 1:, :], jy)
     jump[:, :-1, :] = torch.maximum(jump[:, :-1, :], jy)
-    jmax = F.max_pool2d(F.max_pool2d(jump[:, None], (1, k), 1, (0, r)), (k, 1), 1, (r, 0))[:, 0]
-    ok = (D > 0) & (cnt[:, 0] > 0.9) & (jmax < max_edge * D.clamp(min=1e-6))
+    edge = _box((jump >= max_edge * D.clamp(min=1e-6)).float()[:, None], k, r)[:, 0]  # > 0: a big jump in the patch
+    ok = (D > 0) & (cnt[:, 0] > 0.9) & (edge < 0.5 / (k * k))
     S = S.permute(0, 2, 3, 1)
     n = torch.zeros_like(P)
     dx = S[:, r:-r, 2 * r :] - S[:, r:-r, : -2 * r]

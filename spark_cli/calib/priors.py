@@ -103,7 +103,7 @@ def geometric_edges(frame: Frame, cams: list[int], pairs: list[tuple[int, int]],
         ran = reg.registration_ransac_based_on_feature_matching(
             pj, pi, fj, fi, True, d, reg.TransformationEstimationPointToPoint(False), 3,
             [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
-            reg.RANSACConvergenceCriteria(100000, 0.999))
+            reg.RANSACConvergenceCriteria(cfg.geo_ransac_iterations, 0.999))
         icp = reg.registration_icp(pj, pi, cfg.geo_voxel, ran.transformation, reg.TransformationEstimationPointToPlane(),
                                    reg.ICPConvergenceCriteria(max_iteration=50))
         icp = reg.registration_icp(pj, pi, cfg.geo_voxel * 0.5, icp.transformation, reg.TransformationEstimationPointToPlane(),

@@ -123,7 +123,6 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
             sol = run_rounds(cams, [cfg.dense_dist_end])
     free = [k for k in cams if k != ref]
     assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
-    pb = Problem(T, free, K, matches_of(cams), assoc, prior_poses, L_prior, lam=max(lam, 1e-9), sigma_px=cfg.sigma_px, robust_k=cfg.robust_k)
     H = information(Problem(T, free, K, matches_of(cams), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
     cov = sol.cov if sol is not None else np.zeros((n, 6, 6))
     if sol is None:  # prior only: the prior's own uncertainty
@@ -131,5 +130,4 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
             cov[k] = np.linalg.inv(L_prior[k].T @ L_prior[k])
     nm = {k: sum(len(m) for m in matches if k in (m.i, m.j)) for k in cams}
     stats = {k: camera_stats(k, assoc, T, nm[k], cov[k], H[k]) for k in cams}
-    del pb
     return T, stats, failed, assoc

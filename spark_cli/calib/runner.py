@@ -16,9 +16,8 @@ from tqdm import tqdm
 
 from spark_cli.calib import priors as P
 from spark_cli.calib.online import OnlineCalibrator
-from spark_cli.calib.refine import associate_all, ordered_pairs, refine_static
+from spark_cli.calib.refine import refine_static
 from spark_cli.calib.solver import Problem, information
-from spark_cli.calib import dense
 from spark_cli.config import CalibConfig
 from spark_cli.errors import SparkError
 from spark_cli.io.extrinsics import Extrinsics
@@ -79,6 +78,19 @@ def ordered_pairs_unique(cams: list[int]) -> list[tuple[int, int]]:
 def calibrate(reader: RigReader, cfg: CalibConfig, online: bool = False, variant: str = "full", progress: bool = True,
               prior_file: str | None = None) -> Extrinsics:
     """Extrinsics of every camera of `reader` (see module doc for the world frame); report in .report."""
+    import torch
+
+    # The per-pair tensors are small: intra-op threads cost more in start-up than they save (measured 20x on
+    # the shared 2-core machine), so torch runs single-threaded here and is restored afterwards.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _calibrate(reader, cfg, online, variant, progress, prior_file)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, progress: bool, prior_file: str | None) -> Extrinsics:
     if variant not in VARIANTS:
         raise SparkError(f"unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
     if len(reader) == 0:

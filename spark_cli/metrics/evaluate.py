@@ -103,6 +103,14 @@ def _read_fused(fused: Path, t: int) -> FusedCloud:
     raise SparkError(f"no fused output for frame {t} (expected frame_{frame_name(t)}.ply or .npz, as written by spark fuse)", fused / f"frame_{frame_name(t)}.ply")
 
 
+def _fused_range(fused: Path) -> str:
+    """'A:B' spanning the frame_NNNNNN files in `fused` (what spark fuse --frames wrote)."""
+    found = sorted(int(p.stem[len("frame_") :]) for ext in FUSED_EXTS for p in fused.glob(f"frame_*{ext}") if p.stem[len("frame_") :].isdigit())
+    if not found:
+        raise SparkError("no frame_NNNNNN.ply / .npz files (not a spark fuse output directory)", fused)
+    return f"{found[0]}:{found[-1] + 1}"
+
+
 def _fuse_summary(fused: Path | None) -> dict:
     """spark fuse's DIR/summary.json (extrinsics it used, its FPS), or {}."""
     p = None if fused is None else fused / "summary.json"
@@ -130,6 +138,8 @@ def evaluate_rig(
     ec = cfg.eval
     device = resolve_device(cfg.fuse.device)
     full = load_rig(root)
+    if fused is not None and not frames:
+        frames = _fused_range(fused)
     fuse_summary = _fuse_summary(fused)
     ex_note = ""
     if extrinsics is None and str(fuse_summary.get("extrinsics", "")).endswith(".json") and Path(fuse_summary["extrinsics"]).is_file():
@@ -191,8 +201,9 @@ def evaluate_rig(
             if run is None:
                 cloud = _read_fused(fused, t)
             else:
-                if m not in warmed:  # first call pays one-off set-up (allocation, kernels): not timed
-                    run(frame, poses)
+                if m not in warmed:  # first calls pay one-off set-up (allocation, kernels): not timed
+                    for _ in range(ec.warmup):
+                        run(frame, poses)
                     warmed.add(m)
                 with stopwatch(device) as sw:
                     cloud = run(frame, poses)
@@ -318,8 +329,9 @@ def sweep(root: Path, cfg: SparkConfig, methods: list[str], fused, poses_at, ids
     runnable = [m for m in methods if not (m == "spark" and fused is not None)]
     out = {"cams": [], "skipped": [c for c in counts if c > n_all], "methods": {m: [] for m in runnable}}
     todo = [c for c in counts if c <= n_all]
-    reader0 = RigReader(root, frames=parse_frames(frames), threads=cfg.reader.threads)
-    bar = tqdm(total=len(todo) * len(runnable) * len(reader0), desc="fps sweep", unit="run", disable=not progress)
+    n_frames = min(len(RigReader(root, frames=parse_frames(frames))), max(1, cfg.eval.sweep_frames))
+    out["frames"] = n_frames
+    bar = tqdm(total=len(todo) * len(runnable) * n_frames, desc="fps sweep", unit="run", disable=not progress)
     for n in todo:
         reader = RigReader(root, cams=ids[:n], frames=parse_frames(frames), threads=cfg.reader.threads)
         cols = list(range(n))
@@ -327,8 +339,9 @@ def sweep(root: Path, cfg: SparkConfig, methods: list[str], fused, poses_at, ids
         for m in runnable:
             run = make_method(m, cfg, reader.cameras, device)
             timer = FrameTimer()
-            run(reader[0], poses_at(reader.indices[0])[cols])  # warm-up, not timed
-            for i in range(len(reader)):
+            for _ in range(cfg.eval.warmup):  # not timed
+                run(reader[0], poses_at(reader.indices[0])[cols])
+            for i in range(n_frames):
                 with stopwatch() as sw_read:
                     frame = reader[i]
                 poses = poses_at(frame.index)[cols]

@@ -203,7 +203,7 @@ def _auto_log(ax) -> None:
 
 def plot_extrinsics(report: dict, path: Path) -> bool:
     """Per-camera rotation and translation error over frames, one row per extrinsics source with gt."""
-    rows = [(r, label, e) for r in report["rigs"] for label, e in {**r.get("extrinsics", {}), **{f"ablation {k}": v for k, v in r.get("ablation", {}).items()}}.items() if "series_rot_deg" in e]
+    rows = [(r, label, e) for r in report["rigs"] for label, e in {**r.get("extrinsics", {}), **{f"ablation {k}": v for k, v in r.get("ablation", {}).items()}}.items() if "series_rot_deg" in e and len(e["cameras"]) > 1]
     if not rows:
         return False
     fig, axes = plt.subplots(len(rows), 2, figsize=(12, 2.8 * len(rows)), squeeze=False, constrained_layout=True)

@@ -27,9 +27,10 @@ from spark_cli.rig.format import CameraSpec, RigSpec, frame_name, save_rig
 from spark_cli.rig.groundtruth import POSES, save_poses
 from spark_cli.synth.layout import kinect_intrinsics, ring_layout
 from spark_cli.synth.noise import MODELS, apply_noise, to_uint16
-from spark_cli.synth.render import Hits, MeshRaycaster, composite, make_rays
+from spark_cli.synth.render import Hits, MeshRaycaster, composite, make_rays, rays_at
 from spark_cli.synth.scenes import CENTER, SCENES, build_scene
 
+CHUNK = 8  # cameras rendered and noised together (one ray-cast call each); bounds memory for big rigs
 _ANGLE = {"deg": 1.0, "rad": 180.0 / np.pi}
 _LENGTH = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
@@ -168,51 +169,40 @@ def _encode_write(path: Path, img: np.ndarray, params: list) -> None:
 
 
 def _boxes(mesh) -> list[np.ndarray]:
-    """(8,3) bounding-box corners of each dynamic object (object ids grouped by hundreds: person, arm, box)."""
-    group = mesh.obj // 100
+    """(8,3) bounding-box corners of each dynamic part (one per object id: torso, head, legs, arms, ...)."""
     out = []
-    for g in np.unique(group):
-        v = mesh.vertices[np.unique(mesh.triangles[group == g])]
+    for g in np.unique(mesh.obj):
+        v = mesh.vertices[np.unique(mesh.triangles[mesh.obj == g])]
         lo, hi = v.min(0), v.max(0)
         out.append(np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]))
     return out
 
 
-def _cast_dynamic(caster: MeshRaycaster, mesh, rays: torch.Tensor, poses: np.ndarray, K: np.ndarray, static_depth: torch.Tensor) -> Hits:
-    """Cast only the rays inside each camera's image rectangles of the dynamic objects' bounding boxes.
-
-    Rays outside miss the dynamic mesh anyway; rectangles may overlap (same rays, same answers).
-    """
-    B, H, W = rays.shape[:3]
-    rects = []
+def _cast_dynamic(caster: MeshRaycaster, mesh, poses: np.ndarray, K: np.ndarray, H: int, W: int, static_depth: torch.Tensor) -> Hits:
+    """Render the dynamic mesh for cameras `poses` (B,4,4), casting only the rays inside the union of each
+    camera's image rectangles of the dynamic parts' bounding boxes (the other rays miss it). Only hits in
+    front of `static_depth` are shaded."""
+    B = len(poses)
+    sel = np.zeros((B, H, W), dtype=bool)
     if mesh.n_faces:
         for corners in _boxes(mesh):
             for i in range(B):
                 pc = se3.apply(se3.inverse(poses[i]), corners)
                 if (pc[:, 2] <= 1e-3).any():  # the box reaches behind the camera: cast the whole image
-                    rects.append((i, 0, H, 0, W))
+                    sel[i] = True
                     continue
                 u = K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]
                 v = K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]
                 u0, u1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())) + 1, W)
                 v0, v1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())) + 1, H)
                 if u0 < u1 and v0 < v1:
-                    rects.append((i, v0, v1, u0, u1))
+                    sel[i, v0:v1, u0:u1] = True
     z = torch.zeros((B, H, W))
     full = Hits(z, torch.zeros((B, H, W, 3), dtype=torch.uint8), z.clone(), torch.zeros((B, H, W), dtype=torch.bool))
-    if rects:
-        h = caster.cast(
-            torch.cat([rays[i, v0:v1, u0:u1].reshape(-1, 6) for i, v0, v1, u0, u1 in rects]),
-            in_front_of=torch.cat([static_depth[i, v0:v1, u0:u1].reshape(-1) for i, v0, v1, u0, u1 in rects]),
-        )
-        k = 0
-        for i, v0, v1, u0, u1 in rects:
-            n, shp = (v1 - v0) * (u1 - u0), (v1 - v0, u1 - u0)
-            full.depth[i, v0:v1, u0:u1] = h.depth[k : k + n].view(shp)
-            full.color[i, v0:v1, u0:u1] = h.color[k : k + n].view(shp + (3,))
-            full.cos[i, v0:v1, u0:u1] = h.cos[k : k + n].view(shp)
-            full.hit[i, v0:v1, u0:u1] = h.hit[k : k + n].view(shp)
-            k += n
+    b, v, u = (torch.from_numpy(a) for a in np.nonzero(sel))
+    if len(b):
+        h = caster.cast(rays_at(poses, K, b, v, u), in_front_of=static_depth[b, v, u])
+        full.depth[b, v, u], full.color[b, v, u], full.cos[b, v, u], full.hit[b, v, u] = h.depth, h.color, h.cos, h.hit
     return full
 
 
@@ -261,7 +251,6 @@ def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> P
         static = MeshRaycaster(static_mesh, cfg.seed, intr.fx)
         cache_pose = np.full((cfg.cams, 4, 4), np.nan)
         shape = (cfg.cams, H, W)
-        rays = torch.zeros(shape + (6,))
         cache = Hits(torch.zeros(shape), torch.zeros(shape + (3,), dtype=torch.uint8), torch.zeros(shape), torch.zeros(shape, dtype=torch.bool))
         color_bytes: dict[int, bytes] = {}  # encoded static-only color per camera (valid while its pose holds)
         _, zero_mask = cv2.imencode(".png", np.zeros((H, W), np.uint8), pparams)
@@ -271,37 +260,42 @@ def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> P
             for t in tqdm(range(cfg.frames), desc="spark synth", unit="frame", disable=not progress):
                 Pt = poses[t]
                 changed = [i for i in range(cfg.cams) if not np.array_equal(Pt[i], cache_pose[i])]
-                if changed:
-                    rays[changed] = make_rays(Pt[changed], K, H, W)
-                    h = static.cast(rays[changed])
-                    for j, i in enumerate(changed):
-                        cache.depth[i], cache.color[i], cache.cos[i], cache.hit[i] = h.depth[j], h.color[j], h.cos[j], h.hit[j]
-                        cache_pose[i] = Pt[i]
+                for c0 in range(0, len(changed), CHUNK):  # static render: once per camera pose
+                    sel = changed[c0 : c0 + CHUNK]
+                    h = static.cast(make_rays(Pt[sel], K, H, W))
+                    cache.depth[sel], cache.color[sel], cache.cos[sel], cache.hit[sel] = h.depth, h.color, h.cos, h.hit
+                    cache_pose[sel] = Pt[sel]
+                    for i in sel:
                         color_bytes.pop(i, None)
                 if dynamic_scene:
                     _, dyn_mesh = build_scene(cfg.scene, cfg.seed, t / cfg.fps)
-                    frame, mask = composite(cache, _cast_dynamic(MeshRaycaster(dyn_mesh, cfg.seed, intr.fx), dyn_mesh, rays, Pt, K, cache.depth))
-                else:
-                    frame, mask = cache, torch.zeros(shape, dtype=torch.bool)
+                    dyn_caster = MeshRaycaster(dyn_mesh, cfg.seed, intr.fx)
                 gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, 30, t]).generate_state(1, np.uint64)[0] >> 1))
-                noisy = apply_noise(frame.depth, cfg.noise, gen, frame.cos, K, flying=cfg.flying)
-                depth16 = to_uint16(noisy, cfg.depth_scale)
-                masks = mask.numpy()
-                colors = frame.color.numpy()
                 name = frame_name(t)
                 jobs = []
-                for i, cid in enumerate(ids):
-                    cpath = tmp / cid / "color" / (name + ext)
-                    if masks[i].any():
-                        jobs.append((_encode_write, cpath, cv2.cvtColor(colors[i], cv2.COLOR_RGB2BGR), cparams))
-                        jobs.append((_encode_write, gt / "masks" / cid / f"{name}.png", masks[i].astype(np.uint8) * 255, pparams))
+                for c0 in range(0, cfg.cams, CHUNK):  # chunks of cameras: memory stays flat for big rigs
+                    sel = slice(c0, min(c0 + CHUNK, cfg.cams))
+                    part = Hits(cache.depth[sel], cache.color[sel], cache.cos[sel], cache.hit[sel])
+                    if dynamic_scene:
+                        part, mask = composite(part, _cast_dynamic(dyn_caster, dyn_mesh, Pt[sel], K, H, W, part.depth))
                     else:
-                        if i not in color_bytes:
-                            ok, buf = cv2.imencode(ext, cv2.cvtColor(colors[i], cv2.COLOR_RGB2BGR), cparams)
-                            color_bytes[i] = buf.tobytes()
-                        jobs.append((_write_bytes, cpath, color_bytes[i]))
-                        jobs.append((_write_bytes, gt / "masks" / cid / f"{name}.png", zero_mask))
-                    jobs.append((_encode_write, tmp / cid / "depth" / f"{name}.png", depth16[i], pparams))
+                        mask = torch.zeros(part.depth.shape, dtype=torch.bool)
+                    noisy = apply_noise(part.depth, cfg.noise, gen, part.cos, K, flying=cfg.flying)
+                    depth16 = to_uint16(noisy, cfg.depth_scale)
+                    masks, colors = mask.numpy(), part.color.numpy()
+                    for j, i in enumerate(range(sel.start, sel.stop)):
+                        cid = ids[i]
+                        cpath = tmp / cid / "color" / (name + ext)
+                        if masks[j].any():
+                            jobs.append((_encode_write, cpath, cv2.cvtColor(colors[j], cv2.COLOR_RGB2BGR), cparams))
+                            jobs.append((_encode_write, gt / "masks" / cid / f"{name}.png", masks[j].astype(np.uint8) * 255, pparams))
+                        else:  # the static render: encode once, reuse the bytes
+                            if i not in color_bytes:
+                                ok, buf = cv2.imencode(ext, cv2.cvtColor(colors[j], cv2.COLOR_RGB2BGR), cparams)
+                                color_bytes[i] = buf.tobytes()
+                            jobs.append((_write_bytes, cpath, color_bytes[i]))
+                            jobs.append((_write_bytes, gt / "masks" / cid / f"{name}.png", zero_mask))
+                        jobs.append((_encode_write, tmp / cid / "depth" / f"{name}.png", depth16[j], pparams))
                 if dynamic_scene:
                     jobs.append((dyn_mesh.save_ply, gt / "dynamic" / f"{name}.ply"))
                 writer.frame(jobs)

@@ -32,10 +32,27 @@ def make_rays(poses: np.ndarray, K: np.ndarray, height: int, width: int) -> torc
     """(B,H,W,6) float32 rays [origin, direction] with direction z-component 1 in the camera frame."""
     u, v = pixel_grid(height, width, dtype=torch.float64)
     d_cam = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1)  # (H,W,3)
-    P = torch.as_tensor(np.asarray(poses), dtype=torch.float64)
+    P = torch.as_tensor(np.asarray(poses), dtype=torch.float64).reshape(-1, 4, 4)
     d = torch.einsum("bij,hwj->bhwi", P[:, :3, :3], d_cam)
     o = P[:, None, None, :3, 3].expand_as(d)
     return torch.cat([o, d], -1).to(torch.float32).contiguous()
+
+
+def rays_at(poses: np.ndarray, K: np.ndarray, b: torch.Tensor, v: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """(M,6) float32 rays of the pixels (row v, column u) of cameras b (b sorted, as np.nonzero gives it)."""
+    out = torch.empty((len(b), 6), dtype=torch.float32)
+    out[:, 3] = (u.to(torch.float32) - float(K[0, 2])) / float(K[0, 0])
+    out[:, 4] = (v.to(torch.float32) - float(K[1, 2])) / float(K[1, 1])
+    out[:, 5] = 1.0
+    counts = torch.bincount(b, minlength=len(poses)).tolist()
+    k = 0
+    for i, n in enumerate(counts):  # one camera's contiguous segment at a time
+        if n:
+            R = torch.as_tensor(poses[i][:3, :3], dtype=torch.float32)
+            out[k : k + n, 3:] = out[k : k + n, 3:] @ R.T
+            out[k : k + n, :3] = torch.as_tensor(poses[i][:3, 3], dtype=torch.float32)
+            k += n
+    return out
 
 
 class MeshRaycaster:

@@ -2,7 +2,7 @@
 
 Every camera that sees a surface point computes the same color for it, so keypoints match across views.
 A smooth sinusoid gives too few SIFT matches between views 45 deg apart, and so does smooth fractal noise (~100
-inliers here); what works is layered sharp-edged spots at five scales (2-33 cm): 270-900 RANSAC inliers per
+inliers here); what works is layered sharp-edged spots at five scales (2-33 cm): 300-860 RANSAC inliers per
 neighbour pair of an 8-camera VGA ring (tests/test_synth_texture.py).
 Shading is Lambertian from the face normal with a fixed light direction: view-independent, like the albedo.
 """

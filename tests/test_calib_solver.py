@@ -1,0 +1,95 @@
+"""Building blocks of the calibration on constructed point sets: rigid fit, spanning tree, Eq. 8 Jacobians, solvers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from spark_cli.calib.dense import Associations
+from spark_cli.calib.posegraph import Edge, spanning_tree
+from spark_cli.calib.rigidfit import kabsch, ransac_rigid
+from spark_cli.calib.solver import Matches, Problem, residuals, solve
+from spark_cli.geometry import se3
+
+
+def random_pose(rng, rot=0.5, trans=1.0):
+    return se3.from_rotvec_t(np.r_[rng.normal(0, rot, 3), rng.normal(0, trans, 3)])
+
+
+def test_kabsch_exact_and_ransac_with_outliers():
+    rng = np.random.default_rng(0)
+    T = random_pose(rng)
+    P = rng.uniform(-2, 2, (400, 3)) + [0, 0, 3]
+    Q = se3.apply(T, P)
+    np.testing.assert_allclose(kabsch(P, Q), T, atol=1e-10)
+    # 95 % outliers (wide-baseline keypoints): plain sampling would need ~10^5 hypotheses; compatibility seeding finds it.
+    bad = rng.random(400) < 0.95
+    Qn = Q + rng.normal(0, 0.003, Q.shape)
+    Qn[bad] = rng.uniform(-2, 2, (bad.sum(), 3)) + [0, 0, 3]
+    fit = ransac_rigid(P, Qn, 0.02, 1000, rng, min_inliers=8, seeds=100)
+    assert fit is not None
+    r, t = se3.pose_error(fit.T, T)
+    assert r < 0.5 and t < 0.01
+    assert fit.inliers[~bad].mean() > 0.9 and fit.inliers[bad].mean() < 0.01
+
+
+def test_spanning_tree_composes_strongest_chain():
+    rng = np.random.default_rng(1)
+    G = np.stack([np.eye(4)] + [random_pose(rng) for _ in range(3)])
+    rel = lambda i, j: se3.inverse(G[i]) @ G[j]
+    wrong = rel(0, 3) @ random_pose(rng, 0.2, 0.3)
+    edges = [Edge(0, 1, rel(0, 1), 50, np.eye(6) * 1e-4), Edge(1, 2, rel(1, 2), 40, np.eye(6) * 1e-4),
+             Edge(2, 3, rel(2, 3), 30, np.eye(6) * 1e-4), Edge(0, 3, wrong, 5, np.eye(6) * 1e-4)]  # weak, wrong edge
+    poses, covs, tree = spanning_tree(5, edges, 0)
+    for k in range(4):
+        np.testing.assert_allclose(poses[k], G[k], atol=1e-10)
+    assert poses[4] is None and len(tree) == 3
+    assert np.trace(covs[3]) > np.trace(covs[1])  # uncertainty grows along the chain
+
+
+def _problem(rng, T0, x_true=None):
+    """3 cameras; sparse matches and point-to-plane associations generated from the true poses G."""
+    N = 3
+    K = np.tile(np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), (N, 1, 1))
+    G = T0 if x_true is None else x_true
+    M = 300
+    i = rng.integers(0, N, M)
+    j = (i + rng.integers(1, N, M)) % N
+    X = rng.uniform(-1, 1, (M, 3)) + [0, 0, 4]  # world points
+    p_i = np.stack([se3.apply(se3.inverse(G[a]), x[None])[0] for a, x in zip(i, X)])
+    p_j = np.stack([se3.apply(se3.inverse(G[b]), x[None])[0] for b, x in zip(j, X)])
+    uv = lambda p: p[:, :2] / p[:, 2:] * 500 + [320, 240]
+    m = Matches(i, j, uv(p_i), uv(p_j), p_i, p_j)
+    n = rng.normal(size=(M, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n_j = np.stack([G[b][:3, :3].T @ v for b, v in zip(j, n)])
+    d = Associations(i, j, p_i, p_j, n_j, np.full(M, 0.002))
+    return Problem(T0, [1, 2], K, m, d, lam=1.0)
+
+
+def test_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(2)
+    G = np.stack([np.eye(4), random_pose(rng), random_pose(rng)])
+    prior = np.stack([g @ random_pose(rng, 0.05, 0.05) for g in G])
+    pb = _problem(rng, G)
+    pb.prior, pb.prior_sqrt_info = prior, np.tile(np.eye(6) * 5, (3, 1, 1))
+    pb.temp, pb.temp_sqrt_info, pb.mu = prior, np.tile(np.eye(6) * 2, (3, 1, 1)), 0.5
+    r, J = residuals(pb, np.zeros(12))
+    Jn = np.zeros_like(J.toarray())
+    for k in range(12):
+        e = np.zeros(12)
+        e[k] = 1e-6
+        Jn[:, k] = (residuals(pb, e)[0] - residuals(pb, -e)[0]) / 2e-6
+    np.testing.assert_allclose(J.toarray(), Jn, atol=1e-4 * np.abs(Jn).max())
+
+
+@pytest.mark.parametrize("method", ["lm", "scipy"])
+def test_solver_recovers_poses_and_methods_agree(method):
+    rng = np.random.default_rng(3)
+    G = np.stack([np.eye(4), random_pose(rng, 0.1, 0.3), random_pose(rng, 0.1, 0.3)])  # all see the points at z ~ 4 m
+    start = np.stack([G[0]] + [g @ random_pose(rng, 0.03, 0.05) for g in G[1:]])
+    pb = _problem(rng, G)
+    pb.T0 = start
+    sol = solve(pb, 50, method)
+    r, t = se3.pose_error(sol.T, G)
+    assert r.max() < 1e-5 and t.max() < 1e-6, (r, t)
