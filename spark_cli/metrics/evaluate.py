@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import logging
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -36,7 +35,6 @@ from spark_cli.rig.format import RigSpec, frame_name, load_rig
 from spark_cli.rig.groundtruth import GroundTruth
 from spark_cli.rig.reader import Frame, RigReader, parse_frames
 
-log = logging.getLogger(__name__)
 
 # Calibration variants of the ablation (paper Table II), in table order.
 ABLATION = {"prior": "prior only", "no_geo": "no L_geo", "no_temp": "no L_temp", "full": "full (SPARK)"}
