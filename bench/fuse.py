@@ -97,7 +97,7 @@ def main(argv=None) -> dict:
     methods = {"spark": lambda f, p: fuser.fuse_frame(f, p)}
     if not args.no_compile:
         ccfg = SparkConfig().fuse
-        ccfg.device, ccfg.compile = args.device, True
+        ccfg.device, ccfg.compile = args.device, "on"
         cfuser = FuseFlow(ccfg, reader.cameras, args.device)
         methods["spark-compiled"] = lambda f, p: cfuser.fuse_frame(f, p)
     if not args.skip_baselines:
@@ -120,7 +120,7 @@ def main(argv=None) -> dict:
     res["end_to_end"] = {}
     for name, comp in [("spark", False)] + ([] if args.no_compile else [("spark-compiled", True)]):
         ecfg = SparkConfig()
-        ecfg.fuse.device, ecfg.fuse.compile = args.device, comp
+        ecfg.fuse.device, ecfg.fuse.compile = args.device, "on" if comp else "off"
         if comp:  # compile outside the timed run (FusePipeline builds its own FuseFlow: warm the kernel cache)
             FuseFlow(ecfg.fuse, reader.cameras, args.device).fuse_frame(frames[0], poses)
         with tempfile.TemporaryDirectory(dir=args.out) as tmp:
@@ -136,8 +136,8 @@ def main(argv=None) -> dict:
     total = len(full.cameras)
     rows = []
     scfg = SparkConfig().fuse
-    scfg.device, scfg.compile = args.device, not args.no_compile
-    res["scaling_compiled"] = scfg.compile
+    scfg.device, scfg.compile = args.device, "off" if args.no_compile else "on"
+    res["scaling_compiled"] = not args.no_compile
     for n in counts:
         if n > total:
             continue

@@ -43,6 +43,7 @@ fuse:
   voxel: 0.0
   format: ply
   threads: 0
+  compile: auto
 calib:
   prior: auto
   ref: ''

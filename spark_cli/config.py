@@ -71,7 +71,7 @@ class FuseConfig:
     voxel: float = 0.0  # optional output voxel size in metres (0 = none)
     format: str = "ply"  # ply | npz
     threads: int = 0  # torch CPU threads for fusion (0 = all cores but one, left to decoding and writing)
-    compile: bool = False  # torch.compile the confidence and association kernels (CPU needs a C++ compiler; ~30 s once)
+    compile: str = "auto"  # on | off | auto (= on for `spark fuse` runs of >= 20 frames): torch.compile the kernels, ~2x on CPU after 15-35 s
 
 
 @dataclass

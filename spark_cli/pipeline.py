@@ -6,6 +6,7 @@ handed to a writer thread, so reading, compute and disk I/O overlap and memory s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -26,6 +27,7 @@ from spark_cli.rig.format import RIG_FILE, frame_name
 from spark_cli.rig.reader import RigReader
 
 FORMATS = {"ply": write_ply, "npz": write_npz}
+AUTO_COMPILE_FRAMES = 20  # fuse.compile = auto compiles the kernels for runs of at least this many frames
 
 
 def rig_poses(reader: RigReader) -> np.ndarray:
@@ -57,7 +59,10 @@ class FusePipeline:
             static = rig_poses(self.reader)
             self.poses_at = lambda t: static
             self.extrinsics_source = str(Path(rig_root) / RIG_FILE)
-        self.fuser = FuseFlow(cfg.fuse, self.reader.cameras, cfg.fuse.device)
+        fuse_cfg = cfg.fuse
+        if fuse_cfg.compile == "auto":  # compiling (15-35 s once) pays off from a few dozen frames on
+            fuse_cfg = dataclasses.replace(fuse_cfg, compile="on" if len(self.reader) >= AUTO_COMPILE_FRAMES else "off")
+        self.fuser = FuseFlow(fuse_cfg, self.reader.cameras, cfg.fuse.device)
         self.out_dir = None if out_dir is None else Path(out_dir)
 
     @property
@@ -106,6 +111,7 @@ class FusePipeline:
             "wall_seconds": float(wall),
             "write_seconds": float(writer.busy_seconds),
             "device": self.device,
+            "compiled": bool(self.fuser.compiled),
             "format": self.cfg.fuse.format,
             "extrinsics": self.extrinsics_source,
             "rig": str(self.reader.root),

@@ -126,8 +126,28 @@ def test_compiled_kernels_match_eager():
     frame = frame_of(cams, depths)
     a = FuseFlow(FuseConfig(), cams, "cpu").fuse_frame(frame, poses)
     try:
-        b = FuseFlow(FuseConfig(compile=True), cams, "cpu").fuse_frame(frame, poses)
+        b = FuseFlow(FuseConfig(compile="on"), cams, "cpu").fuse_frame(frame, poses)
     except Exception as e:  # no C++ toolchain: torch.compile cannot build CPU kernels here
         pytest.skip(f"torch.compile unavailable: {type(e).__name__}")
     assert len(a) == len(b) and np.array_equal(a.views, b.views)
     assert np.abs(a.points - b.points).max() < 1e-5 and np.abs(a.confidence - b.confidence).max() < 1e-5
+
+
+def test_compile_failure_falls_back_to_eager(monkeypatch):
+    def broken_compile(fn, **kw):
+        def run(*a, **k):
+            raise RuntimeError("no C++ compiler")
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    poses = two_cameras_on_wall(30.0, 1.5)
+    cams = [camera("a", poses[0]), camera("b", poses[1])]
+    depths = [plane_depth(T, np.array([1.0, 0.0, 0.0]), 0.0, c.intrinsics.K) for T, c in zip(poses, cams)]
+    frame = frame_of(cams, depths)
+    fuser = FuseFlow(FuseConfig(compile="on"), cams, "cpu")
+    with pytest.warns(UserWarning, match="running eager"):
+        a = fuser.fuse_frame(frame, poses)
+    assert not fuser.compiled
+    b = FuseFlow(FuseConfig(compile="off"), cams, "cpu").fuse_frame(frame, poses)
+    assert np.array_equal(a.points, b.points)

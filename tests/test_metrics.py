@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from spark_cli.geometry import se3
 from spark_cli.metrics.extrinsics import extrinsic_errors
 from spark_cli.metrics.geom import CameraObservations, geometric_consistency
-from spark_cli.metrics.surface import FrameSurface, _scene, sample_surface, surface_metrics, visible
+from spark_cli.metrics.surface import FrameSurface, mesh_scene, sample_surface, surface_metrics, visible
 from spark_cli.metrics.temporal import temporal_stability
 
 
@@ -178,7 +178,7 @@ def down_camera():
 
 def test_visibility_in_image_occlusion_and_sensor_holes():
     floor, occluder = square(0.0, 1.0), square(0.5, 0.1)
-    scene = _scene([floor, occluder])
+    scene = mesh_scene([floor, occluder])
     K, T = down_camera()
     depth = np.ones((100, 100), dtype=np.float32)
     pts = np.array(
@@ -198,7 +198,7 @@ def test_visibility_in_image_occlusion_and_sensor_holes():
 def test_surface_accuracy_outliers_completeness():
     floor = square(0.0, 1.0)
     K, T = down_camera()
-    scene = _scene([floor])
+    scene = mesh_scene([floor])
     rng = np.random.default_rng(0)
     samples = sample_surface(*floor, 40000, rng)
     vis = samples[visible(samples, scene, K, T, [np.ones((100, 100), np.float32)], 0.02)]

@@ -25,6 +25,7 @@ def test_run_writes_frames_and_summary(synth_rig, tmp_path):
     assert SUMMARY_KEYS <= set(s)
     assert json.loads((out / "summary.json").read_text())["frames"] == 2 == s["frames"]
     assert s["cameras"] == 3 and s["device"] == "cpu" and s["config"]["fuse"]["tau"] == 0.6
+    assert s["compiled"] is False  # fuse.compile = auto: 2 frames are not worth compiling
     assert s["compute_fps"] >= s["end_to_end_fps"] > 0
     files = sorted(p.name for p in out.iterdir())
     assert files == ["frame_000000.ply", "frame_000001.ply", "summary.json"]

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from spark_cli.calib import dense
 from spark_cli.calib import priors as P
 from spark_cli.calib.online import OnlineCalibrator
 from spark_cli.calib.refine import refine_static
@@ -34,7 +35,10 @@ def _spread(n_total: int, n: int) -> list[int]:
 def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool, prior_file: str | None, notes: list[str]) -> P.Prior:
     n = len(frames[0].cameras)
     if kind == "rig":
-        return P.rig_prior(frames, ref)
+        pr = P.rig_prior(frames, ref)
+        if registered:
+            return _check_rig_prior(pr, frames, ref, cams, cfg, notes)
+        return pr
     if kind == "file":
         if not prior_file:
             raise SparkError("--prior file needs --prior-file FILE (npz/json with 'extrinsic')")
@@ -69,6 +73,37 @@ def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig
         notes.append("prior: auto -> geometric (color is not registered to depth)")
         return P.from_edges(n, ref, P.geometric_edges(frames[0], cams, ordered_pairs_unique(cams), cfg), cams)
     raise SparkError(f"unknown prior {kind!r} (choose from {', '.join(PRIORS)})")
+
+
+def _agreement(frame, poses: list, cams: list[int], cfg: CalibConfig) -> float:
+    """Mean two-way depth agreement (within 3 cm) over camera pairs placed by `poses`."""
+    placed = [k for k in cams if poses[k] is not None]
+    T = np.tile(np.eye(4), (len(poses), 1, 1))
+    for k in placed:
+        T[k] = poses[k]
+    views = dense.prepare(frame.depth, frame.K, 500, np.random.default_rng(cfg.seed))
+    c = dense.consistency(views, T, [(i, j) for i in placed for j in placed if i != j], 0.03)
+    return float(np.nanmean(c)) if np.isfinite(c).any() else 0.0
+
+
+def _check_rig_prior(pr: P.Prior, frames, ref: int, cams: list[int], cfg: CalibConfig, notes: list[str]) -> P.Prior:
+    """An outdated rig.yaml is the pain this command exists for: check it against the depth and, where the
+    keypoint prior (from nothing) explains the data clearly better, start from that instead (and say so)."""
+    fe = P.feature_edges(P.feature_matches(frames, cams, cfg), cfg)
+    feat = P.from_edges(len(pr.poses), ref, fe[0], cams)
+    a_rig = _agreement(frames[0], pr.poses, cams, cfg)
+    mixed = [feat.poses[k] if feat.poses[k] is not None else pr.poses[k] for k in range(len(pr.poses))]
+    a_feat = _agreement(frames[0], mixed, cams, cfg)
+    if a_feat > a_rig + 0.05:
+        notes.append(f"prior: rig.yaml poses disagree with the depth (agreement {a_rig:.2f}, keypoint prior {a_feat:.2f}): "
+                     "started from the keypoint prior, rig.yaml only where it could not place a camera")
+        src = ["features" if feat.poses[k] is not None else pr.source[k] for k in range(len(pr.poses))]
+        src[ref] = "reference"
+        covs = [feat.covs[k] if feat.poses[k] is not None else pr.covs[k] for k in range(len(pr.poses))]
+        return P.Prior(mixed, covs, src, matches=fe[1], edges=fe[0], reasons=pr.reasons)
+    notes.append(f"prior: rig.yaml (depth agreement {a_rig:.2f}; keypoint prior {a_feat:.2f})")
+    pr.matches = fe[1]
+    return pr
 
 
 def ordered_pairs_unique(cams: list[int]) -> list[tuple[int, int]]:

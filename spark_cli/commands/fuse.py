@@ -17,7 +17,7 @@ from spark_cli.rig.reader import parse_frames
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Torch device (default: fuse.device).")
 @click.option("--voxel", type=float, default=None, help="Optional output voxel size in metres (0 = none).")
 @click.option("--format", "fmt", type=click.Choice(["ply", "npz"]), default=None, help="Output format per frame.")
-@click.option("--compile/--no-compile", "compile_", default=None, help="torch.compile the kernels (CPU: ~2x faster after ~15-30 s of compiling).")
+@click.option("--compile/--no-compile", "compile_", default=None, help="torch.compile the kernels (CPU: ~2x faster after 15-35 s of compiling). Default: fuse.compile (auto: on from 20 frames).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @config_option
 def command(rig, cams, extrinsics, frames, out, device, voxel, fmt, compile_, no_progress, config_path):
@@ -26,7 +26,7 @@ def command(rig, cams, extrinsics, frames, out, device, voxel, fmt, compile_, no
 
     from spark_cli.pipeline import FusePipeline
 
-    cfg = make_config(config_path, fuse__device=device, fuse__voxel=voxel, fuse__format=fmt, fuse__compile=compile_)
+    cfg = make_config(config_path, fuse__device=device, fuse__voxel=voxel, fuse__format=fmt, fuse__compile=None if compile_ is None else ("on" if compile_ else "off"))
     out_dir = Path(out) if out else Path(rig) / "fused"
     s = FusePipeline(rig, cfg, cams=cams, frames=parse_frames(frames), extrinsics_path=extrinsics, out_dir=out_dir).run(progress=not no_progress)
     click.echo(

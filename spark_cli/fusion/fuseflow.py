@@ -29,7 +29,7 @@ import torch
 from spark_cli.config import FuseConfig
 from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
-from spark_cli.fusion.confidence import measurement_confidence
+from spark_cli.fusion.confidence import gate, measurement_confidence
 from spark_cli.fusion.device import resolve_device, synchronize, tune_malloc
 from spark_cli.fusion.overlap import neighbor_pairs, overlap_matrix, pair_tiles, sample_covisibility
 from spark_cli.fusion.visibility import classify, tolerance
@@ -106,7 +106,11 @@ class FuseFlow:
         self.last_stats: dict = {}
         self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
         self._associate, self._prepare, self._finish = associate, prepare, finish
-        if cfg.compile:  # fuse each kernel's elementwise ops into one loop (CPU: C++ codegen, ~30 s once)
+        if cfg.compile not in ("on", "off", "auto"):
+            raise SparkError(f"fuse.compile must be on, off or auto, got {cfg.compile!r}")
+        self.compiled = cfg.compile == "on"  # 'auto' is decided by FusePipeline (it knows the run length)
+        self._compile_checked = False
+        if self.compiled:  # fuse each kernel's elementwise ops into one loop (CPU: C++ codegen, 15-35 s once)
             self._associate = torch.compile(associate, dynamic=False)
             self._prepare = torch.compile(prepare, dynamic=False)
             self._finish = torch.compile(finish, dynamic=True)  # the number of points varies per frame
@@ -143,7 +147,18 @@ class FuseFlow:
         try:
             with torch.inference_mode():
                 D, rgb = self._stack(frame)
-                return self._fuse(D, rgb, torch.as_tensor(poses, dtype=torch.float32, device=self.device))
+                Tw = torch.as_tensor(poses, dtype=torch.float32, device=self.device)
+                if not self.compiled or self._compile_checked:
+                    return self._fuse(D, rgb, Tw)
+                try:  # the first compiled frame builds the kernels; without a working toolchain, run eager
+                    out = self._fuse(D, rgb, Tw)
+                except Exception as e:  # noqa: BLE001 - torch.compile raises backend-specific errors
+                    warnings.warn(f"fuse.compile: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); running eager")
+                    self.compiled = False
+                    self._associate, self._prepare, self._finish = associate, prepare, finish
+                    out = self._fuse(D, rgb, Tw)
+                self._compile_checked = True
+                return out
         finally:
             if torch.get_num_threads() != prev:
                 torch.set_num_threads(prev)
@@ -194,7 +209,7 @@ class FuseFlow:
             for s0 in range(0, rows, chunk):  # bounded memory; not a loop over points
                 st, pi = src_tile[s0 : s0 + chunk], pidx[s0 : s0 + chunk]
                 n = len(st)
-                if cfg.compile and n < chunk:  # one static shape for the compiled kernel: pad with empty rows
+                if self.compiled and n < chunk:  # one static shape for the compiled kernel: pad with empty rows
                     st = torch.cat([st, st.new_zeros(chunk - n)])
                     pi = torch.cat([pi, pi.new_zeros(chunk - n)])
                 valid_row = torch.arange(len(st), device=dev) < n
@@ -259,7 +274,7 @@ def prepare(D, K, cam_code, rays_t, cfg: FuseConfig, padding: tuple, t: int):
     target tables (gated depth, tolerance, ownership key; zero-padded to whole tiles, (N,Hp,Wp)) and the
     source side in tiles: depth, confidence, key (Nt,TT) and camera-frame points P = ray * depth (3,Nt,TT)."""
     C, slope = measurement_confidence(D, K, cfg)
-    keep = C > cfg.tau
+    keep = gate(C, cfg)
     if cfg.max_depth > 0:
         keep &= D <= cfg.max_depth
     pad = (lambda x: x) if padding == (0, 0, 0, 0) else (lambda x: torch.nn.functional.pad(x, padding))

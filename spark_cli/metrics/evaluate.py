@@ -273,7 +273,7 @@ def evaluate_rig(
     if ablate:
         out["ablation"] = ablation(root, cfg, frames, frame_ids, gt_poses, ref, progress)
     if sweep_cams:
-        out["sweep"] = sweep(root, cfg, methods, fused, poses_at, ids, sweep_cams, frames, device, progress)
+        out["sweep"] = sweep(root, cfg, methods, poses_at, ids, sweep_cams, frames, device, progress)
     return out
 
 
@@ -321,10 +321,10 @@ def ablation(root: Path, cfg: SparkConfig, frames: str | None, frame_ids: list[i
     return out
 
 
-def sweep(root: Path, cfg: SparkConfig, methods: list[str], fused, poses_at, ids: list[str], counts: list[int], frames, device: str, progress: bool) -> dict:
+def sweep(root: Path, cfg: SparkConfig, methods: list[str], poses_at, ids: list[str], counts: list[int], frames, device: str, progress: bool) -> dict:
     """FPS of each method with the first n of the evaluated cameras `ids` (paper Tables VI/VII)."""
     n_all = len(ids)
-    runnable = [m for m in methods if not (m == "spark" and fused is not None)]
+    runnable = list(methods)  # spark runs live here even with --fused: this is timing only
     out = {"cams": [], "skipped": [c for c in counts if c > n_all], "methods": {m: [] for m in runnable}}
     todo = [c for c in counts if c <= n_all]
     n_frames = min(len(RigReader(root, frames=parse_frames(frames))), max(1, cfg.eval.sweep_frames))

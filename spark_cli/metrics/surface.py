@@ -50,7 +50,7 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generato
     return np.einsum("nk,nkd->nd", w, V[F[tri]])
 
 
-def _scene(meshes: list[tuple[np.ndarray, np.ndarray]]) -> o3d.t.geometry.RaycastingScene:
+def mesh_scene(meshes: list[tuple[np.ndarray, np.ndarray]]) -> o3d.t.geometry.RaycastingScene:
     scene = o3d.t.geometry.RaycastingScene()
     for V, F in meshes:
         scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
@@ -110,9 +110,9 @@ class SurfaceGT:
             meshes.append(dyn)
             n = int(round(self.samples * triangle_areas(*dyn).sum() / max(self.static_area, 1e-12)))
             samples = np.concatenate([samples, sample_surface(*dyn, max(n, 1), np.random.default_rng(self.seed + 1 + t))])
-        scene = _scene(meshes)
+        scene = mesh_scene(meshes)
         vis = samples[visible(samples, scene, K, poses, depth, tol)]
-        return FrameSurface(scene, None if dyn is None else _scene([dyn]), vis)
+        return FrameSurface(scene, None if dyn is None else mesh_scene([dyn]), vis)
 
 
 @dataclass
