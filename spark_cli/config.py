@@ -80,7 +80,7 @@ class CalibConfig:
     ref: str = ""  # reference camera id (gauge); "" = first camera
     lambda_geo: float = 1.0  # weight of L_geo, Eq. 8 (unitless: every residual is divided by its noise sigma)
     mu_temp: float = 1.0  # weight of L_temp, Eq. 8 (1 = trust the accumulated past as much as its information says)
-    frames: int = 3  # frames (spread over the range) whose matches are pooled for the static prior
+    frames: int = 2  # frames (spread over the range) whose matches are pooled for the static prior
     # features prior
     feature: str = "sift"  # sift | orb
     max_features: int = 2000  # keypoints per image

@@ -8,7 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
+from click.testing import CliRunner
+
 from spark_cli.calib.runner import calibrate
+from spark_cli.cli import cli
+from spark_cli.io.colmap import read_colmap_images
+from spark_cli.io.extrinsics import load_extrinsics
+from spark_cli.io.trajectory import read_log
 from spark_cli.config import CalibConfig, SynthConfig
 from spark_cli.geometry import se3
 from spark_cli.geometry.conventions import pose_to_w2c, scale_poses, sim3_apply_to_poses
@@ -40,9 +46,21 @@ def errors(ex, root, t: int):
     return float(r[1:].mean()), float(d[1:].mean())
 
 
-def test_static_from_nothing_and_ablation(rig):
-    # Frames before the bump: a static rig. No initial extrinsics are used (features prior).
-    full = calibrate(RigReader(rig, frames=slice(0, BUMP_FRAME)), fast_cfg(), progress=False)
+def test_static_from_nothing_and_ablation(rig, tmp_path):
+    # Frames before the bump: a static rig. No initial extrinsics are used (features prior). Through the CLI,
+    # with both exports: they must hold the same poses as the extrinsics file.
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("calib:\n  frames: 1\n  dense_frames: 1\n")
+    out, col, log = tmp_path / "ex.json", tmp_path / "colmap", tmp_path / "rig.log"
+    res = CliRunner().invoke(cli, ["calibrate", str(rig), "--frames", f"0:{BUMP_FRAME}", "--prior", "features", "--config", str(cfg),
+                                   "--out", str(out), "--export-colmap", str(col), "--export-log", str(log), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "residual mm" in res.output and str(out) in res.output
+    full = load_extrinsics(out)
+    np.testing.assert_allclose(read_log(log), full.poses, atol=1e-12)
+    back = read_colmap_images(col / "images.txt")
+    for i, c in enumerate(full.cam_ids):
+        np.testing.assert_allclose(back[f"{c}.png"], full.poses[i], atol=1e-9)
     assert full.cam_ids == [f"cam{i:02d}" for i in range(6)] and not full.report["failed"]
     r, t = errors(full, rig, 0)
     assert r < 0.15 and t < 0.008, (r, t)  # looser than the 8-camera VGA target (0.1 deg / 5 mm)

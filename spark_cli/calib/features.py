@@ -81,20 +81,18 @@ def match(a: Keypoints, b: Keypoints, ratio: float = 0.95) -> np.ndarray:
                 if len(m) == 2 and m[0].distance < ratio * m[1].distance:
                     out.append((m[0].trainIdx, m[0].queryIdx) if flip else (m[0].queryIdx, m[0].trainIdx))
         return np.unique(np.array(out, dtype=int).reshape(-1, 2), axis=0)
-    # SIFT: one distance matrix serves both directions.
-    A, B = a.desc.astype(np.float32), b.desc.astype(np.float32)
-    D2 = np.maximum((A**2).sum(1)[:, None] + (B**2).sum(1)[None] - 2 * A @ B.T, 0)
+    # SIFT: one distance matrix (torch matmul) serves both directions; 2 nearest by topk.
+    import torch
+
+    A, B = torch.from_numpy(np.ascontiguousarray(a.desc, np.float32)), torch.from_numpy(np.ascontiguousarray(b.desc, np.float32))
+    D2 = ((A * A).sum(1)[:, None] + (B * B).sum(1)[None] - 2 * A @ B.T).clamp(min=0)
     out = []
-    for M, flip in ((D2, False), (np.ascontiguousarray(D2.T), True)):
-        rows = np.arange(len(M))
-        best = M.argmin(1)
-        d1 = M[rows, best].copy()
-        M[rows, best] = np.inf  # second nearest: mask the best (M is a scratch copy)
-        d2 = M.min(1)
-        M[rows, best] = d1
-        keep = np.sqrt(d1) < ratio * np.sqrt(d2)
-        q = np.nonzero(keep)[0]
-        out.append(np.stack([best[q], q], 1) if flip else np.stack([q, best[q]], 1))
+    for M, flip in ((D2, False), (D2.T, True)):
+        d, idx = torch.topk(M, 2, dim=1, largest=False)
+        keep = d[:, 0].sqrt() < ratio * d[:, 1].sqrt()
+        q = torch.nonzero(keep).squeeze(1)
+        pair = torch.stack([idx[q, 0], q], 1) if flip else torch.stack([q, idx[q, 0]], 1)
+        out.append(pair.numpy())
     return np.unique(np.concatenate(out).astype(int).reshape(-1, 2), axis=0)
 
 

@@ -106,6 +106,8 @@ class FuseFlow:
         self.last_stats: dict = {}
         self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
         self._associate, self._prepare, self._finish = associate, prepare, finish
+        if cfg.free_space not in ("drop", "keep"):
+            raise SparkError(f"fuse.free_space must be drop or keep, got {cfg.free_space!r}")
         if cfg.compile not in ("on", "off", "auto"):
             raise SparkError(f"fuse.compile must be on, off or auto, got {cfg.compile!r}")
         self.compiled = cfg.compile == "on"  # 'auto' is decided by FusePipeline (it knows the run length)
