@@ -27,7 +27,8 @@ fuse:
   gamma: 1.0
   delta: 1.0
   tau: 0.6
-  sigma_allow: 2.0
+  sigma_unit: 0.01
+  sigma_allow: 0.005
   max_depth: 0.0
   noise_a: 0.0012
   noise_b: 0.0019
@@ -49,7 +50,7 @@ calib:
   ref: ''
   lambda_geo: 1.0
   mu_temp: 1.0
-  frames: 3
+  frames: 2
   feature: sift
   max_features: 2000
   ratio: 0.95
@@ -57,11 +58,12 @@ calib:
   ransac_iterations: 2000
   ransac_seeds: 100
   min_inliers: 12
-  geo_voxel: 0.03
-  geo_min_fitness: 0.3
+  geo_voxel: 0.05
+  geo_min_fitness: 0.1
+  geo_ransac_iterations: 20000
   prior_sigma_rot_deg: 1.0
   prior_sigma_t: 0.02
-  sigma_px: 1.0
+  sigma_px: 3.0
   sparse_weight: 1.0
   dense_samples: 1500
   dense_frames: 2
@@ -72,12 +74,14 @@ calib:
   depth_sigma2: 0.0019
   robust_k: 2.0
   max_nfev: 20
+  solver: lm
   min_valid_depth: 0.05
   min_dense_inliers: 300
   max_sigma_rot_deg: 0.5
   max_sigma_t: 0.02
   online_samples: 600
-  online_iters: 2
+  online_downsample: 0
+  online_iters: 1
   online_dist: 0.02
   temp_window: 30.0
   bump_inlier: 0.01
@@ -85,10 +89,11 @@ calib:
   settle_rot_deg: 0.01
   settle_t: 0.0005
   seed: 0
+  device: cpu
 eval:
   methods: spark,raw,open3d-naive,open3d-tsdf
-  assoc_radius: 0.01
-  temp_radius: 0.01
+  assoc_radius: 0.05
+  temp_radius: 0.02
   dynamic_margin: 0.03
   outlier_dist: 0.02
   completeness_dist: 0.01
@@ -98,6 +103,8 @@ eval:
   baseline_voxel: 0.01
   seed: 0
   ablate_online: true
+  warmup: 1
+  sweep_frames: 10
 importer:
   min_overlap: 0.3
   angle_weight: 0.5

@@ -52,7 +52,8 @@ class FuseConfig:
     gamma: float = 1.0  # weight of the local-consistency term
     delta: float = 1.0  # scale of sigma_local (dimensionless: excess local std in units of sensor noise)
     tau: float = 0.6  # confidence gate, Eq. 14
-    sigma_allow: float = 2.0  # local std up to this many sensor sigmas counts as noise, not inconsistency
+    sigma_unit: float = 0.01  # metres: sigma_local = (s - sigma_allow) / sigma_unit, i.e. delta is per sigma_unit (cm)
+    sigma_allow: float = 0.005  # metres of local depth std that count as harmless noise
     max_depth: float = 0.0  # metres; measurements farther are dropped before fusion (0 = keep the sensor's range)
     # Sensor noise model sigma_z(z) = noise_a + noise_b * (z - noise_z0)^2, metres (Kinect v1, Nguyen 2012).
     noise_a: float = 0.0012  # metres
@@ -117,7 +118,7 @@ class CalibConfig:
     # online (Eq. 7)
     online_samples: int = 600  # source pixels per camera and frame
     online_downsample: int = 0  # per-frame depth taken every f-th pixel (0 = auto: about 320 px wide; VGA -> 2, 4x less work)
-    online_iters: int = 2  # re-association rounds per frame
+    online_iters: int = 1  # re-association rounds per frame (warm start: 2 measured no better)
     online_dist: float = 0.02  # metres, association gate per frame
     temp_window: float = 30.0  # frames: information of the past decays with factor 1 - 1/window
     bump_inlier: float = 0.01  # metres, agreement distance of the consistency score
@@ -125,6 +126,7 @@ class CalibConfig:
     settle_rot_deg: float = 0.01  # degrees per frame: a re-initialized camera has settled below this change
     settle_t: float = 0.0005  # metres per frame, same for translation
     seed: int = 0  # RANSAC and pixel sampling
+    device: str = "cpu"  # cpu | cuda | auto: where the per-pixel depth work runs (the solve is numpy; cuda untested here)
 
 
 @dataclass

@@ -103,7 +103,7 @@ def test_file_prior_scaled_world_to_camera(rig, tmp_path):
 
 
 def test_camera_without_overlap_is_reported(rig, tmp_path):
-    """Camera 5 looks at a wall nobody else sees: it must be reported failed, never placed."""
+    """Camera 5 looks at a wall nobody else sees, camera 4 has no depth: both reported failed, never placed."""
     bad = tmp_path / "rig"
     shutil.copytree(rig, bad)
     rng = np.random.default_rng(0)
@@ -112,8 +112,11 @@ def test_camera_without_overlap_is_reported(rig, tmp_path):
         cv2.imwrite(str(color_path(bad, "cam05", t)), tex)
         wall = (1500 + rng.normal(0, 2, (240, 320))).astype(np.uint16)
         cv2.imwrite(str(depth_path(bad, "cam05", t)), wall)
+        cv2.imwrite(str(depth_path(bad, "cam04", t)), np.zeros((240, 320), np.uint16))
     ex = calibrate(RigReader(bad, frames=slice(0, 3)), fast_cfg(), progress=False)
     assert "cam05" in ex.report["failed"] and "cam05" not in ex.cam_ids
-    assert len(ex.cam_ids) == 5 and np.all(np.isfinite(ex.poses))
+    assert "no valid depth" in ex.report["failed"]["cam04"] and "cam04" not in ex.cam_ids
+    assert len(ex.cam_ids) == 4 and np.all(np.isfinite(ex.poses))
+    assert any(e["event"] == "failed" and e["camera"] == "cam05" for e in ex.report["events"])
     r, t = errors(ex, bad, 0)
     assert r < 0.15 and t < 0.008

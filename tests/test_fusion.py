@@ -1,10 +1,9 @@
 """FUSE-Flow end to end: accuracy against the gt surface, no duplicate layers, robustness to wrong extrinsics."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from fusion_synth import camera, frame_of, gt_distance, plane_depth, synth_rig, two_cameras_on_wall  # noqa: F401
 from spark_cli.baselines import METHODS
@@ -15,41 +14,43 @@ from spark_cli.rig.groundtruth import GroundTruth
 from spark_cli.rig.reader import RigReader
 from spark_cli.synth.noise import apply_noise
 
-# Kinect v1 noise beyond ~3 m (sigma_z > 1.4 cm) alone puts single-view points > 2 cm off; both methods get the
-# same range cut so that the comparison measures flying pixels and duplicate layers, not the sensor's far range.
-RANGE = 3.0
-
-
 def _frame_and_poses(root, i=0):
     reader = RigReader(root)
     frame = reader[i]
     return reader, frame, GroundTruth(root).poses(reader.rig.ids)[frame.index]
 
 
-def _cut(frame, max_depth):
-    return replace(frame, depth=[np.where(d <= max_depth, d, 0).astype(np.float32) for d in frame.depth])
-
-
-def test_fused_closer_to_gt_and_far_fewer_outliers_than_raw(synth_rig):
+@pytest.fixture(scope="module")
+def full_range(synth_rig):
+    """Raw merge and SPARK (default config) of frame 0 at the sensor's full range, with gt distances."""
     reader, frame, poses = _frame_and_poses(synth_rig)
     dist = gt_distance(synth_rig, frame.index)
-    raw = METHODS["raw"](_cut(frame, RANGE), poses)
-    fused = FuseFlow(FuseConfig(max_depth=RANGE), reader.cameras, "cpu").fuse_frame(frame, poses)
-    dr, df = dist(raw.points), dist(fused.points)
-    assert len(fused) > 0.4 * len(raw)  # not bought by emptiness
-    assert np.median(df) < np.median(dr)
+    raw = METHODS["raw"](frame, poses)
+    fused = FuseFlow(FuseConfig(), reader.cameras, "cpu").fuse_frame(frame, poses)
+    return raw, fused, dist(raw.points), dist(fused.points), poses
+
+
+def test_full_range_five_times_fewer_outliers_and_closer_to_gt(full_range):
+    raw, fused, dr, df, poses = full_range
     out_raw, out_fused = int((dr > 0.02).sum()), int((df > 0.02).sum())
-    assert out_raw >= 5 * out_fused, (out_raw, out_fused)
+    assert out_raw >= 5 * out_fused, (out_raw, out_fused)  # measured: 43 312 vs 2 355
+    assert np.median(df) < np.median(dr), (np.median(df), np.median(dr))
     assert fused.confidence.min() > FuseConfig().tau and fused.confidence.max() <= 1.0
     assert (fused.views >= 2).mean() > 0.1  # overlapping views were associated
+    # Not bought by emptiness: most of the accurate raw surface (< 1 cm off) within 2.5 m of the cameras keeps a
+    # fused point within 1 cm (deduplicated overlaps still count: one view's worth of points covers them).
+    centres = poses[:, :3, 3]
+    rng = np.linalg.norm(raw.points[:, None] - centres[None], axis=2).min(1)  # distance to the nearest camera
+    near = (dr < 0.01) & (rng <= 2.5)
+    hit, _ = cKDTree(fused.points).query(raw.points[near], distance_upper_bound=0.01)
+    assert np.isfinite(hit).mean() > 0.8
 
 
-def test_full_range_default_config_still_has_fewer_outliers(synth_rig):
-    reader, frame, poses = _frame_and_poses(synth_rig)
-    dist = gt_distance(synth_rig, frame.index)
-    dr = dist(METHODS["raw"](frame, poses).points)
-    df = dist(FuseFlow(FuseConfig(), reader.cameras, "cpu").fuse_frame(frame, poses).points)
-    assert (df > 0.02).sum() < 0.9 * (dr > 0.02).sum()
+def test_higher_confidence_means_lower_error(full_range):
+    _, fused, _, df, _ = full_range
+    hi = fused.confidence >= 0.8
+    assert 0.1 < hi.mean() < 0.9
+    assert df[hi].mean() < df[~hi].mean(), (df[hi].mean(), df[~hi].mean())
 
 
 def test_overlap_region_holds_one_views_worth_of_points_and_is_more_accurate():

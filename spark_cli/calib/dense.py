@@ -44,6 +44,13 @@ class Associations:
         return len(self.i)
 
 
+def resolve_device(name: str) -> str:
+    """'auto' -> cuda when available, else cpu; 'cpu' / 'cuda' as given."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
 def depth_sigma(z: torch.Tensor, s0: float, s2: float) -> torch.Tensor:
     """Axial depth noise model sigma(z) = s0 + s2 (z - 0.4)^2 metres (Nguyen et al. 2012 for Kinect)."""
     return s0 + s2 * (z - 0.4).clamp(min=0) ** 2

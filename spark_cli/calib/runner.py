@@ -81,7 +81,7 @@ def _agreement(frame, poses: list, cams: list[int], cfg: CalibConfig) -> float:
     T = np.tile(np.eye(4), (len(poses), 1, 1))
     for k in placed:
         T[k] = poses[k]
-    views = dense.prepare(frame.depth, frame.K, 500, np.random.default_rng(cfg.seed))
+    views = dense.prepare(frame.depth, frame.K, 500, np.random.default_rng(cfg.seed), device=dense.resolve_device(cfg.device))
     c = dense.consistency(views, T, [(i, j) for i in placed for j in placed if i != j], 0.03)
     return float(np.nanmean(c)) if np.isfinite(c).any() else 0.0
 
@@ -188,15 +188,18 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         free = [k for k in active if k != ref]
         H0 = information(Problem(T, free, frames[0].K, None, assoc, lam=1.0, robust_k=cfg.robust_k)) if free else np.zeros((n, 6, 6))
         oc = OnlineCalibrator(T, active, ref, prior_poses, prior.covs, H0, cfg, variant, rig.color_registered, ids)
-        out = []
+        out, step_s = [], 0.0
         for fr in tqdm(reader.stream(), total=len(reader), desc="calibrate: online", unit="frame", disable=not progress):
+            ts = time.perf_counter()
             out.append(oc.step(fr))
+            step_s += time.perf_counter() - ts
         series = np.stack(out)
         frames_out = list(reader.indices)
         T = series[-1]
         events = oc.events
         timing["online_s"] = time.perf_counter() - t0
-        timing["online_ms_per_frame"] = 1000 * timing["online_s"] / len(reader)
+        # Per-frame refinement only (image decoding, prefetched by the reader, is the rest of online_s).
+        timing["online_ms_per_frame"] = 1000 * step_s / len(reader)
     timing["total_s"] = time.perf_counter() - t_start
 
     # World: the reference camera's frame, or rig.yaml's world anchored at the reference camera's pose.

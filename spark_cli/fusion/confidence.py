@@ -62,7 +62,7 @@ def depth_statistics(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, cf
     zs = depth.clamp(min=1e-6)
     fxv, fyv = fx.view(-1, 1, 1).to(depth), fy.view(-1, 1, 1).to(depth)
     G = torch.sqrt((gx * fxv) ** 2 + (gy * fyv) ** 2) / zs
-    sigma = (s / sigma_z(zs, cfg) - cfg.sigma_allow).clamp(min=0.0)
+    sigma = (s - cfg.sigma_allow).clamp(min=0.0) / cfg.sigma_unit
     slope = torch.sqrt(gx * gx + gy * gy)
     return G, sigma, slope, hole | ~valid
 
