@@ -5,7 +5,7 @@ cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 OUT=${OUT:-out/demo}
 SPARK="$VENV/bin/spark"
-RIG=data/samples/dynamic4
+RIG=data/samples/dynamic8
 mkdir -p "$OUT"
 
 echo "== spark info $RIG"

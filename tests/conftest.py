@@ -9,7 +9,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SPARK_SHARED_DATA", REPO.parent / "shared" / "data"))
-SAMPLE = REPO / "data" / "samples" / "dynamic4"
+SAMPLE = REPO / "data" / "samples" / "dynamic8"
 
 
 def shared_dataset(name: str) -> Path:

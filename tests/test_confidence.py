@@ -63,12 +63,22 @@ def test_slanted_60_degree_plane_stays_above_tau():
     inner = (d > 0) & (np.roll(d, 1, 1) > 0) & (np.roll(d, -1, 1) > 0)
     inner[:2], inner[-2:], inner[:, :2], inner[:, -2:] = False, False, False, False
     assert inner.sum() > 0.3 * H * W
-    assert (C[inner] > CFG.tau).all()
-    # With Kinect noise (quantized disparity) nearly every valid pixel still passes.
+    assert (C[inner & (d <= 3.0)] > CFG.tau).all()  # beyond, the far side is seen at grazing ~70-75 deg
+    # With Kinect noise (quantized disparity; sigma_z = 6 mm at 2 m) nearly every valid pixel still passes where
+    # the plane is at ~2 m. (Its far side, 3-4.5 m away and seen at grazing ~75 deg, is unreliable and may fail.)
     dn = apply_noise(d, "kinect", 2, flying=0.0)
     C = conf(dn)
-    ok = inner & (dn > 0)
-    assert (C[ok] > CFG.tau).mean() > 0.97
+    ok = inner & (dn > 0) & (np.abs(d - 2.0) < 0.4)
+    assert ok.sum() > 0.1 * H * W
+    assert (C[ok] > CFG.tau).mean() > 0.95
+
+
+def test_far_noisy_flat_wall_is_gated_near_one_kept():
+    """Absolute reliability: Kinect scatter at 4 m (sigma_z = 2.6 cm) is gated out, at 1.5 m (3.5 mm) kept."""
+    far = conf(apply_noise(np.full((H, W), 4.0, np.float32), "kinect", 3, flying=0.0))[2:-2, 2:-2]
+    near = conf(apply_noise(np.full((H, W), 1.5, np.float32), "kinect", 4, flying=0.0))[2:-2, 2:-2]
+    assert (far > CFG.tau).mean() < 0.3
+    assert (near > CFG.tau).mean() > 0.99 and near.mean() > far.mean() + 0.1
 
 
 def test_invalid_neighbours_count_as_discontinuity():

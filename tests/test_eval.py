@@ -1,4 +1,4 @@
-"""`spark eval` end to end on the committed sample data/samples/dynamic4 (kept short: 3 frames)."""
+"""`spark eval` end to end on the committed sample data/samples/dynamic8 (kept short: 3 frames)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from spark_cli.metrics.evaluate import evaluate
 from spark_cli.rig.format import load_rig
 from spark_cli.rig.groundtruth import GroundTruth
 
-SAMPLE = Path(__file__).resolve().parents[1] / "data" / "samples" / "dynamic4"
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "samples" / "dynamic8"
 METRICS = ["e_geom_mm2", "e_geom_rms_mm", "e_temp_mm2", "acc_median_mm", "acc_mean_mm", "completeness", "outlier_rate", "fps_compute", "fps_end_to_end"]
 
 

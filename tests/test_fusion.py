@@ -1,5 +1,7 @@
 """FUSE-Flow end to end: accuracy against the gt surface, no duplicate layers, robustness to wrong extrinsics."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -14,6 +16,7 @@ from spark_cli.rig.groundtruth import GroundTruth
 from spark_cli.rig.reader import RigReader
 from spark_cli.synth.noise import apply_noise
 
+
 def _frame_and_poses(root, i=0):
     reader = RigReader(root)
     frame = reader[i]
@@ -27,23 +30,22 @@ def full_range(synth_rig):
     dist = gt_distance(synth_rig, frame.index)
     raw = METHODS["raw"](frame, poses)
     fused = FuseFlow(FuseConfig(), reader.cameras, "cpu").fuse_frame(frame, poses)
-    return raw, fused, dist(raw.points), dist(fused.points), poses
+    return raw, fused, dist(raw.points), dist(fused.points), (frame, poses, dist)
 
 
 def test_full_range_five_times_fewer_outliers_and_closer_to_gt(full_range):
-    raw, fused, dr, df, poses = full_range
+    raw, fused, dr, df, (frame, poses, dist) = full_range
     out_raw, out_fused = int((dr > 0.02).sum()), int((df > 0.02).sum())
     assert out_raw >= 5 * out_fused, (out_raw, out_fused)  # measured: 43 312 vs 2 355
     assert np.median(df) < np.median(dr), (np.median(df), np.median(dr))
     assert fused.confidence.min() > FuseConfig().tau and fused.confidence.max() <= 1.0
     assert (fused.views >= 2).mean() > 0.1  # overlapping views were associated
-    # Not bought by emptiness: most of the accurate raw surface (< 1 cm off) within 2.5 m of the cameras keeps a
-    # fused point within 1 cm (deduplicated overlaps still count: one view's worth of points covers them).
-    centres = poses[:, :3, 3]
-    rng = np.linalg.norm(raw.points[:, None] - centres[None], axis=2).min(1)  # distance to the nearest camera
-    near = (dr < 0.01) & (rng <= 2.5)
-    hit, _ = cKDTree(fused.points).query(raw.points[near], distance_upper_bound=0.01)
-    assert np.isfinite(hit).mean() > 0.8
+    # Not bought by emptiness: most of the accurate raw surface (< 1 cm off) measured at depth <= 2.5 m (normal
+    # working range) keeps a fused point within 1 cm (deduplicated overlaps count: one view's worth covers them).
+    near = METHODS["raw"](replace(frame, depth=[np.where(d <= 2.5, d, 0).astype(np.float32) for d in frame.depth]), poses).points
+    near = near[dist(near) < 0.01]
+    hit, _ = cKDTree(fused.points).query(near, distance_upper_bound=0.01)
+    assert np.isfinite(hit).mean() > 0.8, np.isfinite(hit).mean()
 
 
 def test_higher_confidence_means_lower_error(full_range):
