@@ -11,13 +11,13 @@ mkdir -p "$OUT"
 echo "== spark info $RIG"
 "$SPARK" info "$RIG"
 echo
-echo "== spark calibrate (from no initial extrinsics, online over all frames)"
-"$SPARK" calibrate "$RIG" --prior features --online --out "$OUT/extrinsics.json"
+echo "== spark calibrate (from no initial extrinsics: auto prior, then online over all frames)"
+"$SPARK" calibrate "$RIG" --prior auto --online --out "$OUT/extrinsics.json"
 echo
 echo "== spark fuse (FUSE-Flow, per-frame, with the calibrated extrinsics)"
 "$SPARK" fuse "$RIG" --extrinsics "$OUT/extrinsics.json" --out "$OUT/fused"
 echo
 echo "== spark eval (SPARK vs raw merge vs Open3D naive vs Open3D TSDF)"
-"$SPARK" eval "$RIG" --extrinsics "$OUT/extrinsics.json" --out "$OUT/eval"
+"$SPARK" eval "$RIG" --fused "$OUT/fused" --extrinsics "$OUT/extrinsics.json" --sweep-cams 1,2,4,8 --out "$OUT/eval"
 echo
 echo "outputs: $OUT/extrinsics.json (calibration), $OUT/fused/frame_*.ply (fused clouds), $OUT/eval/report.md (+ PNG plots)"

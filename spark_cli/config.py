@@ -50,10 +50,12 @@ class FuseConfig:
     alpha: float = 0.5  # weight of the gradient term (C is divided by alpha + gamma so it lies in [0,1])
     beta: float = 0.5  # scale of G, G = |grad z| * f / z (dimensionless: tan of the surface slant)
     gamma: float = 1.0  # weight of the local-consistency term
-    delta: float = 1.0  # scale of sigma_local (dimensionless: excess local std in units of sensor noise)
+    delta: float = 1.0  # scale of sigma_local, per sigma_unit (1 per cm: 1 cm of excess scatter halves the term)
     tau: float = 0.6  # confidence gate, Eq. 14
-    sigma_unit: float = 0.01  # metres: sigma_local = (s - sigma_allow) / sigma_unit, i.e. delta is per sigma_unit (cm)
-    sigma_allow: float = 0.005  # metres of local depth std that count as harmless noise
+    # sigma_local = max(0, s - sigma_allow) / sigma_unit, s = local RMS depth scatter in metres (absolute, not
+    # relative to the noise model): far, noisy measurements get low C and are gated (flat: s > 2 cm; 60 deg: > 1.1 cm).
+    sigma_unit: float = 0.01  # metres (delta is per cm)
+    sigma_allow: float = 0.005  # metres of local scatter that cost nothing (Kinect v1 noise up to ~2 m)
     max_depth: float = 0.0  # metres; measurements farther are dropped before fusion (0 = keep the sensor's range)
     # Sensor noise model sigma_z(z) = noise_a + noise_b * (z - noise_z0)^2, metres (Kinect v1, Nguyen 2012).
     noise_a: float = 0.0012  # metres
@@ -94,6 +96,12 @@ class CalibConfig:
     geo_voxel: float = 0.05  # metres, downsampling for FPFH (ICP refines to voxel/2, the dense term beyond)
     geo_min_fitness: float = 0.1  # ICP fitness (overlap fraction) for a pair to count
     geo_ransac_iterations: int = 20000  # Open3D RANSAC hypotheses per pair
+    geo_hypotheses: int = 3  # RANSAC restarts (seeds) per pair: distinct solutions are compared (symmetric rooms)
+    geo_ambiguity: float = 0.8  # a distinct solution with this fraction of the best's support makes the pair ambiguous
+    # cross-view checks against symmetric / wrong registrations
+    photo_min_ncc: float = 0.2  # gray-value NCC of overlapping depth points a pose must reach (color registered; 0 = off)
+    max_reinit_deg: float = 30.0  # degrees: a re-initialization / fallback this far from the tracked or rig.yaml pose is rejected
+    reinit_gain: float = 0.1  # online: a re-initialization must raise the camera's depth agreement by this much over tracking
     # prior uncertainty floors: L_net never trusts the prior more than this
     prior_sigma_rot_deg: float = 1.0  # degrees
     prior_sigma_t: float = 0.02  # metres

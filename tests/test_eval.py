@@ -163,3 +163,22 @@ def test_ablation_table_full_beats_the_prior(tmp_path):
     assert full["rot_deg"]["mean"] < prior["rot_deg"]["mean"] and full["trans_mm"]["mean"] < prior["trans_mm"]["mean"]
     md = (tmp_path / "out" / "report.md").read_text()
     assert "ablation: full (SPARK)" in md and "not estimated: " in md or all(not e["missing_cameras"] for e in ab.values())
+
+
+def test_surface_metrics_ignore_the_world_gauge(tmp_path):
+    # Correct extrinsics expressed in another world frame (a calibration anchored at its reference camera) must
+    # score the same surface accuracy as gt: only relative poses are the calibration's business.
+    from spark_cli.geometry import se3
+
+    ids = load_rig(SAMPLE).ids
+    G = GroundTruth(SAMPLE).poses(ids)[0]
+    W = se3.from_rotvec_t(np.array([0.3, -0.2, 0.5, 1.0, -2.0, 0.5]))  # arbitrary world change
+    moved = tmp_path / "moved.json"
+    save_extrinsics(Extrinsics(ids, W[None] @ G), moved)
+    cfg = SparkConfig()
+    a = evaluate([SAMPLE], cfg, tmp_path / "a", methods="raw", extrinsics=gt_extrinsics(SAMPLE, tmp_path / "gt.json"), frames="0:1", progress=False)
+    b = evaluate([SAMPLE], cfg, tmp_path / "b", methods="raw", extrinsics=moved, frames="0:1", progress=False)
+    ra, rb = a["rigs"][0]["methods"]["raw"], b["rigs"][0]["methods"]["raw"]
+    assert ra["acc_median_mm"] < 10
+    assert abs(ra["acc_median_mm"] - rb["acc_median_mm"]) < 0.05
+    assert abs(ra["outlier_rate"] - rb["outlier_rate"]) < 1e-3

@@ -43,46 +43,87 @@ class OnlineCalibrator:
         self.H = H0.copy()  # (N,6,6) accumulated information per camera
         self.use_features = use_features
         self.ids = cam_ids
-        self.baseline: dict[int, float] = {}
+        self.pair_base: dict[tuple[int, int], float] = {}  # running two-way agreement per camera pair
         self.settling: dict[int, int] = {}  # camera -> frame it moved
         self.calm: dict[int, int] = {}
         self.events: list[dict] = []
         self.rng = np.random.default_rng(cfg.seed + 1)
         self.forget = 1.0 - 1.0 / max(cfg.temp_window, 1.0)
 
-    def scores(self, views: dense.DepthViews) -> dict[int, float]:
-        """Per camera: median over partners of the two-way depth agreement fraction at the current poses."""
+    def pair_scores(self, views: dense.DepthViews) -> dict[tuple[int, int], float]:
+        """Per unordered camera pair: two-way depth agreement fraction at the current poses (NaN: no overlap)."""
         pairs = ordered_pairs(self.active)
         c = dense.consistency(views, self.T, pairs, self.cfg.bump_inlier)
-        by = {}
+        by: dict[tuple[int, int], list[float]] = {}
         for (i, j), v in zip(pairs, c):
-            by.setdefault(frozenset((i, j)), []).append(v)
-        out = {}
-        for k in self.active:
-            vals = [np.nanmean(v) for key, v in by.items() if k in key and np.isfinite(v).any()]
-            out[k] = float(np.median(vals)) if vals else float("nan")
-        return out
+            by.setdefault((min(i, j), max(i, j)), []).append(v)
+        return {key: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for key, v in by.items()}
 
-    def reinit(self, k: int, frame: Frame) -> str:
-        """Fresh prior for camera k from this frame against its (not moved) partners."""
+    def camera_score(self, k: int, views: dense.DepthViews, T: np.ndarray) -> float:
+        """Mean two-way agreement of camera k with its (not moved) partners at poses T."""
+        partners = [p for p in self.active if p != k and p not in self.settling]
+        pairs = [(k, p) for p in partners] + [(p, k) for p in partners]
+        c = dense.consistency(views, T, pairs, self.cfg.bump_inlier)
+        return float(np.nanmean(c)) if np.isfinite(c).any() else 0.0
+
+    def detect_moved(self, ps: dict[tuple[int, int], float]) -> list[int]:
+        """Cameras that moved: every pair of theirs (with an established baseline) lost its agreement, while each of
+        their partners still agrees with some other camera. A partner of a bumped camera loses only the pair with
+        it, so it is not blamed; where nothing tells the two ends apart (one pair only), the non-reference one is."""
+        cfg = self.cfg
+        known = {key: b for key, b in self.pair_base.items() if b > 0.1 and key in ps}
+        dropped = {key for key, b in known.items() if not (ps[key] >= cfg.bump_drop * b)}  # NaN = lost overlap
+        pairs_of = {k: [key for key in known if k in key] for k in self.active}
+        cand = [k for k in self.active if k not in self.settling and pairs_of[k] and all(key in dropped for key in pairs_of[k])]
+        moved = []
+        for k in cand:
+            partners = [key[0] if key[1] == k else key[1] for key in pairs_of[k]]
+            vouch = [any(key not in dropped for key in pairs_of[p] if k not in key) for p in partners]
+            if all(vouch):
+                moved.append(k)
+        if not moved and cand:
+            # No partner can vouch (e.g. two cameras): blame the non-reference candidate(s), never both ends.
+            moved = [k for k in cand if k != self.ref][:1] or cand[:1]
+        return moved
+
+    def reinit(self, k: int, frame: Frame, views: dense.DepthViews) -> str:
+        """Fresh prior for camera k from this frame against its (not moved) partners, accepted only when it explains
+        the depth clearly better than tracking (reinit_gain), passes the photometric check, and is not a jump of
+        more than max_reinit_deg from the tracked pose (a bump is small; a big jump is a symmetric match)."""
+        from spark_cli.calib.photometric import camera_scores, step_for
+
+        cfg = self.cfg
         partners = [p for p in self.active if p != k and p not in self.settling]
         cams = [k] + partners
         edges: list[Edge] = []
         if self.use_features:
-            edges, _ = feature_edges([m for m in feature_matches([frame], cams, self.cfg) if k in (m.i, m.j)], self.cfg)
+            edges, _ = feature_edges([m for m in feature_matches([frame], cams, cfg) if k in (m.i, m.j)], cfg)
         if not edges:
-            edges = geometric_edges(frame, cams, [(min(k, p), max(k, p)) for p in partners], self.cfg)
+            edges = geometric_edges(frame, cams, [(min(k, p), max(k, p)) for p in partners], cfg, photo=self.use_features)
         if not edges:
-            return "re-initialization found no overlap; tracking from the previous pose"
+            return "re-initialization found no unambiguous match; tracking from the previous pose"
         e = max(edges, key=lambda e: e.weight)
-        if e.j == k:  # T_ij maps k into partner i
-            self.T[k] = self.T[e.i] @ e.T_ij
-        else:
-            self.T[k] = self.T[e.j] @ se3.inverse(e.T_ij)
+        cand = self.T.copy()
+        cand[k] = self.T[e.i] @ e.T_ij if e.j == k else self.T[e.j] @ se3.inverse(e.T_ij)
+        other = self.ids[e.i if e.j == k else e.j]
+        jump = se3.pose_error(cand[k], self.T[k])[0]
+        if jump > cfg.max_reinit_deg:
+            return (f"re-initialization from {e.source} matches with {other} rejected: {jump:.0f} deg from the tracked pose "
+                    f"(> {cfg.max_reinit_deg:g}, a symmetric match); tracking from the previous pose")
+        s_new, s_old = self.camera_score(k, views, cand), self.camera_score(k, views, self.T)
+        if s_new < s_old + cfg.reinit_gain:
+            return (f"re-initialization from {e.source} matches with {other} not clearly better than tracking "
+                    f"(agreement {s_new:.2f} vs {s_old:.2f}); tracking from the previous pose")
+        if self.use_features and cfg.photo_min_ncc > 0:
+            nccs = [s.ncc for s in camera_scores(frame, cand, k, partners, step=step_for(frame)).values() if np.isfinite(s.ncc)]
+            if nccs and max(nccs) < cfg.photo_min_ncc:
+                return (f"re-initialization from {e.source} matches with {other} rejected: colors disagree (NCC {max(nccs):.2f}); "
+                        "tracking from the previous pose")
+        self.T[k] = cand[k]
         self.prior[k] = self.T[k]
         self.prior_covs[k] = e.cov
-        self.L_prior = prior_sqrt_infos(self.prior_covs, len(self.T), self.cfg)
-        return f"re-initialized from {e.source} matches with {self.ids[e.i if e.j == k else e.j]} ({int(e.weight)} inliers)"
+        self.L_prior = prior_sqrt_infos(self.prior_covs, len(self.T), cfg)
+        return f"re-initialized from {e.source} matches with {other} ({int(e.weight)} inliers; agreement {s_new:.2f} vs {s_old:.2f} tracking)"
 
     def step(self, frame: Frame) -> np.ndarray:
         cfg = self.cfg
@@ -92,21 +133,20 @@ class OnlineCalibrator:
         depths, K = downsample(frame.depth, frame.K, f)
         views = dense.prepare(depths, K, cfg.online_samples, self.rng, device=dense.resolve_device(cfg.device))
         t = frame.index
-        sc = self.scores(views)
-        moved = []
-        for k in self.active:
-            b = self.baseline.get(k)
-            if b is not None and k not in self.settling and np.isfinite(sc[k]) and b > 0.1 and sc[k] < cfg.bump_drop * b:
-                moved.append(k)
+        ps = self.pair_scores(views)
+        moved = self.detect_moved(ps)
         if self.ref in moved:  # the gauge moved: relative to it, every other camera did
             moved = [k for k in self.active if k != self.ref]
         for k in moved:
-            how = self.reinit(k, frame)
+            how = self.reinit(k, frame, views)
             self.H[k] = 0.0
             self.settling[k] = t
             self.calm[k] = 0
+            was = [self.pair_base[key] for key in self.pair_base if k in key]
+            now = [ps[key] for key in self.pair_base if k in key and np.isfinite(ps.get(key, np.nan))]
             self.events.append({"frame": t, "camera": self.ids[k], "event": "moved",
-                                "detail": f"camera {self.ids[k]} moved at frame {t}: depth agreement {sc[k]:.2f} vs {self.baseline[k]:.2f} usual; {how}"})
+                                "detail": f"camera {self.ids[k]} moved at frame {t}: depth agreement with its partners "
+                                          f"{np.mean(now) if now else 0.0:.2f} vs {np.mean(was):.2f} usual; {how}"})
         T_prev = self.T.copy()
         free = [k for k in self.active if k != self.ref]
         lam = 0.0 if self.variant == "no_geo" else cfg.lambda_geo
@@ -135,11 +175,12 @@ class OnlineCalibrator:
                 self.events.append({"frame": t, "camera": self.ids[k], "event": "settled",
                                     "detail": f"camera {self.ids[k]} settled at frame {t} ({t - self.settling[k]} frames after it moved)"})
                 del self.settling[k]
-                self.baseline.pop(k, None)
-        # Baselines follow slow changes (scene content); a settling camera starts a fresh one once released.
-        for k in self.active:
-            if k in self.settling or k in moved or not np.isfinite(sc[k]):
+                for key in [key for key in self.pair_base if k in key]:
+                    del self.pair_base[key]
+        # Baselines follow slow changes (scene content); pairs of a settling camera start fresh once it is released.
+        for key, v in ps.items():
+            if any(k in self.settling or k in moved for k in key) or not np.isfinite(v):
                 continue
-            b = self.baseline.get(k)
-            self.baseline[k] = sc[k] if b is None else 0.9 * b + 0.1 * sc[k]
+            b = self.pair_base.get(key)
+            self.pair_base[key] = v if b is None else 0.9 * b + 0.1 * v
         return self.T.copy()

@@ -87,12 +87,26 @@ def _o3d_cloud(depth: np.ndarray, K: np.ndarray, voxel: float):
     return pc, fpfh
 
 
-def geometric_edges(frame: Frame, cams: list[int], pairs: list[tuple[int, int]], cfg: CalibConfig) -> list[Edge]:
-    """Depth-only pairwise registration (FPFH + RANSAC, then point-to-plane ICP), Open3D."""
+def _distinct(A: np.ndarray, B: np.ndarray, deg: float = 5.0, dist: float = 0.1) -> bool:
+    rot, tr = se3.pose_error(A, B)
+    return rot > deg or tr > dist
+
+
+def geometric_edges(frame: Frame, cams: list[int], pairs: list[tuple[int, int]], cfg: CalibConfig, photo: bool = False,
+                    rejected: dict | None = None) -> list[Edge]:
+    """Depth-only pairwise registration (FPFH + RANSAC, then point-to-plane ICP), Open3D.
+
+    A rectangular room also lines up under 90/180-degree turns (walls, floor), with small residuals and
+    thousands of correspondences, so one RANSAC answer is not trusted: `geo_hypotheses` restarts are refined
+    and compared. With `photo` (color registered to depth) a solution must also pass the photometric check
+    (calib/photometric.py); a pair where a clearly different solution is supported almost as well is
+    ambiguous and gives no edge. `rejected` collects {(i, j): reason} for the pairs left out.
+    """
     import open3d as o3d
 
+    from spark_cli.calib.photometric import pair_ncc, step_for
+
     reg = o3d.pipelines.registration
-    o3d.utility.random.seed(cfg.seed)
     clouds = {c: _o3d_cloud(frame.depth[c], frame.cameras[c].intrinsics.K, cfg.geo_voxel) for c in cams}
     edges = []
     for i, j in pairs:
@@ -100,21 +114,48 @@ def geometric_edges(frame: Frame, cams: list[int], pairs: list[tuple[int, int]],
         if len(pi.points) < 50 or len(pj.points) < 50:
             continue
         d = cfg.geo_voxel * 1.5
-        ran = reg.registration_ransac_based_on_feature_matching(
-            pj, pi, fj, fi, True, d, reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
-            reg.RANSACConvergenceCriteria(cfg.geo_ransac_iterations, 0.999))
-        icp = reg.registration_icp(pj, pi, cfg.geo_voxel, ran.transformation, reg.TransformationEstimationPointToPlane(),
-                                   reg.ICPConvergenceCriteria(max_iteration=50))
-        icp = reg.registration_icp(pj, pi, cfg.geo_voxel * 0.5, icp.transformation, reg.TransformationEstimationPointToPlane(),
-                                   reg.ICPConvergenceCriteria(max_iteration=30))
-        if icp.fitness < cfg.geo_min_fitness:
+        hyps = []  # (T_ij, support, icp result)
+        for h in range(max(1, cfg.geo_hypotheses)):
+            o3d.utility.random.seed(cfg.seed + h)
+            ran = reg.registration_ransac_based_on_feature_matching(
+                pj, pi, fj, fi, True, d, reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
+                reg.RANSACConvergenceCriteria(cfg.geo_ransac_iterations, 0.999))
+            icp = reg.registration_icp(pj, pi, cfg.geo_voxel, ran.transformation, reg.TransformationEstimationPointToPlane(),
+                                       reg.ICPConvergenceCriteria(max_iteration=50))
+            icp = reg.registration_icp(pj, pi, cfg.geo_voxel * 0.5, icp.transformation, reg.TransformationEstimationPointToPlane(),
+                                       reg.ICPConvergenceCriteria(max_iteration=30))
+            if icp.fitness < cfg.geo_min_fitness or len(icp.correspondence_set) < cfg.min_inliers:
+                continue
+            T = np.asarray(icp.transformation).copy()
+            if all(_distinct(T, o[0]) for o in hyps):
+                hyps.append((T, float(len(icp.correspondence_set)), icp))
+        if not hyps:
             continue
+        ncc = {}
+        if photo and cfg.photo_min_ncc > 0:
+            for h, (T, _, _) in enumerate(hyps):
+                ncc[h] = pair_ncc(frame, T, i, j, step=step_for(frame)).ncc
+            ok = [h for h in range(len(hyps)) if np.isfinite(ncc[h]) and ncc[h] >= cfg.photo_min_ncc]
+            if not ok:
+                if rejected is not None:
+                    rejected[(i, j)] = ("depth-only registration found only solution(s) whose colors disagree "
+                                        f"(NCC {', '.join(f'{ncc[h]:.2f}' for h in range(len(hyps)))} < {cfg.photo_min_ncc}): "
+                                        "a symmetric match of the room, not the true pose")
+                continue
+        else:
+            ok = list(range(len(hyps)))
+        best = max(ok, key=lambda h: hyps[h][1])
+        rivals = [h for h in ok if h != best and hyps[h][1] >= cfg.geo_ambiguity * hyps[best][1]]
+        if rivals:
+            if rejected is not None:
+                rejected[(i, j)] = (f"ambiguous depth-only registration: {len(rivals) + 1} clearly different solutions with similar support "
+                                    f"({', '.join(str(int(hyps[h][1])) for h in [best] + rivals)} correspondences)")
+            continue
+        T, support, icp = hyps[best]
         corr = np.asarray(icp.correspondence_set)
-        if len(corr) < cfg.min_inliers:
-            continue
         q = np.asarray(pi.points)[corr[:, 1]]
-        edges.append(Edge(i, j, np.asarray(icp.transformation).copy(), float(len(corr)), fit_covariance(q, max(icp.inlier_rmse, 1e-3)), "geometric"))
+        edges.append(Edge(i, j, T, support, fit_covariance(q, max(icp.inlier_rmse, 1e-3)), "geometric"))
     return edges
 
 

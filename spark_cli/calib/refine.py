@@ -70,9 +70,59 @@ def camera_stats(k: int, assoc: dense.Associations, T: np.ndarray, n_matches: in
     return CameraStats(med, rms, int(sel.sum()), n_matches, sr, st, gr, gt)
 
 
+def photo_failures(frame: Frame, T: np.ndarray, cams: list[int], ref: int, assoc: dense.Associations, cfg: CalibConfig) -> dict:
+    """Cameras whose final pose the colors contradict: {cam: reason}.
+
+    A pose is verified when its overlap with an already verified camera (starting from the reference) also
+    agrees photometrically (NCC >= photo_min_ncc), so a group of cameras that are wrong together cannot vouch
+    for each other. Partners are tried in order of dense support (lazy: a right rig costs ~N-1 pair checks).
+    A camera without any textured overlap cannot be checked and is kept (the dense checks still apply).
+    """
+    from spark_cli.calib.photometric import pair_ncc, step_for
+
+    step = step_for(frame)
+    cache: dict = {}
+
+    def ncc(a, b):
+        key = (min(a, b), max(a, b))
+        if key not in cache:
+            i, j = key
+            cache[key] = pair_ncc(frame, np.linalg.inv(T[i]) @ T[j], i, j, step=step).ncc
+        return cache[key]
+
+    support = {}
+    for a, b in zip(assoc.i, assoc.j):
+        key = (min(a, b), max(a, b))
+        support[key] = support.get(key, 0) + 1
+    ok, todo, changed = {ref}, [k for k in cams if k != ref], True
+    while changed and todo:
+        changed = False
+        for k in list(todo):
+            for p in sorted(ok, key=lambda p: -support.get((min(k, p), max(k, p)), 0)):
+                if support.get((min(k, p), max(k, p)), 0) == 0:
+                    continue
+                v = ncc(k, p)
+                if np.isfinite(v) and v >= cfg.photo_min_ncc:
+                    ok.add(k)
+                    todo.remove(k)
+                    changed = True
+                    break
+    bad = {}
+    for k in todo:
+        vals = {p: ncc(k, p) for p in cams if p != k}
+        vals = {p: v for p, v in vals.items() if np.isfinite(v)}
+        if vals:
+            p = max(vals, key=vals.get)
+            bad[k] = (f"its colors disagree with the overlapping cameras' at the solved pose (best NCC {vals[p]:.2f} with {frame.cameras[p].id}, "
+                      f"need {cfg.photo_min_ncc} with a verified one): the depth matched under a wrong (e.g. symmetric) pose")
+    return bad
+
+
 def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: int, prior_poses: np.ndarray, prior_covs: list,
-                  matches: list[PairMatches], cfg: CalibConfig, variant: str) -> tuple[np.ndarray, dict, dict, dense.Associations]:
-    """Joint solve over `frames` (static rig). Returns poses, per-camera stats, failures {cam: reason}, final associations."""
+                  matches: list[PairMatches], cfg: CalibConfig, variant: str, photo: bool = False) -> tuple[np.ndarray, dict, dict, dense.Associations]:
+    """Joint solve over `frames` (static rig). Returns poses, per-camera stats, failures {cam: reason}, final associations.
+
+    photo: color is registered to depth; a camera must also pass the photometric check (photo_failures)."""
     n = len(T)
     K = frames[0].K
     rng = np.random.default_rng(cfg.seed)
@@ -115,6 +165,8 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
             elif st.geo_sigma_rot_deg > cfg.max_sigma_rot_deg or st.geo_sigma_t_mm > 1000 * cfg.max_sigma_t:
                 bad[k] = (f"the overlapping geometry does not pin its pose down (uncertainty {st.geo_sigma_rot_deg:.2g} deg / "
                           f"{st.geo_sigma_t_mm:.3g} mm; e.g. a single plane or too little texture)")
+        if photo and cfg.photo_min_ncc > 0 and not bad:
+            bad = photo_failures(frames[0], T, cams, ref, assoc, cfg)
         if not bad:
             break
         failed.update(bad)

@@ -48,7 +48,7 @@ def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig
         pr.matches = inl or []
         return pr
     if kind == "geometric":
-        pr = P.from_edges(n, ref, P.geometric_edges(frames[0], cams, ordered_pairs_unique(cams), cfg), cams)
+        pr = _geometric(frames[0], n, ref, cams, [], ordered_pairs_unique(cams), cfg, registered)
         notes.append("prior: geometric (depth-only FPFH + RANSAC + ICP)")
         return pr
     if kind == "features" or (kind == "auto" and registered):
@@ -60,8 +60,8 @@ def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig
             loose = [k for k in cams if pr.poses[k] is None]
             if loose:
                 # Matching too weak for some cameras: add depth-only edges for pairs involving them.
-                extra = P.geometric_edges(frames[0], cams, [(i, j) for i, j in ordered_pairs_unique(cams) if i in loose or j in loose], cfg)
-                pr2 = P.from_edges(n, ref, edges + extra, cams)
+                pr2 = _geometric(frames[0], n, ref, cams, edges, [(i, j) for i, j in ordered_pairs_unique(cams) if i in loose or j in loose],
+                                 cfg, registered)
                 pr2.matches = inl
                 notes.append(f"prior: auto -> features; geometric fallback for {len(loose)} camera(s) whose keypoint matches were too weak")
                 return pr2
@@ -71,8 +71,21 @@ def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig
         return pr
     if kind == "auto":
         notes.append("prior: auto -> geometric (color is not registered to depth)")
-        return P.from_edges(n, ref, P.geometric_edges(frames[0], cams, ordered_pairs_unique(cams), cfg), cams)
+        return _geometric(frames[0], n, ref, cams, [], ordered_pairs_unique(cams), cfg, registered)
     raise SparkError(f"unknown prior {kind!r} (choose from {', '.join(PRIORS)})")
+
+
+def _geometric(frame, n: int, ref: int, cams: list[int], edges: list, pairs: list, cfg: CalibConfig, registered: bool) -> P.Prior:
+    """Prior from `edges` plus depth-only edges of `pairs`; a camera left unplaced because its registrations were
+    symmetric / ambiguous gets that as its failure reason (instead of a wrongly placed pose)."""
+    rejected: dict = {}
+    pr = P.from_edges(n, ref, edges + P.geometric_edges(frame, cams, pairs, cfg, photo=registered, rejected=rejected), cams)
+    for k in cams:
+        if pr.poses[k] is None:
+            why = [f"{frame.cameras[j if i == k else i].id}: {r}" for (i, j), r in rejected.items() if k in (i, j)]
+            if why:
+                pr.reasons[k] = "no unambiguous registration to a placed camera (" + "; ".join(why) + ")"
+    return pr
 
 
 def _agreement(frame, poses: list, cams: list[int], cfg: CalibConfig) -> float:
@@ -177,7 +190,8 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
 
     t0 = time.perf_counter()
     dense_frames = frames[: max(1, cfg.dense_frames)] if online else [frames[i] for i in _spread(len(frames), cfg.dense_frames)]
-    T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, cfg, variant)
+    T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, cfg, variant,
+                                         photo=rig.color_registered)
     failed.update(bad)
     active = [k for k in active if k not in failed]
     timing["refine_s"] = time.perf_counter() - t0

@@ -1,20 +1,22 @@
 """Measurement confidence C_i(x,y) of every depth pixel (Eq. 9-10), batched over cameras in torch.
 
-    C = ( alpha / (1 + beta G) + gamma / (1 + delta sigma) ) / (alpha + gamma)         in [0, 1]
+    C = ( alpha / (1 + beta G) + gamma / (1 + delta sigma_local) ) / (alpha + gamma)         in [0, 1]
 
-Units (both terms dimensionless, so one set of weights works at any depth and resolution):
-  G      = |grad z| * f / z: the depth change per pixel relative to the pixel footprint z / f, i.e. tan of the
-           angle between the surface and the image plane. A plane slanted by theta gives G = tan(theta)
-           (60 deg -> 1.73), a depth step gives G >> 10. The gradient is taken on the 3x3-mean depth so that
-           sensor noise does not look like slant.
-  sigma  = max(0, s / sigma_z(z) - sigma_allow): s is the local RMS deviation of the depth from its 3x3 mean
-           (zero on any plane, whatever its slant; large next to a depth discontinuity or a flying pixel),
-           sigma_z(z) is the sensor's axial noise at that depth, and only the part beyond `sigma_allow` noise
-           sigmas counts: flat and slanted noisy surfaces get sigma ~ 0.
-The normalization by alpha + gamma maps the paper's weights (0.5, 0.5, 1, 1) to [0, 1]. Since the G term alone
-can lower C to at most gamma / (alpha + gamma) = 2/3 > tau, only pixels whose neighbourhood is also
-inconsistent fall below tau = 0.6: slanted planes pass, discontinuities do not. A pixel with an invalid (0)
-neighbour in its 3x3 window is a discontinuity (C = 0): holes in Kinect depth sit at edges and grazing angles.
+C says how reliable a measurement is in absolute terms (the paper: smaller local depth variance = more stable):
+  G           = |grad z| * f / z (dimensionless): the depth change per pixel relative to the pixel footprint z / f,
+                i.e. tan of the angle between the surface and the image plane. A plane slanted by theta gives
+                G = tan(theta) (60 deg -> 1.73), a depth step G >> 10. The gradient is taken on the 3x3-mean depth
+                so that sensor noise does not look like slant.
+  sigma_local = max(0, s - sigma_allow) / sigma_unit: s is the local RMS deviation of the depth from its 3x3 mean
+                in metres (zero on any plane, whatever its slant; large next to a depth discontinuity, at a flying
+                pixel and on far, noisy surfaces). Absolute on purpose: dividing by the sensor's noise at that depth
+                would call 2 cm of scatter at 4 m "normal" and keep it. sigma_unit = 1 cm, so delta is per cm;
+                sigma_allow (5 mm) of scatter costs nothing.
+With tau = 0.6 a frontal surface passes while s < 2 cm, a 60-degree one while s < 1.08 cm (Kinect v1: ~2.3 m);
+the normalization by alpha + gamma maps the paper's weights (0.5, 0.5, 1, 1) to [0, 1], and the G term alone
+lowers C to at most gamma / (alpha + gamma) = 2/3 > tau, so a noise-free plane passes at any slant. A pixel with
+an invalid (0) neighbour in its 3x3 window is a discontinuity (C = 0): holes in Kinect depth sit at edges and
+grazing angles. Constants and measurements: docs/fusion.md.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ def central_diff(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def depth_statistics(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, cfg: FuseConfig):
-    """G (dimensionless), sigma (dimensionless), slope (m per pixel) and the hole mask, each (N,H,W).
+    """G (dimensionless), sigma_local (dimensionless, per sigma_unit), slope (m per pixel) and the hole mask, (N,H,W).
 
     depth (N,H,W) metres, 0 = none; fx, fy (N,) pixels.
     """

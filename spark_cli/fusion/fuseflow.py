@@ -180,8 +180,11 @@ class FuseFlow:
         rgbp = pad(rgb)
         clock("confidence")
         # Target look-up tables, flat over (camera, padded row, column).
-        D_tab, tol_tab, key_tab = Dg.reshape(-1), tol.reshape(-1), key.reshape(-1)
-        col_tab = rgbp.permute(1, 0, 2, 3).reshape(3, -1)
+        # One row of 4 floats per target pixel (gated depth, tolerance, ownership key, packed RGB): a lookup in
+        # the association touches one cache line instead of six scattered ones.
+        rgb_f = rgbp.to(torch.float32)
+        col_packed = (rgb_f[:, 0] * 65536.0 + rgb_f[:, 1] * 256.0 + rgb_f[:, 2]).reshape(-1)  # exact: < 2^24
+        tab = torch.stack([Dg.reshape(-1), tol.reshape(-1), key.reshape(-1), col_packed], 1)
         # 3. Neighbour graph and co-visible tiles.
         depth_s = Ds[:, self.centre].view(N, tiles)
         rays_s = self.rays_t[:, :, self.centre].view(3, N, tiles).transpose(0, 1)
@@ -195,6 +198,8 @@ class FuseFlow:
         rows = 0
         if len(pairs):
             tm = pair_tiles(agree_s, free_s, pairs, (self.ty, self.tx)).view(len(pairs), -1)
+            # Gate early: source tiles without a single gated pixel (far walls, holes) cost nothing.
+            tm &= (Ds > 0).any(1).view(N, tiles)[pairs[:, 0]]
             pidx, tloc = tm.nonzero(as_tuple=True)
             src_tile = pairs[pidx, 0] * tiles + tloc
             rows = len(pidx)
@@ -216,7 +221,7 @@ class FuseFlow:
                     pi = torch.cat([pi, pi.new_zeros(chunk - n)])
                 valid_row = torch.arange(len(st), device=dev) < n
                 out = self._associate(
-                    Pc, Ds, st, valid_row, A[pi], b[pi], pair_wh[pi], pair_off[pi], c_in_i[pi], D_tab, tol_tab, key_tab, col_tab, self.Wp
+                    Pc, Ds, st, valid_row, A[pi], b[pi], pair_wh[pi], pair_off[pi], c_in_i[pi], tab, self.Wp
                 )
                 for name, val in zip(("agree", "free", "w", "wr", "ww"), out[:5]):
                     acc[name].index_add_(0, st, val)
@@ -311,13 +316,14 @@ def finish(sel, Pc, Cs, S_w, S_wr, S_ww, n_agree, S_c, S_rgb, rgb_s):
     return p, col, conf, 1 + g(n_agree)
 
 
-def associate(Pc, Ds, tiles, valid_row, A, b, wh, offset, centre, D_tab, tol_tab, key_tab, col_tab, row: int):
+def associate(Pc, Ds, tiles, valid_row, A, b, wh, offset, centre, tab, row: int):
     """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
 
     Pc (3,Nt,TT) source points in their camera frame and Ds (Nt,TT) their depth (0 = no point), of which rows
     `tiles` (r,) are associated (valid_row (r,): False = padding row); A (r,3,3) / b (r,3):
     source frame -> pixel-homogeneous target coordinates, wh (r,2) target width/height, offset (r,) start of the
-    target camera in the flat tables, centre (r,3) target centre in the source frame; tables flat (N*Hp*Wp,).
+    target camera in the flat table, centre (r,3) target centre in the source frame; tab (N*Hp*Wp, 4): gated depth,
+    tolerance, ownership key and RGB packed as r * 65536 + g * 256 + b of every target pixel.
     Returns per source pixel: agree, free (0/1), w = C_j V_j, w * rho, w^2, w (1 - rho) centre (3,r,TT),
     w * colour (3,r,TT), and the agreeing target's ownership key (0 if none). rho = d / z puts j's observation
     on j's ray through the point at the depth d that j measured: P_j = c_j + rho (p - c_j).
@@ -331,11 +337,15 @@ def associate(Pc, Ds, tiles, valid_row, A, b, wh, offset, centre, D_tab, tol_tab
     v = torch.floor(X[1] * inv + 0.5)
     ok = (z > 1e-6) & (u >= 0) & (v >= 0) & (u < wh[:, 0:1]) & (v < wh[:, 1:2]) & (src_depth > 0)
     idx = torch.where(ok, v * row + u, torch.zeros_like(u)).to(torch.int64) + offset[:, None]
-    d = D_tab.take(idx)
-    _, agree, free = classify(z, d, tol_tab.take(idx), ok)
-    kj = key_tab.take(idx) * agree
+    g = tab[idx]  # (r, TT, 4): depth, tolerance, key, packed colour of the target pixel
+    d = g[..., 0]
+    _, agree, free = classify(z, d, g[..., 1], ok)
+    kj = g[..., 2] * agree
     w = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j (Eq. 15 numerator)
     wr = w * d * inv.clamp(min=0.0, max=1e6)
     sc = (w - wr)[None] * centre.T[:, :, None]
-    rgb = torch.stack([col_tab[c].take(idx) for c in range(3)]).to(torch.float32) * w[None]
+    c = g[..., 3]
+    r = torch.floor(c * (1.0 / 65536.0))
+    gg = torch.floor((c - r * 65536.0) * (1.0 / 256.0))
+    rgb = torch.stack([r, gg, c - r * 65536.0 - gg * 256.0]) * w[None]
     return agree.to(torch.float32), free.to(torch.float32), w, wr, w * w, sc, rgb, kj

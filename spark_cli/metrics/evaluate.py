@@ -23,6 +23,7 @@ from spark_cli.config import SparkConfig
 from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.fuseflow import FuseFlow
+from spark_cli.geometry import se3
 from spark_cli.io.extrinsics import Extrinsics, load_extrinsics
 from spark_cli.io.ply import read_cloud
 from spark_cli.metrics.extrinsics import extrinsic_errors
@@ -192,6 +193,9 @@ def evaluate_rig(
         t = frame.index
         poses = poses_at(t)
         obs = CameraObservations(frame.depth, frame.K, poses)
+        # Surface metrics compare against gt meshes in the gt world: carry each method's world there through the
+        # reference camera (a gauge change only; the extrinsic error itself is scored separately).
+        to_gt = gt_poses[t][ref] @ se3.inverse(poses[ref]) if gt_poses is not None else np.eye(4)
         fs = surf.frame(gt.dynamic_mesh_path(t), frame.K, gt_poses[t], frame.depth, ec.visible_tol, t) if surf is not None else None
         for m in methods:
             bar.set_postfix_str(f"frame {t} {m}")
@@ -207,20 +211,21 @@ def evaluate_rig(
                     cloud = run(frame, poses)
                 timers[m].add(sw_read.s, sw.s)
             pts = np.asarray(cloud.points, dtype=np.float64)
+            pts_gt = se3.apply(to_gt, pts)
             g = geometric_consistency(pts, obs, ec.assoc_radius, ec.max_points, ec.seed + t)
             rec = per[m]
             rec["e_geom_mm2"].append(g.mm2 if g.counted else None)
             rec["points"].append(int(len(pts)))
             rec["views_frac"].append(g.counted / g.queried if g.queried else None)
             if fs is not None:
-                s = surface_metrics(pts, fs, ec.outlier_dist, ec.completeness_dist, ec.max_points, ec.seed + t)
+                s = surface_metrics(pts_gt, fs, ec.outlier_dist, ec.completeness_dist, ec.max_points, ec.seed + t)
                 for k, v in s.items():
                     rec[k].append(v)
             if m in prev_pts:
                 is_static = None
                 if fs is not None and prev_fs is not None:
-                    a, b = prev_fs, fs
-                    is_static = lambda q, a=a, b=b: (a.dynamic_distance(q) > ec.dynamic_margin) & (b.dynamic_distance(q) > ec.dynamic_margin)  # noqa: E731
+                    a, b, A = prev_fs, fs, to_gt
+                    is_static = lambda q, a=a, b=b, A=A: (a.dynamic_distance(se3.apply(A, q)) > ec.dynamic_margin) & (b.dynamic_distance(se3.apply(A, q)) > ec.dynamic_margin)  # noqa: E731
                 r = temporal_stability(prev_pts[m], pts, ec.temp_radius, ec.max_points, ec.seed + t, is_static)
                 rec["e_temp_mm2"].append(r.mm2 if r.matched else None)
                 rec["temp_matched_frac"].append(r.matched / r.static if r.static else None)
