@@ -18,6 +18,6 @@ echo "== spark fuse (FUSE-Flow, per-frame, with the calibrated extrinsics)"
 "$SPARK" fuse "$RIG" --extrinsics "$OUT/extrinsics.json" --out "$OUT/fused"
 echo
 echo "== spark eval (SPARK vs raw merge vs Open3D naive vs Open3D TSDF)"
-"$SPARK" eval "$RIG" --fused "$OUT/fused" --extrinsics "$OUT/extrinsics.json" --sweep-cams 1,2,4,8 --out "$OUT/eval"
+"$SPARK" eval "$RIG" --fused "$OUT/fused" --extrinsics "$OUT/extrinsics.json" --sweep-cams 1,2,4,8 --config configs/demo.yaml --out "$OUT/eval"
 echo
 echo "outputs: $OUT/extrinsics.json (calibration), $OUT/fused/frame_*.ply (fused clouds), $OUT/eval/report.md (+ PNG plots)"

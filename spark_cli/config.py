@@ -113,6 +113,8 @@ class CalibConfig:
     dense_dist_start: float = 0.15  # metres, association gate of the first outer round (coarse priors)
     dense_dist_end: float = 0.01  # metres, gate of the last round (geometric schedule)
     outer_iters: int = 5  # re-association rounds offline
+    rig_outer_iters: int = 20  # rounds when starting from rig.yaml (several deg / cm off: the gate must shrink slowly)
+    rig_dense_samples: int = 2000  # dense_samples when starting from rig.yaml
     depth_sigma0: float = 0.0012  # metres, depth noise at <= 0.4 m: sigma(z) = s0 + s2 (z - 0.4)^2
     depth_sigma2: float = 0.0019  # 1/metres, quadratic growth of depth noise
     robust_k: float = 2.0  # huber threshold in sigmas (dense: 2 x 1.2 mm near, more far)
@@ -130,7 +132,8 @@ class CalibConfig:
     online_dist: float = 0.02  # metres, association gate per frame
     temp_window: float = 30.0  # frames: information of the past decays with factor 1 - 1/window
     bump_inlier: float = 0.01  # metres, agreement distance of the consistency score
-    bump_drop: float = 0.5  # a camera moved when its consistency falls below this fraction of its baseline
+    bump_drop: float = 0.5  # a camera pair lost its agreement when it falls below this fraction of its baseline
+    bump_share: float = 0.75  # a camera moved when the pairs that lost it carry this share of its usual agreement
     settle_rot_deg: float = 0.01  # degrees per frame: a re-initialized camera has settled below this change
     settle_t: float = 0.0005  # metres per frame, same for translation
     seed: int = 0  # RANSAC and pixel sampling

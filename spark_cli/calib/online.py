@@ -67,19 +67,24 @@ class OnlineCalibrator:
         return float(np.nanmean(c)) if np.isfinite(c).any() else 0.0
 
     def detect_moved(self, ps: dict[tuple[int, int], float]) -> list[int]:
-        """Cameras that moved: every pair of theirs (with an established baseline) lost its agreement, while each of
-        their partners still agrees with some other camera. A partner of a bumped camera loses only the pair with
-        it, so it is not blamed; where nothing tells the two ends apart (one pair only), the non-reference one is."""
+        """Cameras that moved: the pairs that lost their agreement carry most (bump_share) of the camera's usual
+        agreement, while each partner it lost still agrees with its other cameras. A partner of a bumped camera
+        loses only the pair with it, so it is not blamed; where nothing tells the two ends apart (one pair only),
+        the non-reference one is."""
         cfg = self.cfg
         known = {key: b for key, b in self.pair_base.items() if b > 0.1 and key in ps}
         dropped = {key for key, b in known.items() if not (ps[key] >= cfg.bump_drop * b)}  # NaN = lost overlap
-        pairs_of = {k: [key for key in known if k in key] for k in self.active}
-        cand = [k for k in self.active if k not in self.settling and pairs_of[k] and all(key in dropped for key in pairs_of[k])]
+
+        def share(k, exclude=None):
+            tot = sum(b for key, b in known.items() if k in key and exclude not in key)
+            lost = sum(b for key, b in known.items() if k in key and exclude not in key and key in dropped)
+            return lost / tot if tot > 0 else float("nan")
+
+        cand = [k for k in self.active if k not in self.settling and share(k) >= cfg.bump_share]
         moved = []
         for k in cand:
-            partners = [key[0] if key[1] == k else key[1] for key in pairs_of[k]]
-            vouch = [any(key not in dropped for key in pairs_of[p] if k not in key) for p in partners]
-            if all(vouch):
+            partners = [key[0] if key[1] == k else key[1] for key in dropped if k in key]
+            if all(share(p, exclude=k) < 0.5 for p in partners):  # NaN (no other pair) cannot vouch
                 moved.append(k)
         if not moved and cand:
             # No partner can vouch (e.g. two cameras): blame the non-reference candidate(s), never both ends.

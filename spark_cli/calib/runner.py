@@ -8,6 +8,7 @@ poses are estimated; the anchor itself is taken on trust.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from spark_cli.calib.refine import refine_static
 from spark_cli.calib.solver import Problem, information
 from spark_cli.config import CalibConfig
 from spark_cli.errors import SparkError
+from spark_cli.geometry import se3
 from spark_cli.io.extrinsics import Extrinsics
 from spark_cli.rig.reader import RigReader
 
@@ -105,6 +107,13 @@ def _check_rig_prior(pr: P.Prior, frames, ref: int, cams: list[int], cfg: CalibC
     fe = P.feature_edges(P.feature_matches(frames, cams, cfg), cfg)
     feat = P.from_edges(len(pr.poses), ref, fe[0], cams)
     a_rig = _agreement(frames[0], pr.poses, cams, cfg)
+    # A keypoint pose far from rig.yaml (> max_reinit_deg) is not taken over silently: rig.yaml stays for it.
+    far = [k for k in range(len(pr.poses)) if feat.poses[k] is not None and pr.poses[k] is not None
+           and se3.pose_error(feat.poses[k], pr.poses[k])[0] > cfg.max_reinit_deg]
+    for k in far:
+        deg = se3.pose_error(feat.poses[k], pr.poses[k])[0]
+        feat.poses[k] = None
+        notes.append(f"prior: keypoint pose of {frames[0].cameras[k].id} is {deg:.0f} deg from rig.yaml (> {cfg.max_reinit_deg:g}): kept rig.yaml for it")
     mixed = [feat.poses[k] if feat.poses[k] is not None else pr.poses[k] for k in range(len(pr.poses))]
     a_feat = _agreement(frames[0], mixed, cams, cfg)
     if a_feat > a_rig + 0.05:
@@ -190,7 +199,11 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
 
     t0 = time.perf_counter()
     dense_frames = frames[: max(1, cfg.dense_frames)] if online else [frames[i] for i in _spread(len(frames), cfg.dense_frames)]
-    T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, cfg, variant,
+    # rig.yaml poses are several degrees / centimetres off: more, slower-shrinking gate rounds and more samples
+    # (4-camera ring: 0.33-0.45 deg with 5 rounds / 1500 samples; 0.02-0.07 deg with 20 / 2000).
+    rcfg = dataclasses.replace(cfg, outer_iters=cfg.rig_outer_iters, dense_samples=cfg.rig_dense_samples) \
+        if any(prior.source[k] == "rig" for k in active) else cfg
+    T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, rcfg, variant,
                                          photo=rig.color_registered)
     failed.update(bad)
     active = [k for k in active if k not in failed]

@@ -176,15 +176,10 @@ class FuseFlow:
 
         clock = _StageClock(dev, self.profile)
         # 1-2. Confidence, gate (Eq. 10, 14), look-up tables and tiled back-projection (Eq. 13).
-        Dg, tol, key, Ds, Cs, Ks, Pc, keep = self._prepare(D, self.K, self.cam_code, self.rays_t, cfg, padding, t)
         rgbp = pad(rgb)
+        tab, Ds, Cs, Ks, Pc, keep = self._prepare(D, rgbp, self.K, self.cam_code, self.rays_t, cfg, padding, t)
+        Dg, tol = tab[:, 0].view(N, self.Hp, self.Wp), tab[:, 1].view(N, self.Hp, self.Wp)
         clock("confidence")
-        # Target look-up tables, flat over (camera, padded row, column).
-        # One row of 4 floats per target pixel (gated depth, tolerance, ownership key, packed RGB): a lookup in
-        # the association touches one cache line instead of six scattered ones.
-        rgb_f = rgbp.to(torch.float32)
-        col_packed = (rgb_f[:, 0] * 65536.0 + rgb_f[:, 1] * 256.0 + rgb_f[:, 2]).reshape(-1)  # exact: < 2^24
-        tab = torch.stack([Dg.reshape(-1), tol.reshape(-1), key.reshape(-1), col_packed], 1)
         # 3. Neighbour graph and co-visible tiles.
         depth_s = Ds[:, self.centre].view(N, tiles)
         rays_s = self.rays_t[:, :, self.centre].view(3, N, tiles).transpose(0, 1)
@@ -276,9 +271,11 @@ class _StageClock:
         self.t = now
 
 
-def prepare(D, K, cam_code, rays_t, cfg: FuseConfig, padding: tuple, t: int):
-    """Per-pixel work before the association, for depth D (N,H,W) m: confidence and gate (Eq. 10, 14), the
-    target tables (gated depth, tolerance, ownership key; zero-padded to whole tiles, (N,Hp,Wp)) and the
+def prepare(D, rgbp, K, cam_code, rays_t, cfg: FuseConfig, padding: tuple, t: int):
+    """Per-pixel work before the association, for depth D (N,H,W) m and colour rgbp (N,3,Hp,Wp) uint8 (padded):
+    confidence and gate (Eq. 10, 14), the target table tab (N*Hp*Wp, 4): gated depth, tolerance, ownership key
+    and RGB packed as r * 65536 + g * 256 + b (exact in float32: < 2^24) of every padded pixel - one row per
+    pixel, so that a lookup in the association touches one cache line instead of six scattered ones - and the
     source side in tiles: depth, confidence, key (Nt,TT) and camera-frame points P = ray * depth (3,Nt,TT)."""
     C, slope = measurement_confidence(D, K, cfg)
     keep = gate(C, cfg)
@@ -292,7 +289,10 @@ def prepare(D, K, cam_code, rays_t, cfg: FuseConfig, padding: tuple, t: int):
     Ds = to_tiles(Dg[:, None], t)[:, 0]
     Cs = to_tiles(Cg[:, None], t)[:, 0]
     Ks = to_tiles(key[:, None], t)[:, 0]
-    return Dg, tol, key, Ds, Cs, Ks, rays_t * Ds, keep
+    rgb_f = rgbp.to(torch.float32)
+    col = rgb_f[:, 0] * 65536.0 + rgb_f[:, 1] * 256.0 + rgb_f[:, 2]
+    tab = torch.stack([Dg.reshape(-1), tol.reshape(-1), key.reshape(-1), col.reshape(-1)], 1)
+    return tab, Ds, Cs, Ks, rays_t * Ds, keep
 
 
 def finish(sel, Pc, Cs, S_w, S_wr, S_ww, n_agree, S_c, S_rgb, rgb_s):
