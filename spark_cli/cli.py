@@ -11,7 +11,7 @@ import click
 from spark_cli import __version__
 from spark_cli.errors import SparkError
 
-# (module under spark_cli.commands, attribute): one thin click command each.
+# Modules under spark_cli.commands, each exposing one thin click command named `command`.
 COMMANDS = ["synth", "info", "importer", "calibrate", "fuse", "evaluate", "config_cmd"]
 
 _state = {"verbose": False}
@@ -31,13 +31,7 @@ def cli(verbose: bool) -> None:
 
 
 for _name in COMMANDS:
-    try:
-        _mod = importlib.import_module(f"spark_cli.commands.{_name}")
-    except ModuleNotFoundError as _e:  # a command still being written
-        if _e.name != f"spark_cli.commands.{_name}":
-            raise
-        continue
-    cli.add_command(_mod.command)
+    cli.add_command(importlib.import_module(f"spark_cli.commands.{_name}").command)
 
 
 def main(argv=None) -> None:

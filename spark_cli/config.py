@@ -127,7 +127,7 @@ class CalibConfig:
     max_sigma_t: float = 0.02  # metres, same for translation
     # online (Eq. 7)
     online_samples: int = 600  # source pixels per camera and frame
-    online_downsample: int = 0  # per-frame depth taken every f-th pixel (0 = auto: about 320 px wide; VGA -> 2, 4x less work)
+    online_downsample: int = 0  # per-frame depth taken every f-th pixel (0 = auto: about 160 px wide; 320x240 -> 2, VGA -> 4)
     online_iters: int = 1  # re-association rounds per frame (warm start: 2 measured no better)
     online_dist: float = 0.02  # metres, association gate per frame
     temp_window: float = 30.0  # frames: information of the past decays with factor 1 - 1/window

@@ -134,7 +134,7 @@ class OnlineCalibrator:
         cfg = self.cfg
         if self.variant == "prior":
             return self.T.copy()
-        f = cfg.online_downsample or max(1, frame.depth[0].shape[1] // 320)
+        f = cfg.online_downsample or max(1, frame.depth[0].shape[1] // 160)
         depths, K = downsample(frame.depth, frame.K, f)
         views = dense.prepare(depths, K, cfg.online_samples, self.rng, device=dense.resolve_device(cfg.device))
         t = frame.index

@@ -215,11 +215,12 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         free = [k for k in active if k != ref]
         H0 = information(Problem(T, free, frames[0].K, None, assoc, lam=1.0, robust_k=cfg.robust_k)) if free else np.zeros((n, 6, 6))
         oc = OnlineCalibrator(T, active, ref, prior_poses, prior.covs, H0, cfg, variant, rig.color_registered, ids)
-        out, step_s = [], 0.0
+        out, steps = [], []
         for fr in tqdm(reader.stream(), total=len(reader), desc="calibrate: online", unit="frame", disable=not progress):
             ts = time.perf_counter()
             out.append(oc.step(fr))
-            step_s += time.perf_counter() - ts
+            steps.append(time.perf_counter() - ts)
+        step_s = sum(steps)
         series = np.stack(out)
         frames_out = list(reader.indices)
         T = series[-1]
@@ -227,6 +228,7 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         timing["online_s"] = time.perf_counter() - t0
         # Per-frame refinement only (image decoding, prefetched by the reader, is the rest of online_s).
         timing["online_ms_per_frame"] = 1000 * step_s / len(reader)
+        timing["online_median_ms"] = 1000 * float(np.median(steps))  # a typical frame (re-initializations excluded)
     timing["total_s"] = time.perf_counter() - t_start
 
     # World: the reference camera's frame, or rig.yaml's world anchored at the reference camera's pose.
