@@ -126,16 +126,59 @@ def real_rig(work: Path, fmt: str, src: Path, name: str) -> Path | None:
     return out
 
 
+def per_camera(ex, root: Path, t: int) -> str:
+    gt = GroundTruth(root).poses(ex.cam_ids)[t]
+    P = ex.poses if ex.series is None else ex.series[ex.frames.index(t)]
+    rr, dd = se3.pose_error(se3.relative_to(P, 0), se3.relative_to(gt, 0))
+    return ", ".join(f"{c} {r:.3f}/{1000 * d:.1f}" for c, r, d in zip(ex.cam_ids[1:], rr[1:], dd[1:]))
+
+
+def sparse_rows(work: Path, rows: list, res: dict) -> None:
+    """4 cameras 90 deg apart in a rectangular room (depth also matches under 90/180-degree turns) and the
+    8-camera ring, both 320x240, rig.yaml 5 deg / 10 cm off, one camera bumped: per-camera errors (deg / mm),
+    failures, moved events, typical online ms per frame."""
+    for cams, frames, bump in ((4, 20, "2@12:3deg,5cm"), (8, 12, "2@5:3deg,5cm")):
+        root = synth(work, f"sparse{cams}", scene="dynamic", cams=cams, frames=frames, width=320, height=240, fps=30, noise="kinect", seed=0,
+                     perturb="5deg,10cm", bump=bump, color_format="jpg")
+        for prior in ("auto", "rig"):
+            ex, s = run(root, CalibConfig(prior=prior), online=True)
+            moved = [(e["camera"], e["frame"]) for e in ex.report["events"] if e["event"] == "moved"]
+            t = ex.report["timing"]
+            res.setdefault("sparse", {})[f"{cams}cams {prior}"] = {"failed": ex.report["failed"], "moved": moved, "seconds": s, "timing": t}
+            rows.append(f"| {cams} cams 320x240 | {prior}, online | calibrated: {per_camera(ex, root, frames - 1) or '-'}; failed: "
+                        f"{', '.join(ex.report['failed']) or '-'} | moved {moved} | {s:.1f} | {t.get('online_median_ms', 0):.0f} ms/frame median |")
+            print(rows[-1], flush=True)
+        if cams == 8:
+            # Per-frame cost side by side in this run: the previous per-frame settings (full 320 px maps, 20 solver
+            # iterations) against the defaults (160 px maps, 3 iterations).
+            ms = {}
+            for name, kw in (("previous", dict(online_downsample=1, online_max_nfev=0)), ("now", {})):
+                ex, s = run(root, CalibConfig(**kw), online=True)
+                ms[name] = ex.report["timing"]["online_median_ms"]
+            res["sparse"]["8cams per-frame ms"] = ms
+            rows.append(f"| 8 cams 320x240 | online per frame | previous settings {ms['previous']:.0f} ms, now {ms['now']:.0f} ms "
+                        f"({ms['previous'] / ms['now']:.1f}x) | | | median |")
+            print(rows[-1], flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--quick", action="store_true", help="structured scene only")
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--sparse-only", action="store_true", help="only the 4-camera (symmetric room) and 8-camera 320x240 rows")
     a = ap.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
     res: dict = {"synthetic": {}, "real": {}}
     rows = []
+    sparse_rows(a.work, rows, res)
+    if a.sparse_only:
+        print("\n| rig | run | per camera at the last frame (deg/mm), failed | moved | seconds | online |\n|---|---|---|---|---|---|")
+        print("\n".join(rows))
+        if a.json:
+            a.json.write_text(json.dumps(res, indent=1, default=float))
+        return
     scenes = ["structured"] if a.quick else ["structured", "complex", "dynamic"]
     for scene in scenes:
         root = synth(a.work, f"{scene}8", scene=scene, cams=8, frames=8, width=640, height=480, noise="kinect", seed=1)

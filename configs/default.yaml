@@ -61,6 +61,11 @@ calib:
   geo_voxel: 0.05
   geo_min_fitness: 0.1
   geo_ransac_iterations: 20000
+  geo_hypotheses: 3
+  geo_ambiguity: 0.8
+  photo_min_ncc: 0.2
+  max_reinit_deg: 30.0
+  reinit_gain: 0.1
   prior_sigma_rot_deg: 1.0
   prior_sigma_t: 0.02
   sigma_px: 3.0
@@ -70,6 +75,8 @@ calib:
   dense_dist_start: 0.15
   dense_dist_end: 0.01
   outer_iters: 5
+  rig_outer_iters: 20
+  rig_dense_samples: 2000
   depth_sigma0: 0.0012
   depth_sigma2: 0.0019
   robust_k: 2.0
@@ -83,9 +90,11 @@ calib:
   online_downsample: 0
   online_iters: 1
   online_dist: 0.02
+  online_max_nfev: 3
   temp_window: 30.0
   bump_inlier: 0.01
   bump_drop: 0.5
+  bump_share: 0.75
   settle_rot_deg: 0.01
   settle_t: 0.0005
   seed: 0

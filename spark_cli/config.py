@@ -130,6 +130,7 @@ class CalibConfig:
     online_downsample: int = 0  # per-frame depth taken every f-th pixel (0 = auto: about 160 px wide; 320x240 -> 2, VGA -> 4)
     online_iters: int = 1  # re-association rounds per frame (warm start: 2 measured no better)
     online_dist: float = 0.02  # metres, association gate per frame
+    online_max_nfev: int = 3  # solver iterations per frame (0 = max_nfev; warm-started: 3 gave the same poses as 20); max_nfev on a bump frame
     temp_window: float = 30.0  # frames: information of the past decays with factor 1 - 1/window
     bump_inlier: float = 0.01  # metres, agreement distance of the consistency score
     bump_drop: float = 0.5  # a camera pair lost its agreement when it falls below this fraction of its baseline

@@ -4,13 +4,15 @@ failed -- never a wrong pose reported as calibrated. And an online bump is blame
 
 from __future__ import annotations
 
-import numpy as np
+import shutil
+
 import pytest
 
 from spark_cli.calib.photometric import pair_ncc
 from spark_cli.calib.runner import calibrate
 from spark_cli.config import CalibConfig, SynthConfig
 from spark_cli.geometry import se3
+from spark_cli.rig.format import load_rig, save_rig
 from spark_cli.rig.groundtruth import GroundTruth
 from spark_cli.rig.reader import RigReader
 from spark_cli.synth import generate
@@ -53,14 +55,34 @@ def test_colors_tell_a_true_overlap_from_a_look_alike(ring4):
     assert bad.ncc < 0.15, bad
 
 
-def test_sparse_ring_from_nothing_is_right_or_reported(ring4):
-    ex = calibrate(RigReader(ring4, frames=slice(0, BUMP_FRAME)), cfg4(prior="auto"), progress=False)
+def check_right_or_reported(ex, root):
     ids = [f"cam{i:02d}" for i in range(4)]
     assert sorted(ex.cam_ids + list(ex.report["failed"])) == ids
-    for c, (r, t) in per_camera_errors(ex, ring4, 0).items():
+    for c, (r, t) in per_camera_errors(ex, root, 0).items():
         assert r < 1.0 and t < 0.03, (c, r, t, ex.report["cameras"][c])  # a calibrated camera is right
     for c, why in ex.report["failed"].items():
         assert why and c not in ex.cam_ids  # a failed one is left out, with the reason
+
+
+def test_sparse_ring_from_nothing_is_right_or_reported(ring4, tmp_path):
+    """No rig.yaml poses: keypoints fail at 90 deg, the depth-only fallback finds the room's look-alikes (the old
+    code returned cam01-03 90/180/90 deg wrong with 2-3 mm residuals). Now they are rejected and reported."""
+    bare = tmp_path / "rig"
+    shutil.copytree(ring4, bare)
+    spec = load_rig(bare)
+    for c in spec.cameras:
+        c.T_world_cam = None
+    save_rig(spec, bare)
+    ex = calibrate(RigReader(bare, frames=slice(0, BUMP_FRAME)), cfg4(prior="auto"), progress=False)
+    check_right_or_reported(ex, bare)
+    assert any("colors disagree" in why or "ambiguous" in why for why in ex.report["failed"].values()), ex.report["failed"]
+
+
+def test_sparse_ring_auto_with_outdated_rig_yaml(ring4):
+    """With rig.yaml (5 deg / 10 cm off) the cameras nothing else placed start from it, refined and verified."""
+    ex = calibrate(RigReader(ring4, frames=slice(0, BUMP_FRAME)), cfg4(prior="auto"), progress=False)
+    check_right_or_reported(ex, ring4)
+    assert len(ex.cam_ids) == 4 and any("rig.yaml poses for" in n for n in ex.report["notes"])
 
 
 def test_sparse_ring_rig_prior_online_bump(ring4):

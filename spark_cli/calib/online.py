@@ -2,11 +2,15 @@
 
 L_temp whitens T^t - T^(t-1) by the information accumulated from past frames (decaying with
 1 - 1/temp_window), so a static rig averages its frames and converges to one stable answer instead of
-following each frame's noise. Before each solve, every camera's depth is checked against its partners
-at the current poses (dense.consistency): a camera whose agreement collapses with *all* partners
-moved (a partner of it only loses one pair). It is re-initialized from a fresh prior on this frame, its
-temporal pull is dropped (accumulated information reset) and it is marked settling until its per-frame
-change falls below settle_rot_deg / settle_t; both events are reported.
+following each frame's noise. Before each solve, every camera pair's depth agreement at the current poses
+(dense.consistency) is compared with that pair's running baseline. A camera moved when the pairs that lost
+their agreement carry most of its usual agreement *and* each partner it lost still agrees with its other
+cameras (a partner of a bumped camera loses only the pair with it: it is not blamed). The moved camera gets a
+re-initialization candidate from a fresh prior on this frame, accepted only if it explains the depth clearly
+better than tracking, passes the photometric check and is not a symmetric-looking jump (> max_reinit_deg);
+otherwise it is tracked with the gate opened. Its temporal pull is dropped (accumulated information reset)
+and it is marked settling until its per-frame change falls below settle_rot_deg / settle_t; both events are
+reported.
 """
 
 from __future__ import annotations
@@ -166,7 +170,7 @@ class OnlineCalibrator:
             assoc = dense.associate(views, self.T, pairs, gate, cfg.depth_sigma0, cfg.depth_sigma2)
             pb = Problem(self.T, free, K, None, assoc, self.prior, self.L_prior, T_prev if use_temp else None, L_temp if use_temp else None,
                          lam=lam, mu=cfg.mu_temp, robust_k=cfg.robust_k)
-            self.T = solve(pb, cfg.max_nfev, cfg.solver).T
+            self.T = solve(pb, cfg.max_nfev if (moved or self.settling) else (cfg.online_max_nfev or cfg.max_nfev), cfg.solver).T
         if assoc is not None:
             Hf = information(Problem(self.T, free, K, None, assoc, lam=max(lam, 1.0), robust_k=cfg.robust_k))
             self.H = self.forget * self.H + Hf

@@ -66,7 +66,7 @@ def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig
                                  cfg, registered)
                 pr2.matches = inl
                 notes.append(f"prior: auto -> features; geometric fallback for {len(loose)} camera(s) whose keypoint matches were too weak")
-                return pr2
+                return _rig_fallback(pr2, frames, ref, loose, cfg, notes)
             notes.append("prior: auto -> features (keypoints lifted by registered depth)")
         else:
             notes.append("prior: features")
@@ -75,6 +75,31 @@ def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig
         notes.append("prior: auto -> geometric (color is not registered to depth)")
         return _geometric(frames[0], n, ref, cams, [], ordered_pairs_unique(cams), cfg, registered)
     raise SparkError(f"unknown prior {kind!r} (choose from {', '.join(PRIORS)})")
+
+
+def _rig_fallback(pr: P.Prior, frames, ref: int, loose: list[int], cfg: CalibConfig, notes: list[str]) -> P.Prior:
+    """auto, for the cameras the keypoints could not place: where rig.yaml has poses, a depth-only result far
+    from rig.yaml (> max_reinit_deg) does not silently replace it, and a camera nothing placed starts from
+    rig.yaml. Either way the refined pose must still pass the dense and photometric checks."""
+    cams = frames[0].cameras
+    if cams[ref].T_world_cam is None:
+        return pr
+    rig = P.rig_prior(frames, ref)
+    used = []
+    for k in loose:
+        if rig.poses[k] is None:
+            continue
+        if pr.poses[k] is not None:
+            deg = se3.pose_error(pr.poses[k], rig.poses[k])[0]
+            if deg <= cfg.max_reinit_deg:
+                continue
+            notes.append(f"prior: the depth-only pose of {cams[k].id} is {deg:.0f} deg from rig.yaml (> {cfg.max_reinit_deg:g}): rig.yaml kept")
+        pr.poses[k], pr.covs[k], pr.source[k] = rig.poses[k], rig.covs[k], "rig"
+        pr.reasons.pop(k, None)
+        used.append(cams[k].id)
+    if used:
+        notes.append(f"prior: rig.yaml poses for {', '.join(used)} (neither keypoints nor an unambiguous depth-only match placed them)")
+    return pr
 
 
 def _geometric(frame, n: int, ref: int, cams: list[int], edges: list, pairs: list, cfg: CalibConfig, registered: bool) -> P.Prior:
@@ -200,7 +225,7 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
     t0 = time.perf_counter()
     dense_frames = frames[: max(1, cfg.dense_frames)] if online else [frames[i] for i in _spread(len(frames), cfg.dense_frames)]
     # rig.yaml poses are several degrees / centimetres off: more, slower-shrinking gate rounds and more samples
-    # (4-camera ring: 0.33-0.45 deg with 5 rounds / 1500 samples; 0.02-0.07 deg with 20 / 2000).
+    # (4-camera ring: 0.28-0.47 deg with 5 rounds / 1500 samples; 0.02-0.07 deg with 20 / 2000 over 3 seeds).
     rcfg = dataclasses.replace(cfg, outer_iters=cfg.rig_outer_iters, dense_samples=cfg.rig_dense_samples) \
         if any(prior.source[k] == "rig" for k in active) else cfg
     T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, rcfg, variant,
