@@ -10,6 +10,7 @@ import datetime
 import json
 import time
 from dataclasses import asdict
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -87,6 +88,12 @@ def method_poses(rig: RigSpec, extrinsics: Path | None) -> tuple[Callable[[int],
         raise SparkError(f"rig.yaml has no T_world_cam for {', '.join(missing)}: pass --extrinsics FILE (from spark calibrate)", rig.root / "rig.yaml")
     poses = np.stack([c.T_world_cam for c in rig.cameras])
     return (lambda t: poses), "rig.yaml T_world_cam (no --extrinsics given)", None
+
+
+def _static_in_gt(a, b, to_gt: np.ndarray, margin: float, q: np.ndarray) -> np.ndarray:
+    """Points q (method world) farther than `margin` from the gt dynamic mesh at both frames a and b."""
+    g = se3.apply(to_gt, q)
+    return (a.dynamic_distance(g) > margin) & (b.dynamic_distance(g) > margin)
 
 
 def _nan_mean(xs) -> float | None:
@@ -224,8 +231,7 @@ def evaluate_rig(
             if m in prev_pts:
                 is_static = None
                 if fs is not None and prev_fs is not None:
-                    a, b, A = prev_fs, fs, to_gt
-                    is_static = lambda q, a=a, b=b, A=A: (a.dynamic_distance(se3.apply(A, q)) > ec.dynamic_margin) & (b.dynamic_distance(se3.apply(A, q)) > ec.dynamic_margin)  # noqa: E731
+                    is_static = partial(_static_in_gt, prev_fs, fs, to_gt, ec.dynamic_margin)
                 r = temporal_stability(prev_pts[m], pts, ec.temp_radius, ec.max_points, ec.seed + t, is_static)
                 rec["e_temp_mm2"].append(r.mm2 if r.matched else None)
                 rec["temp_matched_frac"].append(r.matched / r.static if r.static else None)
