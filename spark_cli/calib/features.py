@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from spark_cli.geometry.projection import unproject_points
+
 
 @dataclass
 class Keypoints:
@@ -49,9 +51,7 @@ def lift(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, max_rel_step: float =
     patch = np.stack([depth[r + dr, c + dc] for dr in (-1, 0, 1) for dc in (-1, 0, 1)], axis=1).astype(np.float64)
     ok = (z > 0) & (patch.min(1) > 0) & (patch.max(1) - patch.min(1) < max_rel_step * np.maximum(z, 1e-6))
     # Sub-pixel ray through the keypoint, depth of its pixel: the reprojection term compares against uv.
-    x = (uv[:, 0] - K[0, 2]) / K[0, 0] * z
-    y = (uv[:, 1] - K[1, 2]) / K[1, 1] * z
-    return np.stack([x, y, z], axis=1), ok
+    return unproject_points(uv[:, 0], uv[:, 1], z, K), ok
 
 
 def detect(color: np.ndarray, depth: np.ndarray, K: np.ndarray, method: str = "sift", max_features: int = 2000) -> Keypoints:

@@ -26,6 +26,7 @@ from spark_cli.config import CalibConfig
 from spark_cli.errors import SparkError
 from spark_cli.geometry import se3
 from spark_cli.geometry.conventions import scale_poses, w2c_to_pose
+from spark_cli.geometry.projection import unproject_points
 from spark_cli.rig.reader import Frame
 
 
@@ -78,7 +79,7 @@ def _o3d_cloud(depth: np.ndarray, K: np.ndarray, voxel: float):
 
     v, u = np.nonzero(depth > 0)
     z = depth[v, u].astype(np.float64)
-    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    pts = unproject_points(u, v, z, K)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pc = pc.voxel_down_sample(voxel)
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 2.5, max_nn=30))

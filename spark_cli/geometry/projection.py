@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -41,3 +42,8 @@ def project(pts_cam: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch
     u = K[:, 0, 0, None] * pts_cam[..., 0] / zs + K[:, 0, 2, None]
     v = K[:, 1, 1, None] * pts_cam[..., 1] / zs + K[:, 1, 2, None]
     return u, v, z
+
+
+def unproject_points(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Sparse numpy twin of `backproject`: pixels (u column, v row; sub-pixel allowed) at depth z -> (M,3)."""
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
