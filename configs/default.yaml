@@ -40,7 +40,7 @@ fuse:
   neighbors: 4
   min_overlap: 0.02
   tile: 16
-  chunk_tiles: 4096
+  chunk_tiles: 1024
   voxel: 0.0
   format: ply
   threads: 0
@@ -90,7 +90,8 @@ calib:
   online_downsample: 0
   online_iters: 1
   online_dist: 0.02
-  online_max_nfev: 3
+  online_max_nfev: 1
+  online_prefetch: 3
   temp_window: 30.0
   bump_inlier: 0.01
   bump_drop: 0.5

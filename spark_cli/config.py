@@ -70,7 +70,7 @@ class FuseConfig:
     neighbors: int = 4  # k most-overlapping cameras each camera associates with (graph made symmetric)
     min_overlap: float = 0.02  # fraction of co-visible samples below which two cameras are not neighbours
     tile: int = 16  # pixels; association runs on tiles of this size that the overlap graph says are co-visible
-    chunk_tiles: int = 4096  # tiles per association batch (bounds memory at any camera count)
+    chunk_tiles: int = 1024  # tiles per association batch (bounds memory at any camera count; ~1 MB per channel stays in cache)
     voxel: float = 0.0  # optional output voxel size in metres (0 = none)
     format: str = "ply"  # ply | npz
     threads: int = 0  # torch CPU threads for fusion (0 = all cores but one, left to decoding and writing)
@@ -130,7 +130,8 @@ class CalibConfig:
     online_downsample: int = 0  # per-frame depth taken every f-th pixel (0 = auto: about 160 px wide; 320x240 -> 2, VGA -> 4)
     online_iters: int = 1  # re-association rounds per frame (warm start: 2 measured no better)
     online_dist: float = 0.02  # metres, association gate per frame
-    online_max_nfev: int = 3  # solver iterations per frame (0 = max_nfev; warm-started: 3 gave the same poses as 20); max_nfev on a bump frame
+    online_max_nfev: int = 1  # solver iterations per frame (0 = max_nfev; warm-started: 1 gave the same poses as 3 and 20); max_nfev on bump / settling frames
+    online_prefetch: int = 3  # frames decoded ahead by background threads (0 = decode between steps: step timings not shared with decoding)
     temp_window: float = 30.0  # frames: information of the past decays with factor 1 - 1/window
     bump_inlier: float = 0.01  # metres, agreement distance of the consistency score
     bump_drop: float = 0.5  # a camera pair lost its agreement when it falls below this fraction of its baseline

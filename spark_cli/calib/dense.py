@@ -8,25 +8,44 @@ so no feature is needed and the whole overlapping surface votes. All per-pixel w
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from spark_cli.geometry.projection import backproject, project
+from spark_cli.geometry.projection import backproject, pixel_grid, project
 
 
 @dataclass
 class DepthViews:
-    """Per-camera back-projected points and normals of one frame (camera frames)."""
+    """Per-camera smoothed points and validity of one frame (camera frames), flattened over cameras and pixels.
 
-    pts: torch.Tensor  # (N,H,W,3)
-    normals: torch.Tensor  # (N,H,W,3), zero where invalid
-    valid: torch.Tensor  # (N,H,W) bool: depth and normal valid
+    Normals are not stored: they are taken at the pixels that are looked up (sources and associated targets,
+    a few percent of all pixels), from the smoothed points `radius` pixels to either side.
+    """
+
+    pts: torch.Tensor  # (N*H*W,3) points read at valid pixels: the patch means (smoothed), or raw back-projections
+    valid: torch.Tensor  # (N*H*W,) bool: depth, a full patch, no depth edge, and room for the normal's stencil
     K: torch.Tensor  # (N,3,3)
-    samples: list[torch.Tensor]  # per camera, flat pixel indices sampled as sources
+    shape: tuple[int, int, int]  # N, H, W
+    radius: int  # normal stencil half-width, pixels
+    samples: list[torch.Tensor]  # per camera, flat pixel indices (within the camera) sampled as sources
+    patch: torch.Tensor  # (N*H*W,3) patch means everywhere: the normal's stencil (a neighbour may itself be invalid)
     sigma_scale: float = 1.0  # noise of the (smoothed) points relative to raw depth noise
+    table: tuple | None = field(default=None, repr=False)  # cached source table (_sources)
+    last: tuple | None = field(default=None, repr=False)  # the last projection (_project_pairs) and its poses
+
+    def normals(self, flat: torch.Tensor) -> torch.Tensor:
+        """Unit normals (M,3) facing the camera at global flat pixel indices (valid pixels only: the stencil
+        of a valid pixel stays inside its own image)."""
+        W, r = self.shape[2], self.radius
+        P = self.patch
+        dx = P[flat + r] - P[flat - r]
+        dy = P[flat + r * W] - P[flat - r * W]
+        c = torch.cross(dx, dy, dim=-1)
+        c = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        return torch.where(((c * P[flat]).sum(-1) > 0)[:, None], -c, c)
 
 
 @dataclass
@@ -64,118 +83,135 @@ def _box(x: torch.Tensor, k: int, r: int) -> torch.Tensor:
     return (c[..., k:, :] - c[..., :-k, :]) / (k * k)
 
 
-def _normals(D: torch.Tensor, P: torch.Tensor, r: int, max_edge: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Normals (B,H,W,3) facing the camera, from a (2r+1)^2 box-smoothed point map, their validity, and that map.
+def _smoothed(D: torch.Tensor, K: torch.Tensor, r: int, max_edge: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(2r+1)^2 box mean of back-projected points (B,H,W,3) and where it is usable (B,H,W).
 
-    Kinect noise at 3 m (~1.4 cm) swamps 1-pixel differences, so the normal is taken over a patch; pixels on
-    holes or depth edges (depth range in the patch > max_edge * z) get none.
+    Kinect noise at 3 m (~1.4 cm) swamps 1-pixel differences, so normals are taken over a patch; pixels on
+    holes or depth edges (a jump > max_edge * z between adjacent pixels anywhere in the patch) get none.
+    One running-sum pass over all channels (count, x, y, z, edge flag) in channel-first layout is all the
+    per-pixel work on whole maps; normals are taken only at the looked-up pixels (DepthViews.normals).
     """
     k = 2 * r + 1
-    m = (D > 0).float()[:, None]
-    cnt = _box(m, k, r)
-    S = _box(P.permute(0, 3, 1, 2) * m, k, r) / cnt.clamp(min=1e-6)
-    # Depth edges: the largest jump between adjacent pixels anywhere in the patch, relative to depth (a slanted
-    # floor has many small steps and passes; an occlusion boundary or a flying pixel has one big one).
+    B, H, W = D.shape
+    valid_d = D > 0
+    # Back-projection channel-first (zero depth gives a zero point, so the sums need no mask).
+    u, v = pixel_grid(H, W, D.device, D.dtype)
+    x = (u - K[:, 0, 2].view(B, 1, 1)) / K[:, 0, 0].view(B, 1, 1) * D
+    y = (v - K[:, 1, 2].view(B, 1, 1)) / K[:, 1, 1].view(B, 1, 1) * D
+    # Depth edges: the largest jump between adjacent pixels, relative to depth (a slanted floor has many small
+    # steps and passes; an occlusion boundary or a flying pixel has one big one).
     jump = torch.zeros_like(D)
     jx = (D[:, :, 1:] - D[:, :, :-1]).abs()
     jy = (D[:, 1:, :] - D[:, :-1, :]).abs()
-    jump[:, :, 1:] = torch.maximum(jump[:, :, 1:], jx)
-    jump[:, :, :-1] = torch.maximum(jump[:, :, :-1], jx)
-    jump[:, 1:, :] = torch.maximum(jump[:, 1:, :], jy)
-    jump[:, :-1, :] = torch.maximum(jump[:, :-1, :], jy)
-    edge = _box((jump >= max_edge * D.clamp(min=1e-6)).float()[:, None], k, r)[:, 0]  # > 0: a big jump in the patch
-    ok = (D > 0) & (cnt[:, 0] > 0.9) & (edge < 0.5 / (k * k))
-    S = S.permute(0, 2, 3, 1)
-    n = torch.zeros_like(P)
-    dx = S[:, r:-r, 2 * r :] - S[:, r:-r, : -2 * r]
-    dy = S[:, 2 * r :, r:-r] - S[:, : -2 * r, r:-r]
-    c = torch.cross(dx, dy, dim=-1)
-    c = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-    c = torch.where(((c * P[:, r:-r, r:-r]).sum(-1) > 0)[..., None], -c, c)
-    n[:, r:-r, r:-r] = c
+    jump[:, :, 1:] = jx
+    torch.maximum(jump[:, :, :-1], jx, out=jump[:, :, :-1])
+    torch.maximum(jump[:, 1:], jy, out=jump[:, 1:])
+    torch.maximum(jump[:, :-1], jy, out=jump[:, :-1])
+    Bx = _box(torch.stack([valid_d.to(D.dtype), x, y, D, (jump >= max_edge * D).to(D.dtype)], 1), k, r)
+    cnt = Bx[:, 0]
+    ok = valid_d & (cnt > 0.9) & (Bx[:, 4] < 0.5 / (k * k))
+    # Room for the normal's stencil (r pixels each way) inside the image.
     valid = torch.zeros_like(ok)
     valid[:, r:-r, r:-r] = ok[:, r:-r, r:-r]
-    return torch.where(valid[..., None], n, torch.zeros_like(n)), valid, S
+    S = (Bx[:, 1:4] / cnt.clamp(min=1e-6)[:, None]).permute(0, 2, 3, 1).contiguous()
+    return S, valid
 
 
 def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.random.Generator, max_edge: float = 0.05, device: str = "cpu",
             normal_radius: int = 3, smooth: bool = True, smooth_sigma: float = 0.3) -> DepthViews:
-    """Back-project all cameras of one frame, estimate normals, and draw `samples` valid source pixels per camera."""
+    """Back-project all cameras of one frame, smooth, and draw `samples` valid source pixels per camera."""
     D = torch.as_tensor(np.stack(depths), dtype=torch.float32, device=device)
     Kt = torch.as_tensor(K, dtype=torch.float32, device=device)
-    P = backproject(D, Kt)
-    normals, valid, S = _normals(D, P, normal_radius, max_edge)
-    if smooth:
-        # The patch mean of back-projected points lies on the surface wherever it is planar (a convex
-        # combination of coplanar points) and carries 1/(2r+1) of the per-pixel noise: both ends of the
-        # point-to-plane residual use it (edges are already excluded by the validity test).
-        P = torch.where(valid[..., None], S, P)
+    S, valid = _smoothed(D, Kt, normal_radius, max_edge)
+    # The patch mean of back-projected points lies on the surface wherever it is planar (a convex
+    # combination of coplanar points) and carries 1/(2r+1) of the per-pixel noise: both ends of the
+    # point-to-plane residual use it, and the normals are taken from it. Only valid pixels are ever read as
+    # points (sources, associated targets); the stencil reads patch means.
+    S = S.reshape(-1, 3)
+    P = S if smooth else backproject(D, Kt).reshape(-1, 3)
+    N, H, W = D.shape
     picks = []
-    for c in range(len(depths)):
-        idx = torch.nonzero(valid[c].reshape(-1)).squeeze(1)
+    vflat = valid.reshape(N, -1)
+    for c in range(N):
+        idx = torch.nonzero(vflat[c]).squeeze(1)
         if len(idx) > samples:
             sel = torch.as_tensor(rng.choice(len(idx), samples, replace=False), device=idx.device)
             idx = idx[sel]
         picks.append(idx)
-    return DepthViews(P, normals, valid, Kt, picks, smooth_sigma if smooth else 1.0)
+    return DepthViews(P, valid.reshape(-1), Kt, (N, H, W), normal_radius, picks, S, smooth_sigma if smooth else 1.0)
+
+
+def _sources(views: DepthViews):
+    """(N,S) sampled pixel indices, their liveness and the samples' normals (N,S,3), built once per frame."""
+    if views.table is None:
+        N, H, W = views.shape
+        dev = views.pts.device
+        S = max(max(len(s) for s in views.samples), 1)
+        idx = torch.zeros((N, S), dtype=torch.long, device=dev)
+        live = torch.zeros((N, S), dtype=torch.bool, device=dev)
+        for c, smp in enumerate(views.samples):
+            if len(smp):
+                idx[c, : len(smp)] = smp
+                live[c, : len(smp)] = True
+        flat = idx + (torch.arange(N, device=dev) * (H * W))[:, None]  # global indices: never copy images per pair
+        nrm = torch.zeros((N, S, 3), device=dev)
+        nrm[live] = views.normals(flat[live])
+        views.table = (flat, live, nrm)
+    return views.table
 
 
 def _project_pairs(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]]):
     """All pairs at once: source samples of i moved into j, their target pixel, and target validity.
 
-    Returns (I, J, p, pn_in_j, pj, flat_target, ok) with shapes (P,S) / (P,S,3), S = samples per camera
-    (cameras with fewer valid pixels repeat samples, masked out by `live`).
+    Returns (I, J, flat_src, pj, dst, ok): I, J (P,), global source indices (P,S), the sources in camera j
+    (P,S,3), global target pixel indices (P,S) and whether the target is a valid pixel (P,S); S = samples per
+    camera (cameras with fewer valid pixels repeat samples, masked out by `live`).
     """
-    N, H, W, _ = views.pts.shape
+    key = (np.asarray(T, dtype=np.float64).tobytes(), tuple(pairs))
+    if views.last is not None and views.last[0] == key:  # the same poses again (bump check, then association)
+        return views.last[1]
+    N, H, W = views.shape
     dev = views.pts.device
-    S = max(len(s) for s in views.samples)
-    idx = torch.zeros((N, S), dtype=torch.long, device=dev)
-    live = torch.zeros((N, S), dtype=torch.bool, device=dev)
-    for c, smp in enumerate(views.samples):
-        if len(smp):
-            idx[c, : len(smp)] = smp
-            live[c, : len(smp)] = True
+    flat, live, _ = _sources(views)
     I = torch.as_tensor([i for i, _ in pairs], device=dev)
     J = torch.as_tensor([j for _, j in pairs], device=dev)
     Tn = np.asarray(T, dtype=np.float64)
     Tji = np.linalg.inv(Tn[[j for _, j in pairs]]) @ Tn[[i for i, _ in pairs]]
     Tji = torch.as_tensor(Tji, dtype=torch.float32, device=dev)
-    HW = H * W
-    all_pts = views.pts.reshape(-1, 3)
-    all_nrm = views.normals.reshape(-1, 3)
-    src = I[:, None] * HW + idx[I]  # global flat indices: never copy whole images per pair
-    p, pn = all_pts[src], all_nrm[src]
+    src = flat[I]
     R, t = Tji[:, :3, :3], Tji[:, :3, 3]
-    pj = p @ R.transpose(1, 2) + t[:, None]
-    pnj = pn @ R.transpose(1, 2)
+    pj = views.pts[src] @ R.transpose(1, 2) + t[:, None]
     u, v, z = project(pj, views.K[J])
     c, r = torch.round(u).long(), torch.round(v).long()
     inside = (z > 0.05) & (c >= 0) & (c < W) & (r >= 0) & (r < H) & live[I]
-    flat = r.clamp(0, H - 1) * W + c.clamp(0, W - 1)
-    dst = J[:, None] * HW + flat
-    ok = inside & views.valid.reshape(-1)[dst]
-    q, n = all_pts[dst], all_nrm[dst]
-    return I, J, p, pnj, pj, q, n, ok
+    dst = J[:, None] * (H * W) + r.clamp(0, H - 1) * W + c.clamp(0, W - 1)
+    out = (I, J, src, pj, R, dst, inside & views.valid[dst])
+    views.last = (key, out)
+    return out
 
 
 def associate(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], max_dist: float, s0: float, s2: float,
               min_cos: float = 0.7, gate_sigmas: float = 3.0) -> Associations:
-    """Projective association for ordered pairs (i -> j) at poses T (N,4,4) (T_ref_cam)."""
+    """Projective association for ordered pairs (i -> j) at poses T (N,4,4) (T_ref_cam).
+
+    Returned in pair order (the solver's normal equations group residuals by camera pair)."""
     if not pairs or not any(len(s) for s in views.samples):
         z3 = np.zeros((0, 3))
         return Associations(np.zeros(0, int), np.zeros(0, int), z3, z3, z3, np.zeros(0))
-    I, J, p, pnj, pj, q, n, ok = _project_pairs(views, T, pairs)
-    sig_all = views.sigma_scale * torch.sqrt(depth_sigma(p[..., 2], s0, s2) ** 2 + depth_sigma(q[..., 2], s0, s2) ** 2)
+    I, J, src, pj, R, dst, ok = _project_pairs(views, T, pairs)
+    a, b = torch.nonzero(ok, as_tuple=True)
+    s, d = src[a, b], dst[a, b]
+    p, q = views.pts[s], views.pts[d]
+    sig = views.sigma_scale * torch.sqrt(depth_sigma(p[:, 2], s0, s2) ** 2 + depth_sigma(q[:, 2], s0, s2) ** 2)
     # The gate never cuts into the noise (3 sigma): a gate narrower than the noise keeps only the samples
     # that happen to agree with the current poses and so anchors the solution where it started.
-    gate = torch.clamp(gate_sigmas * sig_all, min=max_dist)
-    ok = ok & ((pj - q).norm(dim=-1) < gate) & ((pnj * n).sum(-1) > min_cos)
-    sel = torch.nonzero(ok)
-    a, b = sel[:, 0], sel[:, 1]
-    pp, qq = p[a, b], q[a, b]
-    sig = sig_all[a, b]
-    f = lambda x: x.double().cpu().numpy()
-    return Associations(I[a].cpu().numpy(), J[a].cpu().numpy(), f(pp), f(qq), f(n[a, b]), f(sig))
+    keep = (pj[a, b] - q).norm(dim=-1) < torch.clamp(gate_sigmas * sig, min=max_dist)
+    a, b, s, d, p, q, sig = a[keep], b[keep], s[keep], d[keep], p[keep], q[keep], sig[keep]
+    n = views.normals(d)  # target normals only where a pair survived the gate
+    pn = (_sources(views)[2][I[a], b][:, None, :] @ R[a].transpose(1, 2))[:, 0]  # source normal, in camera j
+    keep = (pn * n).sum(-1) > min_cos
+    f = lambda x: x[keep].double().cpu().numpy()
+    return Associations(I[a][keep].cpu().numpy(), J[a][keep].cpu().numpy(), f(p), f(q), f(n), f(sig))
 
 
 def consistency(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], inlier: float) -> np.ndarray:
@@ -186,8 +222,8 @@ def consistency(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], 
     """
     if not pairs:
         return np.zeros(0)
-    I, J, p, pnj, pj, q, n, ok = _project_pairs(views, T, pairs)
-    good = ok & ((pj - q).norm(dim=-1) < inlier)
+    I, J, src, pj, R, dst, ok = _project_pairs(views, T, pairs)
+    good = ok & ((pj - views.pts[dst]).norm(dim=-1) < inlier)
     cnt = ok.sum(1).double()
     frac = (good.sum(1).double() / cnt.clamp(min=1)).cpu().numpy()
     frac[(cnt < 20).cpu().numpy()] = np.nan

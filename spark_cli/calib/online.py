@@ -38,7 +38,7 @@ def downsample(depths: list[np.ndarray], K: np.ndarray, f: int) -> tuple[list[np
 
 class OnlineCalibrator:
     def __init__(self, T: np.ndarray, active: list[int], ref: int, prior_poses: np.ndarray, prior_covs: list, H0: np.ndarray,
-                 cfg: CalibConfig, variant: str, use_features: bool, cam_ids: list[str]):
+                 cfg: CalibConfig, variant: str, use_features: bool, cam_ids: list[str], with_color=None):
         self.T = T.copy()
         self.active, self.ref, self.cfg, self.variant = list(active), ref, cfg, variant
         self.prior = prior_poses.copy()
@@ -46,6 +46,7 @@ class OnlineCalibrator:
         self.L_prior = prior_sqrt_infos(self.prior_covs, len(T), cfg)
         self.H = H0.copy()  # (N,6,6) accumulated information per camera
         self.use_features = use_features
+        self.with_color = with_color or (lambda fr: fr)  # frame -> the same frame with its colors (read on demand)
         self.ids = cam_ids
         self.pair_base: dict[tuple[int, int], float] = {}  # running two-way agreement per camera pair
         self.settling: dict[int, int] = {}  # camera -> frame it moved
@@ -106,6 +107,7 @@ class OnlineCalibrator:
         cams = [k] + partners
         edges: list[Edge] = []
         if self.use_features:
+            frame = self.with_color(frame)
             edges, _ = feature_edges([m for m in feature_matches([frame], cams, cfg) if k in (m.i, m.j)], cfg)
         if not edges:
             edges = geometric_edges(frame, cams, [(min(k, p), max(k, p)) for p in partners], cfg, photo=self.use_features)
@@ -165,14 +167,16 @@ class OnlineCalibrator:
             L_temp[k] = np.linalg.cholesky(self.forget * self.H[k] + 1e-9 * np.eye(6)).T
         gates = [cfg.dense_dist_start] * bool(moved) + [cfg.online_dist] * cfg.online_iters
         pairs = ordered_pairs(self.active)
-        assoc = None
+        assoc = sol = None
         for gate in gates:
             assoc = dense.associate(views, self.T, pairs, gate, cfg.depth_sigma0, cfg.depth_sigma2)
             pb = Problem(self.T, free, K, None, assoc, self.prior, self.L_prior, T_prev if use_temp else None, L_temp if use_temp else None,
                          lam=lam, mu=cfg.mu_temp, robust_k=cfg.robust_k)
-            self.T = solve(pb, cfg.max_nfev if (moved or self.settling) else (cfg.online_max_nfev or cfg.max_nfev), cfg.solver).T
+            sol = solve(pb, cfg.max_nfev if (moved or self.settling) else (cfg.online_max_nfev or cfg.max_nfev), cfg.solver, cov=False)
+            self.T = sol.T
         if assoc is not None:
-            Hf = information(Problem(self.T, free, K, None, assoc, lam=max(lam, 1.0), robust_k=cfg.robust_k))
+            # The geometric information at the solution: the solver has it already when lambda = 1.
+            Hf = sol.info if lam == 1.0 else information(Problem(self.T, free, K, None, assoc, lam=max(lam, 1.0), robust_k=cfg.robust_k))
             self.H = self.forget * self.H + Hf
         # Settling: a re-initialized camera is released once its per-frame change is small twice in a row.
         for k in list(self.settling):

@@ -8,6 +8,7 @@ poses are estimated; the anchor itself is taken on trust.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from pathlib import Path
@@ -239,9 +240,16 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         t0 = time.perf_counter()
         free = [k for k in active if k != ref]
         H0 = information(Problem(T, free, frames[0].K, None, assoc, lam=1.0, robust_k=cfg.robust_k)) if free else np.zeros((n, 6, 6))
-        oc = OnlineCalibrator(T, active, ref, prior_poses, prior.covs, H0, cfg, variant, rig.color_registered, ids)
+        # Per frame only depth is decoded (8 color images per frame cost as much CPU as the step itself on this
+        # 2-core machine); a frame's colors are read only when a moved camera needs a fresh prior.
+        pos_of = {t: p for p, t in enumerate(reader.indices)}
+        oc = OnlineCalibrator(T, active, ref, prior_poses, prior.covs, H0, cfg, variant, rig.color_registered, ids,
+                              with_color=lambda fr: fr if fr.color[0] is not None else reader[pos_of[fr.index]])
+        depth_only = copy.copy(reader)
+        depth_only.load_color = False
         out, steps = [], []
-        for fr in tqdm(reader.stream(), total=len(reader), desc="calibrate: online", unit="frame", disable=not progress):
+        stream = depth_only.stream(prefetch=cfg.online_prefetch) if cfg.online_prefetch > 0 else (depth_only[p] for p in range(len(reader)))
+        for fr in tqdm(stream, total=len(reader), desc="calibrate: online", unit="frame", disable=not progress):
             ts = time.perf_counter()
             out.append(oc.step(fr))
             steps.append(time.perf_counter() - ts)
@@ -254,6 +262,10 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         # Per-frame refinement only (image decoding, prefetched by the reader, is the rest of online_s).
         timing["online_ms_per_frame"] = 1000 * step_s / len(reader)
         timing["online_median_ms"] = 1000 * float(np.median(steps))  # a typical frame (re-initializations excluded)
+        moved_at = {e["frame"] for e in oc.events if e["event"] == "moved"}
+        reinit = [s for t, s in zip(frames_out, steps) if t in moved_at]
+        if reinit:  # frames where a camera moved: fresh prior (keypoints or depth-only) and a full solve
+            timing["online_reinit_ms"] = 1000 * float(np.mean(reinit))
     timing["total_s"] = time.perf_counter() - t_start
 
     # World: the reference camera's frame, or rig.yaml's world anchored at the reference camera's pose.

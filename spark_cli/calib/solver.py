@@ -9,8 +9,9 @@ L_net  (Eq. 6): prior pull, e_k = log(T_k T_hat_k^-1) whitened by the prior's co
 L_geo  (Eq. 5): symmetric reprojection error (pixels / sigma_px) of matched keypoints lifted by depth, plus
                 dense point-to-plane residuals (metres / depth sigma) from dense.associate.
 L_temp (Eq. 7): pull to the previous frame's estimate, whitened by its accumulated information (online.py).
-Jacobians are analytic and sparse (each residual touches at most two cameras) and handed to
-scipy.optimize.least_squares.
+Jacobians are analytic and sparse (each residual touches at most two cameras): the default solver forms the
+6N x 6N normal equations from them directly (residuals grouped by camera pair); solver 'scipy' hands the
+sparse Jacobian to scipy.optimize.least_squares.
 """
 
 from __future__ import annotations
@@ -165,7 +166,7 @@ def _proj_jac(P: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uv, J
 
 
-def _reproj_block(A: _Assembler, T: np.ndarray, K: np.ndarray, a, b, p_a, uv_b, w: float):
+def _reproj_block(T: np.ndarray, K: np.ndarray, a, b, p_a, uv_b, w: float):
     """Residual of point p_a (camera a) reprojected into camera b against keypoint uv_b."""
     Ra, ta, Rb, tb = T[a, :3, :3], T[a, :3, 3], T[b, :3, :3], T[b, :3, 3]
     X = np.einsum("mij,mj->mi", Ra, p_a) + ta
@@ -174,18 +175,18 @@ def _reproj_block(A: _Assembler, T: np.ndarray, K: np.ndarray, a, b, p_a, uv_b, 
     uv, Jp = _proj_jac(P, K[b])
     B = np.concatenate([-skew(X), np.broadcast_to(np.eye(3), X.shape + (3,))], axis=2)  # dX/d(xi_a)
     Ja = w * (Jp @ RbT @ B)
-    A.add(w * (uv - uv_b), [(a, Ja), (b, -Ja)])
+    return w * (uv - uv_b), [(a, Ja), (b, -Ja)]
 
 
-def residuals(pb: Problem, x: np.ndarray, with_jac: bool = True):
-    T = _poses(pb, x)
-    A = _Assembler(pb)
+def _blocks(pb: Problem, T: np.ndarray):
+    """Residual blocks at poses T: (r (M,d), [(camera per residual (M,), Jacobian (M,d,6)), ...], geometric?)."""
+    out = []
     sl = np.sqrt(pb.lam)
     m = pb.matches
     if m is not None and len(m) and pb.lam > 0:
         w = sl / pb.sigma_px
-        _reproj_block(A, T, pb.K, m.i, m.j, m.p_i, m.uv_j, w)
-        _reproj_block(A, T, pb.K, m.j, m.i, m.p_j, m.uv_i, w)
+        out.append(_reproj_block(T, pb.K, m.i, m.j, m.p_i, m.uv_j, w) + (True,))
+        out.append(_reproj_block(T, pb.K, m.j, m.i, m.p_j, m.uv_i, w) + (True,))
     d = pb.dense
     if d is not None and len(d) and pb.lam > 0:
         X = np.einsum("mij,mj->mi", T[d.i, :3, :3], d.p) + T[d.i, :3, 3]
@@ -195,7 +196,7 @@ def residuals(pb: Problem, x: np.ndarray, with_jac: bool = True):
         r = w[:, 0] * (nw * (X - Q)).sum(1)
         Ji = w[:, :, None] * np.concatenate([np.cross(X, nw), nw], axis=1)[:, None, :]
         Jj = w[:, :, None] * np.concatenate([np.cross(nw, X - Q) - np.cross(Q, nw), -nw], axis=1)[:, None, :]
-        A.add(r[:, None], [(d.i, Ji), (d.j, Jj)])
+        out.append((r[:, None], [(d.i, Ji), (d.j, Jj)], True))
     free = np.array(pb.free, dtype=int)
     for target, L, scale in ((pb.prior, pb.prior_sqrt_info, 1.0), (pb.temp, pb.temp_sqrt_info, np.sqrt(pb.mu))):
         if target is None or L is None or scale == 0 or not len(free):
@@ -206,8 +207,67 @@ def residuals(pb: Problem, x: np.ndarray, with_jac: bool = True):
         M = np.tile(np.eye(6), (len(free), 1, 1))
         M[:, :3, :3] = _left_jac_inv(e[:, :3])
         M[:, 3:, :3] = -skew(D[:, :3, 3])  # translation of D turns with the rotation increment
-        A.add(np.einsum("kij,kj->ki", Lk, e), [(free, Lk @ M)])
+        out.append((np.einsum("kij,kj->ki", Lk, e), [(free, Lk @ M)], False))
+    return out
+
+
+def residuals(pb: Problem, x: np.ndarray, with_jac: bool = True):
+    """Stacked residual vector and its sparse Jacobian (scipy's least_squares and the tests use this form)."""
+    A = _Assembler(pb)
+    for r, cams, _ in _blocks(pb, _poses(pb, x)):
+        A.add(r, cams)
     return A.result()
+
+
+def _normal_eqs(pb: Problem, x: np.ndarray):
+    """Huber cost, gradient J^T W r and normal matrix J^T W J (W: IRLS weights) at x, straight from the blocks.
+
+    Also the part of the normal matrix from the geometric terms alone (the information L_temp accumulates).
+    Residuals are grouped by the cameras they touch (dense associations come in pair order), and each group
+    is one small dense product: no sparse Jacobian is built.
+    """
+    blocks = _blocks(pb, _poses(pb, x))
+    r_all = np.concatenate([b[0].ravel() for b in blocks]) if blocks else np.zeros(0)
+    cost, w_all = _huber(r_all, pb.robust_k)
+    ns = len(pb.free)
+    lut = np.full(len(pb.T0), -1)
+    for k, sl in pb.slot.items():
+        lut[k] = sl
+    H, H_geo, g = np.zeros((6 * ns, 6 * ns)), np.zeros((6 * ns, 6 * ns)), np.zeros(6 * ns)
+    at = 0
+    for r, cams, geo in blocks:
+        M, d = r.shape
+        w = w_all[at : at + M * d]
+        at += M * d
+        slots = np.stack([lut[np.asarray(c, dtype=int)] for c, _ in cams], 1)  # (M, cams in block)
+        A = np.concatenate([J.reshape(M * d, 6) for _, J in cams], axis=1)  # (M*d, 6 * cams in block)
+        key = np.zeros(M, dtype=np.int64)
+        for c in range(slots.shape[1]):
+            key = key * (ns + 1) + (slots[:, c] + 1)
+        if np.any(np.diff(key) < 0):
+            order = np.argsort(key, kind="stable")
+            key, slots = key[order], slots[order]
+            rows = (order[:, None] * d + np.arange(d)).ravel()
+            A, w, rr = A[rows], w[rows], r.ravel()[rows]
+        else:
+            rr = r.ravel()
+        AW = A * w[:, None]
+        cuts = np.r_[0, np.flatnonzero(np.diff(key)) + 1, M] * d
+        for lo, hi in zip(cuts[:-1], cuts[1:]):
+            Hg, gg = AW[lo:hi].T @ A[lo:hi], AW[lo:hi].T @ rr[lo:hi]
+            sl = slots[lo // d]
+            for a, sa in enumerate(sl):
+                if sa < 0:
+                    continue
+                g[6 * sa : 6 * sa + 6] += gg[6 * a : 6 * a + 6]
+                for b, sb in enumerate(sl):
+                    if sb < 0:
+                        continue
+                    blk = Hg[6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
+                    H[6 * sa : 6 * sa + 6, 6 * sb : 6 * sb + 6] += blk
+                    if geo:
+                        H_geo[6 * sa : 6 * sa + 6, 6 * sb : 6 * sb + 6] += blk
+    return cost, g, H, H_geo, len(r_all)
 
 
 @dataclass
@@ -217,6 +277,7 @@ class Solution:
     cov: np.ndarray  # (N,6,6) marginal covariance of each free camera's increment (zeros elsewhere)
     nfev: int
     residual_count: int
+    info: np.ndarray  # (N,6,6) information of the geometric terms (lambda as in the problem) at the solution
 
 
 def _huber(r: np.ndarray, k: float) -> tuple[float, np.ndarray]:
@@ -227,47 +288,51 @@ def _huber(r: np.ndarray, k: float) -> tuple[float, np.ndarray]:
     return cost, np.where(small, 1.0, k / np.maximum(a, 1e-300))
 
 
-def _solve_lm(pb: Problem, n: int, max_iter: int) -> tuple[np.ndarray, float, int]:
+def _solve_lm(pb: Problem, n: int, max_iter: int):
     """Levenberg-Marquardt on the same robust cost as least_squares(loss='huber'), via the 6N x 6N normal equations.
 
-    Each iteration costs one residual + Jacobian evaluation and a tiny dense solve, so thousands of residuals
-    and 8+ cameras stay in the millisecond range (least_squares' trust-region SVD of the full Jacobian does not).
+    Each iteration costs one evaluation of the normal equations (_normal_eqs) and a tiny dense solve, so
+    thousands of residuals and 8+ cameras stay in the millisecond range (least_squares' trust-region SVD of the
+    full Jacobian does not). Returns x, cost, evaluations, and the normal matrices at x.
     """
     x = np.zeros(n)
-    r, J = residuals(pb, x)
-    cost, w = _huber(r, pb.robust_k)
+    cost, g, H, H_geo, m = _normal_eqs(pb, x)
     lam, nfev = 1e-4, 1
     for _ in range(max_iter):
-        JW = J.T.multiply(w) if sp.issparse(J) else J.T * w
-        H = np.asarray((JW @ J).todense() if sp.issparse(J) else JW @ J)
-        g = np.asarray(JW @ r).ravel()
         improved = False
         while lam < 1e8:
             step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-            r2, J2 = residuals(pb, x + step)
+            c2, g2, H2, Hg2, m = _normal_eqs(pb, x + step)
             nfev += 1
-            c2, w2 = _huber(r2, pb.robust_k)
             if c2 <= cost:
-                x, r, J, w = x + step, r2, J2, w2
+                x, g, H, H_geo = x + step, g2, H2, Hg2
                 done = cost - c2 < 1e-10 * max(cost, 1e-12) or np.abs(step).max() < 1e-10
                 cost, lam, improved = c2, max(lam / 10, 1e-9), True
                 break
             lam *= 10
         if not improved or done:
             break
-    return x, cost, nfev
+    return x, cost, nfev, H, H_geo, m
 
 
-def solve(pb: Problem, max_nfev: int = 30, method: str = "lm") -> Solution:
+def _blocks_of(H: np.ndarray, pb: Problem) -> np.ndarray:
+    out = np.zeros((len(pb.T0), 6, 6))
+    for s, k in enumerate(pb.free):
+        out[k] = H[6 * s : 6 * s + 6, 6 * s : 6 * s + 6]
+    return out
+
+
+def solve(pb: Problem, max_nfev: int = 30, method: str = "lm", cov: bool = True) -> Solution:
     """Refine from the current estimate; method 'lm' (own normal-equation LM) or 'scipy' (least_squares, trf).
 
     Both minimize the same cost: 0.5 sum huber(r_k) with unitless residuals r_k (see module doc).
+    cov=False skips the covariance (zeros; the online step only needs the information `info`).
     """
     n = 6 * len(pb.free)
     if n == 0:
-        return Solution(pb.T0.copy(), 0.0, np.zeros((len(pb.T0), 6, 6)), 0, 0)
+        return Solution(pb.T0.copy(), 0.0, np.zeros((len(pb.T0), 6, 6)), 0, 0, np.zeros((len(pb.T0), 6, 6)))
     if method == "lm":
-        x, cost, nfev = _solve_lm(pb, n, max_nfev)
+        x, cost, nfev, H, H_geo, m = _solve_lm(pb, n, max_nfev)
     elif method == "scipy":
         cache = {}
 
@@ -281,30 +346,19 @@ def solve(pb: Problem, max_nfev: int = 30, method: str = "lm") -> Solution:
         res = least_squares(lambda x: both(x)[0], np.zeros(n), jac=lambda x: both(x)[1].toarray(), method="trf", loss="huber",
                             f_scale=pb.robust_k, tr_solver="exact", x_scale="jac", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
         x, cost, nfev = res.x, float(res.cost), int(res.nfev)
+        _, _, H, H_geo, m = _normal_eqs(pb, x)
     else:
         raise ValueError(f"unknown solver {method!r} (lm | scipy)")
-    T = _poses(pb, x)
     # Covariance from the robustly weighted normal matrix at the solution (unitless residuals: sigma = 1).
-    r, J = residuals(pb, x)
-    _, wts = _huber(r, pb.robust_k)
-    H = (J.T @ sp.diags(wts) @ J).toarray()
-    cov_all = np.linalg.pinv(H + 1e-12 * np.eye(n))
-    cov = np.zeros((len(pb.T0), 6, 6))
-    for s, k in enumerate(pb.free):
-        cov[k] = cov_all[6 * s : 6 * s + 6, 6 * s : 6 * s + 6]
-    return Solution(T, cost, cov, nfev, len(r))
+    cov_all = np.linalg.pinv(H + 1e-12 * np.eye(n)) if cov else np.zeros((n, n))
+    return Solution(_poses(pb, x), cost, _blocks_of(cov_all, pb), nfev, m, _blocks_of(H_geo, pb))
 
 
 def information(pb: Problem, x: np.ndarray | None = None) -> np.ndarray:
     """Per-camera 6x6 information blocks of the geometric terms only (for degeneracy checks and L_temp)."""
     q = Problem(pb.T0, pb.free, pb.K, pb.matches, pb.dense, lam=pb.lam if pb.lam > 0 else 1.0, sigma_px=pb.sigma_px, robust_k=pb.robust_k)
-    r, J = residuals(q, np.zeros(6 * len(pb.free)) if x is None else x)
-    _, wts = _huber(r, pb.robust_k)
-    H = (J.T @ sp.diags(wts) @ J).toarray()
-    out = np.zeros((len(pb.T0), 6, 6))
-    for s, k in enumerate(pb.free):
-        out[k] = H[6 * s : 6 * s + 6, 6 * s : 6 * s + 6]
-    return out
+    H = _normal_eqs(q, np.zeros(6 * len(pb.free)) if x is None else x)[2]
+    return _blocks_of(H, pb)
 
 
 def sqrt_info(cov: np.ndarray, floor_rot: float, floor_t: float) -> np.ndarray:

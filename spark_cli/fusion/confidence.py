@@ -33,19 +33,36 @@ def sigma_z(z: torch.Tensor, cfg: FuseConfig) -> torch.Tensor:
 
 
 def box3(x: torch.Tensor) -> torch.Tensor:
-    """3x3 box sum over the last two axes, zero outside the image (x: (N,H,W)). Written as shifted sums of a
-    padded copy, without in-place updates, so that torch.compile fuses it into one loop."""
-    p = F.pad(x, (1, 1, 1, 1))
-    h = p[..., :, :-2] + p[..., :, 1:-1] + p[..., :, 2:]
+    """3x3 box sums of the windows lying inside x: (..., H, W) -> (..., H-2, W-2). Plain shifted slices (no padding
+    and no masks), so that torch.compile turns every use into contiguous vector loads of one fused loop."""
+    h = x[..., :, :-2] + x[..., :, 1:-1] + x[..., :, 2:]
     return h[..., :-2, :] + h[..., 1:-1, :] + h[..., 2:, :]
 
 
-def central_diff(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """d/du and d/dv per pixel of (N,H,W): central differences, the border replicated."""
-    p = F.pad(x[:, None], (1, 1, 1, 1), mode="replicate")[:, 0]
-    gx = (p[..., 1:-1, 2:] - p[..., 1:-1, :-2]) * 0.5
-    gy = (p[..., 2:, 1:-1] - p[..., :-2, 1:-1]) * 0.5
-    return gx, gy
+def pad_depth(depth: torch.Tensor, height: int | None = None, width: int | None = None) -> torch.Tensor:
+    """(N,H,W) -> (N, height+4, width+4): a 2-pixel replicated border (pixels outside the image are not holes),
+    then zeros up to height x width (the tile padding: no depth there)."""
+    N, H, W = depth.shape
+    p = F.pad(depth[:, None], (2, 2, 2, 2), mode="replicate")[:, 0]
+    height, width = height or H, width or W
+    return p if (height, width) == (H, W) else F.pad(p, (0, width - W, 0, height - H))
+
+
+def depth_statistics_padded(Dp: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, cfg: FuseConfig):
+    """depth_statistics of the (N,H,W) image inside Dp (N,H+4,W+4) made by pad_depth; fx, fy (N,1,1)."""
+    m = (Dp > 0).to(Dp.dtype)
+    n = box3(m)  # (N,H+2,W+2): valid pixels of each 3x3 window
+    mean = box3(Dp) / n.clamp(min=1.0)
+    r = (Dp[:, 1:-1, 1:-1] - mean) * m[:, 1:-1, 1:-1]  # each pixel's deviation from its own 3x3 mean
+    s = torch.sqrt(box3(r * r) * (1.0 / 9.0))  # (N,H,W): RMS over the window (all 9 valid where it matters)
+    gx = (mean[:, 1:-1, 2:] - mean[:, 1:-1, :-2]) * 0.5
+    gy = (mean[:, 2:, 1:-1] - mean[:, :-2, 1:-1]) * 0.5
+    depth = Dp[:, 2:-2, 2:-2]
+    G = torch.sqrt((gx * fx) ** 2 + (gy * fy) ** 2) / depth.clamp(min=1e-6)
+    sigma = (s - cfg.sigma_allow).clamp(min=0.0) / cfg.sigma_unit
+    slope = torch.sqrt(gx * gx + gy * gy)
+    bad = n[:, 1:-1, 1:-1] < 8.5  # no depth here or at a 3x3 neighbour
+    return G, sigma, slope, bad
 
 
 def depth_statistics(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, cfg: FuseConfig):
@@ -53,26 +70,14 @@ def depth_statistics(depth: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, cf
 
     depth (N,H,W) metres, 0 = none; fx, fy (N,) pixels.
     """
-    valid = depth > 0
-    m = valid.to(depth.dtype)
-    n = box3(m)
-    hole = n < box3(torch.ones_like(m))  # some 3x3 neighbour inside the image has no depth
-    mean = box3(depth) / n.clamp(min=1.0)
-    r = (depth - mean) * m
-    s = torch.sqrt(box3(r * r) / n.clamp(min=1.0))
-    gx, gy = central_diff(mean)
-    zs = depth.clamp(min=1e-6)
-    fxv, fyv = fx.view(-1, 1, 1).to(depth), fy.view(-1, 1, 1).to(depth)
-    G = torch.sqrt((gx * fxv) ** 2 + (gy * fyv) ** 2) / zs
-    sigma = (s - cfg.sigma_allow).clamp(min=0.0) / cfg.sigma_unit
-    slope = torch.sqrt(gx * gx + gy * gy)
-    return G, sigma, slope, hole | ~valid
+    view = lambda f: f.reshape(-1, 1, 1).to(depth)  # noqa: E731
+    return depth_statistics_padded(pad_depth(depth), view(fx), view(fy), cfg)
 
 
 def confidence_from_stats(G: torch.Tensor, sigma: torch.Tensor, bad: torch.Tensor, cfg: FuseConfig) -> torch.Tensor:
     """Eq. 10 normalized to [0, 1]; 0 where `bad` (no depth or an invalid neighbour)."""
     c = (cfg.alpha / (1.0 + cfg.beta * G) + cfg.gamma / (1.0 + cfg.delta * sigma)) / (cfg.alpha + cfg.gamma)
-    return c.masked_fill_(bad, 0.0)
+    return torch.where(bad, 0.0, c)
 
 
 def measurement_confidence(depth: torch.Tensor, K: torch.Tensor, cfg: FuseConfig) -> tuple[torch.Tensor, torch.Tensor]:

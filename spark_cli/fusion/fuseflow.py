@@ -1,15 +1,17 @@
 """FUSE-Flow: stateless per-frame multi-view fusion (Section III.3, Eq. 9-16), all dense work in torch.
 
 Per frame, for N cameras at once:
-  1. measurement confidence C (Eq. 10, confidence.py) and gate C > tau (Eq. 14);
-  2. back-projection of every gated pixel (Eq. 13), laid out in 16x16-pixel tiles;
+  1. measurement confidence C (Eq. 10, confidence.py) and gate C > tau (Eq. 14), written into four tile-major
+     tables (gated depth, association tolerance, ownership key, packed colour);
+  2. back-projection (Eq. 13) is done where a point is needed, from its pixel and depth (X = d K^-1 [u v 1]);
   3. neighbour graph (overlap.py): each camera pairs with its k most-overlapping cameras, and only the tiles
      that the pair sees in common are associated - cost O(k * N * pixels);
   4. association + visibility (visibility.py, Eq. 11-12): every point of camera i is projected into each
      neighbour j and compared with j's measured depth: agree (same surface: V_j = 1), occluded (V_j = 0) or
      free space (j looks through the point: evidence against it);
-  5. fusion (Eq. 15-16): a point's position and colour are the C*V-weighted mean of its own and its agreeing
-     observations; each observation of j is taken on j's ray through the point, at j's measured depth.
+  5. fusion (Eq. 15-16): a point's depth and colour are the C*V-weighted mean of its own and its agreeing
+     observations; j's observation is the point on j's ray through p at j's measured depth, and its depth
+     along the owner's ray is averaged (the fused point stays on the owner's pixel ray: no lateral blur).
      Each surface point is emitted once, by its owner: the view with the highest C among the agreeing ones
      (ties broken by camera index) - all other views that agree defer to it. A point that more neighbours see
      as free space than agree with it is dropped (flying pixels, misaligned layers; cfg.free_space).
@@ -29,21 +31,27 @@ import torch
 from spark_cli.config import FuseConfig
 from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
-from spark_cli.fusion.confidence import gate, measurement_confidence
+from spark_cli.fusion.confidence import confidence_from_stats, depth_statistics_padded, pad_depth
 from spark_cli.fusion.device import resolve_device, synchronize, tune_malloc
 from spark_cli.fusion.overlap import neighbor_pairs, overlap_matrix, pair_tiles, sample_covisibility
-from spark_cli.fusion.visibility import classify, tolerance
+from spark_cli.fusion.visibility import classify, project_pixels, tile_index, tolerance
 from spark_cli.rig.format import CameraSpec
 
 KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = round(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 
 
+ACC = 7  # accumulated channels per source pixel: counts, w, w z_obs, w^2, w r, w g, w b (see associate)
+HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
+
+
 def to_tiles(x: torch.Tensor, t: int) -> torch.Tensor:
-    """(N, C, Hp, Wp) -> (N * Hp/t * Wp/t, C, t*t): tile-major, so a tile is one contiguous row."""
-    N, C, Hp, Wp = x.shape
+    """(N, Hp, Wp, ...) -> (N * Hp/t * Wp/t * t*t, ...): tile-major, so that a tile is one contiguous run."""
+    N, Hp, Wp = x.shape[:3]
+    rest = x.shape[3:]
     ty, tx = Hp // t, Wp // t
-    return x.reshape(N, C, ty, t, tx, t).permute(0, 2, 4, 1, 3, 5).reshape(N * ty * tx, C, t * t)
+    x = x.reshape(N, ty, t, tx, t, *rest).permute(0, 1, 3, 2, 4, *range(5, 5 + len(rest)))
+    return x.reshape(N * ty * tx * t * t, *rest)
 
 
 def voxel_mean(cloud: FusedCloud, voxel: float) -> FusedCloud:
@@ -84,59 +92,85 @@ class FuseFlow:
         N = len(self.cameras)
         if not 1 <= N <= KEY_CAM:
             raise SparkError(f"FUSE-Flow handles 1..{KEY_CAM} cameras, got {N}")
-        if cfg.tile < 2:
-            raise SparkError(f"fuse.tile must be >= 2 pixels, got {cfg.tile}")
-        t = cfg.tile
-        self.N = N
-        self.H = max(c.height for c in self.cameras)
-        self.W = max(c.width for c in self.cameras)
-        self.ty, self.tx = math.ceil(self.H / t), math.ceil(self.W / t)
-        self.Hp, self.Wp = self.ty * t, self.tx * t
-        dev = self.device
-        self.K = torch.tensor(np.stack([c.intrinsics.K for c in self.cameras]), dtype=torch.float32, device=dev)
-        self.sizes = torch.tensor([[c.width, c.height] for c in self.cameras], dtype=torch.float32, device=dev)
-        # Unit-depth rays of every padded pixel, tiled: P_cam = ray * depth (Eq. 13).
-        v, u = torch.meshgrid(torch.arange(self.Hp, device=dev, dtype=torch.float32), torch.arange(self.Wp, device=dev, dtype=torch.float32), indexing="ij")
-        fx, fy = self.K[:, 0, 0, None, None], self.K[:, 1, 1, None, None]
-        cx, cy = self.K[:, 0, 2, None, None], self.K[:, 1, 2, None, None]
-        rays = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones((N, self.Hp, self.Wp), device=dev)], dim=1)
-        self.rays_t = to_tiles(rays, t).transpose(0, 1).contiguous()  # planar (3, N*tiles, t*t)
-        self.centre = (t // 2) * t + t // 2  # tile-local index of the sample pixel
-        self.cam_code = (KEY_CAM - 1 - torch.arange(N, device=dev, dtype=torch.float32)).view(N, 1, 1)
-        self.last_stats: dict = {}
-        self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
-        self._associate, self._prepare, self._finish = associate, prepare, finish
+        if cfg.tile < 2 or cfg.tile & (cfg.tile - 1):
+            raise SparkError(f"fuse.tile must be a power of two >= 2 pixels, got {cfg.tile}")
         if cfg.free_space not in ("drop", "keep"):
             raise SparkError(f"fuse.free_space must be drop or keep, got {cfg.free_space!r}")
         if cfg.compile not in ("on", "off", "auto"):
             raise SparkError(f"fuse.compile must be on, off or auto, got {cfg.compile!r}")
+        t, dev = cfg.tile, self.device
+        self.N, self.t, self.TT = N, t, t * t
+        self.H = max(c.height for c in self.cameras)
+        self.W = max(c.width for c in self.cameras)
+        self.ty, self.tx = math.ceil(self.H / t), math.ceil(self.W / t)
+        self.tiles = self.ty * self.tx
+        self.Hp, self.Wp = self.ty * t, self.tx * t
+        self.K = torch.tensor(np.stack([c.intrinsics.K for c in self.cameras]), dtype=torch.float32, device=dev)
+        self.Kinv = torch.linalg.inv(self.K)
+        intr = torch.stack([self.K[:, 0, 0], self.K[:, 1, 1], self.K[:, 0, 2], self.K[:, 1, 2]], 1)  # fx fy cx cy
+        self.fx, self.fy = self.K[:, 0, 0].view(N, 1, 1), self.K[:, 1, 1].view(N, 1, 1)
+        self.sizes = torch.tensor([[c.width, c.height] for c in self.cameras], dtype=torch.float32, device=dev)
+        # Pixels of the padded grid that lie in their camera's image (None: all of them).
+        self.same_size = all((c.height, c.width) == (self.H, self.W) for c in self.cameras)
+        self.inside = None
+        if not self.same_size or (self.Hp, self.Wp) != (self.H, self.W):
+            v, u = torch.meshgrid(torch.arange(self.Hp, device=dev), torch.arange(self.Wp, device=dev), indexing="ij")
+            self.inside = (u < self.sizes[:, 0, None, None]) & (v < self.sizes[:, 1, None, None])
+        # Unit-depth rays through the tile centres (the overlap graph's samples), (N,3,tiles).
+        self.centre = (t // 2) * t + t // 2
+        vc = (torch.arange(self.ty, device=dev, dtype=torch.float32) * t + t // 2).repeat_interleave(self.tx)
+        uc = (torch.arange(self.tx, device=dev, dtype=torch.float32) * t + t // 2).repeat(self.ty)
+        self.rays_s = self.Kinv @ torch.stack([uc, vc, torch.ones_like(uc)])
+        # Every tile's first pixel (u, v) and camera; pixel offsets (u, v) inside a tile, (2, t*t).
+        tid = torch.arange(self.tiles, device=dev)
+        org = torch.stack([tid % self.tx, tid // self.tx], 1).to(torch.float32) * t
+        self.tile_org = org.repeat(N, 1)
+        f = intr.repeat_interleave(self.tiles, 0)  # (N*tiles, 4) fx fy cx cy
+        self.tile_ray = torch.stack([(self.tile_org[:, 0] - f[:, 2]) / f[:, 0], (self.tile_org[:, 1] - f[:, 3]) / f[:, 1], 1 / f[:, 0], 1 / f[:, 1]], 1)
+        lt = torch.arange(self.TT, device=dev)
+        self.luv = torch.stack([lt % t, lt // t]).to(torch.float32)
+        self.cam_code = (KEY_CAM - 1 - torch.arange(N, device=dev, dtype=torch.float32)).view(N, 1, 1)
+        self.last_stats: dict = {}
+        self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
         self.compiled = cfg.compile == "on"  # 'auto' is decided by FusePipeline (it knows the run length)
         self._compile_checked = False
-        if self.compiled:  # fuse each kernel's elementwise ops into one loop (CPU: C++ codegen, 15-35 s once)
-            self._associate = torch.compile(associate, dynamic=False)
+        self._kernels(self.compiled)
+
+    def _kernels(self, compiled: bool) -> None:
+        """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once)."""
+        self._prepare, self._associate, self._owners, self._finish = prepare, associate, owners, finish
+        if compiled:
+            import torch._inductor.config as inductor_config
+
+            # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
+            # checks inductor adds to indirect loads only cost time.
+            inductor_config.assert_indirect_indexing = False
             self._prepare = torch.compile(prepare, dynamic=False)
-            self._finish = torch.compile(finish, dynamic=True)  # the number of points varies per frame
+            self._associate = torch.compile(associate, dynamic=False)
+            self._owners = torch.compile(owners, dynamic=False)
+            self._finish = torch.compile(finish)  # only the point count is dynamic (marked in _fuse)
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
-        """Depth (N,H,W) float32 and colour (N,3,H,W) uint8 on the device, zero-padded to the largest camera."""
-        N, H, W, dev = self.N, self.H, self.W, self.device
+        """Depth (N, Hp+4, Wp+4) float32 (pad_depth) and colour (N, Hp, Wp, 3) uint8 on the device, padded."""
+        N, H, W, Hp, Wp, dev = self.N, self.H, self.W, self.Hp, self.Wp, self.device
         if len(frame.depth) != N:
             raise SparkError(f"frame {frame.index} has {len(frame.depth)} cameras, FuseFlow was built for {N}")
-        same = all(d.shape == (H, W) for d in frame.depth)
-        if same:
+        if self.same_size and all(d.shape == (H, W) for d in frame.depth):
             D = torch.from_numpy(np.stack(frame.depth).astype(np.float32, copy=False)).to(dev)
+            Dp = pad_depth(D, Hp, Wp)
         else:
-            D = torch.zeros((N, H, W), dtype=torch.float32, device=dev)
+            Dp = torch.zeros((N, Hp + 4, Wp + 4), dtype=torch.float32, device=dev)
             for i, d in enumerate(frame.depth):  # per camera, not per pixel
-                D[i, : d.shape[0], : d.shape[1]] = torch.from_numpy(d).to(dev)
-        rgb = torch.zeros((N, 3, H, W), dtype=torch.uint8, device=dev)
+                h, w = d.shape
+                Dp[i, : h + 4, : w + 4] = pad_depth(torch.from_numpy(d.astype(np.float32, copy=False)).to(dev)[None])[0]
+        rgb = torch.zeros((N, Hp, Wp, 3), dtype=torch.uint8, device=dev)
         if frame.color is not None and all(c is not None for c in frame.color):
-            if same and all(c.shape[:2] == (H, W) for c in frame.color):
-                rgb = torch.from_numpy(np.stack(frame.color)).to(dev).permute(0, 3, 1, 2)
+            if self.same_size and (Hp, Wp) == (H, W) and all(c.shape[:2] == (H, W) for c in frame.color):
+                rgb = torch.from_numpy(np.stack(frame.color)).to(dev)
             else:
                 for i, c in enumerate(frame.color):
-                    rgb[i, :, : c.shape[0], : c.shape[1]] = torch.from_numpy(c).to(dev).permute(2, 0, 1)
-        return D, rgb
+                    rgb[i, : c.shape[0], : c.shape[1]] = torch.from_numpy(c).to(dev)
+        return Dp, rgb
 
     def fuse_frame(self, frame, poses: np.ndarray) -> FusedCloud:
         """Fuse one Frame with camera-to-world poses (N,4,4) into a FusedCloud (world frame)."""
@@ -148,99 +182,70 @@ class FuseFlow:
             torch.set_num_threads(self.threads)
         try:
             with torch.inference_mode():
-                D, rgb = self._stack(frame)
+                Dp, rgb = self._stack(frame)
                 Tw = torch.as_tensor(poses, dtype=torch.float32, device=self.device)
                 if not self.compiled or self._compile_checked:
-                    return self._fuse(D, rgb, Tw)
+                    return self._fuse(Dp, rgb, Tw)
                 try:  # the first compiled frame builds the kernels; without a working toolchain, run eager
-                    out = self._fuse(D, rgb, Tw)
+                    out = self._fuse(Dp, rgb, Tw)
                 except Exception as e:  # noqa: BLE001 - torch.compile raises backend-specific errors
                     warnings.warn(f"fuse.compile: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); running eager")
                     self.compiled = False
-                    self._associate, self._prepare, self._finish = associate, prepare, finish
-                    out = self._fuse(D, rgb, Tw)
+                    self._kernels(False)
+                    out = self._fuse(Dp, rgb, Tw)
                 self._compile_checked = True
                 return out
         finally:
             if torch.get_num_threads() != prev:
                 torch.set_num_threads(prev)
 
-    def _fuse(self, D: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
-        cfg, dev, N, t = self.cfg, self.device, self.N, self.cfg.tile
-        TT, tiles = t * t, self.ty * self.tx
-        Nt = N * tiles
-        padding = (0, self.Wp - self.W, 0, self.Hp - self.H)
-
-        def pad(x):
-            return x if padding == (0, 0, 0, 0) else torch.nn.functional.pad(x, padding)
-
+    def _fuse(self, Dp: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
+        cfg, dev, N, t, TT, tiles = self.cfg, self.device, self.N, self.t, self.TT, self.tiles
         clock = _StageClock(dev, self.profile)
-        # 1-2. Confidence, gate (Eq. 10, 14), look-up tables and tiled back-projection (Eq. 13).
-        rgbp = pad(rgb)
-        tab, Ds, Cs, Ks, Pc, keep = self._prepare(D, rgbp, self.K, self.cam_code, self.rays_t, cfg, padding, t)
-        Dg, tol = tab[:, 0].view(N, self.Hp, self.Wp), tab[:, 1].view(N, self.Hp, self.Wp)
+        # 1-2. Confidence and gate (Eq. 10, 14) -> the tile-major pixel table.
+        tab = self._prepare(Dp, self.inside, rgb, self.fx, self.fy, self.cam_code, cfg, t)
+        gated = tab[0].view(N, tiles, TT) > 0
         clock("confidence")
         # 3. Neighbour graph and co-visible tiles.
-        depth_s = Ds[:, self.centre].view(N, tiles)
-        rays_s = self.rays_t[:, :, self.centre].view(3, N, tiles).transpose(0, 1)
-        agree_s, free_s = sample_covisibility(depth_s, rays_s, self.K, Tw, tol.view(N, -1), Dg.view(N, -1), self.sizes, row=self.Wp)
-        O = overlap_matrix(agree_s, depth_s)
-        pairs = neighbor_pairs(O, cfg.neighbors, cfg.min_overlap)
+        depth_s = tab[0].view(N, tiles, TT)[:, :, self.centre]
+        agree_s, free_s = sample_covisibility(depth_s, self.rays_s, self.K, Tw, tab, self.sizes, t, self.tx)
+        pairs = neighbor_pairs(overlap_matrix(agree_s, depth_s), cfg.neighbors, cfg.min_overlap)
         clock("tiles+graph")
-        z2 = lambda *shape: torch.zeros(shape, device=dev)  # noqa: E731
-        acc = {k: z2(Nt, TT) for k in ("agree", "free", "w", "wr", "ww", "best")}
-        S_c, S_rgb = z2(3, Nt, TT), z2(3, Nt, TT)
+        # 4. Association of the co-visible tiles of every pair (Eq. 11-12, 15), accumulated per source pixel.
+        acc = torch.zeros((N * tiles, ACC, TT), device=dev)
         rows = 0
         if len(pairs):
-            tm = pair_tiles(agree_s, free_s, pairs, (self.ty, self.tx)).view(len(pairs), -1)
-            # Gate early: source tiles without a single gated pixel (far walls, holes) cost nothing.
-            tm &= (Ds > 0).any(1).view(N, tiles)[pairs[:, 0]]
+            tm = pair_tiles(agree_s, free_s, pairs, (self.ty, self.tx)).view(len(pairs), tiles)
+            tm &= gated.any(2)[pairs[:, 0]]  # source tiles without a gated pixel cost nothing
             pidx, tloc = tm.nonzero(as_tuple=True)
             src_tile = pairs[pidx, 0] * tiles + tloc
             rows = len(pidx)
-            # Per pair: X_j = A p_i + b (pixel-homogeneous in j), and j's centre in i's frame.
-            Ri, ti = Tw[pairs[:, 0], :3, :3], Tw[pairs[:, 0], :3, 3]
-            Rj, tj = Tw[pairs[:, 1], :3, :3], Tw[pairs[:, 1], :3, 3]
-            Kj = self.K[pairs[:, 1]]
-            A = Kj @ Rj.transpose(1, 2) @ Ri
-            b = (Kj @ (Rj.transpose(1, 2) @ (ti - tj)[:, :, None]))[:, :, 0]
-            c_in_i = (Ri.transpose(1, 2) @ (tj - ti)[:, :, None])[:, :, 0]
-            pair_off = pairs[:, 1] * (self.Hp * self.Wp)
-            pair_wh = self.sizes[pairs[:, 1]]
+            # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row).
+            par = torch.cat([pair_transforms(Tw, self.K, self.Kinv, pairs), self.sizes[pairs[:, 1]]], 1)[pidx]
+            par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
+            offset = (pairs[:, 1] * (tiles * TT))[pidx]
             chunk = max(1, cfg.chunk_tiles)
-            for s0 in range(0, rows, chunk):  # bounded memory; not a loop over points
-                st, pi = src_tile[s0 : s0 + chunk], pidx[s0 : s0 + chunk]
-                n = len(st)
-                if self.compiled and n < chunk:  # one static shape for the compiled kernel: pad with empty rows
-                    st = torch.cat([st, st.new_zeros(chunk - n)])
-                    pi = torch.cat([pi, pi.new_zeros(chunk - n)])
-                valid_row = torch.arange(len(st), device=dev) < n
-                out = self._associate(
-                    Pc, Ds, st, valid_row, A[pi], b[pi], pair_wh[pi], pair_off[pi], c_in_i[pi], tab, self.Wp
-                )
-                for name, val in zip(("agree", "free", "w", "wr", "ww"), out[:5]):
-                    acc[name].index_add_(0, st, val)
-                S_c.index_add_(1, st, out[5])
-                S_rgb.index_add_(1, st, out[6])
-                with warnings.catch_warnings():  # "index_reduce is in beta": the amax reduction is what we need
-                    warnings.simplefilter("ignore", UserWarning)
-                    acc["best"].index_reduce_(0, st, out[7], "amax")
+            if self.compiled and rows % chunk:  # one static shape for the compiled kernel: pad with empty rows
+                pad = chunk - rows % chunk
+                src_tile, par, offset = (torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) for x in (src_tile, par, offset))
+            for s0 in range(0, len(src_tile), chunk):  # bounded memory; not a loop over points
+                st = src_tile[s0 : s0 + chunk]
+                acc.index_add_(0, st, self._associate(tab, st, par[s0 : s0 + chunk], offset[s0 : s0 + chunk], self.luv, t, self.tx))
         clock("association")
-        # 5. Owners (highest key among the agreeing views) and their fused attributes (Eq. 15-16).
-        own = (Ds > 0) & (Ks > acc["best"])
-        if cfg.free_space == "drop":
-            own &= acc["free"] <= acc["agree"]
+        # 5. Owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
+        own = self._owners(tab, acc, cfg.free_space == "drop")
         sel = own.reshape(-1).nonzero().squeeze(1)
-        rgb_s = to_tiles(rgbp, t).transpose(0, 1)
-        p, col, conf, views = self._finish(sel, Pc, Cs, acc["w"], acc["wr"], acc["ww"], acc["agree"], S_c, S_rgb, rgb_s)
+        if self.compiled:
+            torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count, the rest static
+        p, col, conf, views = self._finish(sel, tab, acc, self.tile_ray, t.bit_length() - 1)
         # Camera -> world: points are camera-major (tiles are), one small matmul per camera.
-        counts = own.view(N, -1).sum(1).tolist()
-        pw = torch.cat([q @ Tw[i, :3, :3].T + Tw[i, :3, 3] for i, q in enumerate(torch.split(p, counts))]) if len(p) else p
+        counts = own.view(N, -1).sum(1).to(torch.int64).tolist()
+        p = torch.cat([q @ Tw[i, :3, :3].T + Tw[i, :3, 3] for i, q in enumerate(torch.split(p, counts))]) if len(p) else p
         clock("fusion+output")
         views_np = views.clamp_(max=255).to(torch.uint8).cpu().numpy()
         self.last_stats = {
-            "valid": int((D > 0).sum()),
-            "gated": int(keep.sum()),
+            "valid": int((Dp[:, 2:-2, 2:-2] > 0).sum()),
+            "gated": int(gated.sum()),
             "pairs": int(len(pairs)) // 2,
             "tiles_associated": int(rows),
             "points": int(len(sel)),
@@ -248,7 +253,7 @@ class FuseFlow:
             "seconds": clock.times,
         }
         cloud = FusedCloud(
-            pw.cpu().numpy().astype(np.float32, copy=False),
+            p.cpu().numpy().astype(np.float32, copy=False),
             col.round_().clamp_(0, 255).to(torch.uint8).cpu().numpy(),
             conf.cpu().numpy().astype(np.float32, copy=False),
             views_np,
@@ -271,81 +276,109 @@ class _StageClock:
         self.t = now
 
 
-def prepare(D, rgbp, K, cam_code, rays_t, cfg: FuseConfig, padding: tuple, t: int):
-    """Per-pixel work before the association, for depth D (N,H,W) m and colour rgbp (N,3,Hp,Wp) uint8 (padded):
-    confidence and gate (Eq. 10, 14), the target table tab (N*Hp*Wp, 4): gated depth, tolerance, ownership key
-    and RGB packed as r * 65536 + g * 256 + b (exact in float32: < 2^24) of every padded pixel - one row per
-    pixel, so that a lookup in the association touches one cache line instead of six scattered ones - and the
-    source side in tiles: depth, confidence, key (Nt,TT) and camera-frame points P = ray * depth (3,Nt,TT)."""
-    C, slope = measurement_confidence(D, K, cfg)
-    keep = gate(C, cfg)
+def pair_transforms(Tw: torch.Tensor, K: torch.Tensor, Kinv: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+    """(P, 13) per directed pair [i, j]: A (9, row-major) and b (3) with K_j [R|t]_j<-i (d K_i^-1 [u v 1]) = d A [u v 1]
+    + b, i.e. source pixel (u, v) at depth d -> pixel-homogeneous coordinates in j; then cz = depth of j's centre
+    in i's frame."""
+    Ri, ti = Tw[pairs[:, 0], :3, :3], Tw[pairs[:, 0], :3, 3]
+    Rj, tj = Tw[pairs[:, 1], :3, :3], Tw[pairs[:, 1], :3, 3]
+    M = K[pairs[:, 1]] @ Rj.transpose(1, 2)
+    A = M @ Ri @ Kinv[pairs[:, 0]]
+    b = (M @ (ti - tj)[:, :, None])[:, :, 0]
+    cz = (Ri.transpose(1, 2) @ (tj - ti)[:, :, None])[:, 2]
+    return torch.cat([A.reshape(-1, 9), b, cz], 1)
+
+
+def prepare(Dp, inside, rgb, fx, fy, cam_code, cfg: FuseConfig, t: int):
+    """Per-pixel work before the association, for depth Dp (N,Hp+4,Wp+4) m (pad_depth) and colour rgb (N,Hp,Wp,3):
+    confidence and gate (Eq. 10, 14) and the planar tables (4, N*Hp*Wp) of gated depth (0 = no point),
+    association tolerance, ownership key ceil(C * KEY_Q) * KEY_CAM + camera code and RGB packed as
+    r * 65536 + g * 256 + b (exact in float32: < 2^24), tile-major: a source tile is one contiguous block, and
+    the pixels a tile projects to in another camera lie in a few blocks there (the look-ups stay in cache)."""
+    G, sigma, slope, bad = depth_statistics_padded(Dp, fx, fy, cfg)
+    C = confidence_from_stats(G, sigma, bad, cfg)
+    D = Dp[:, 2:-2, 2:-2]
+    keep = C > cfg.tau  # Eq. 14
+    if inside is not None:
+        keep = keep & inside
     if cfg.max_depth > 0:
-        keep &= D <= cfg.max_depth
-    pad = (lambda x: x) if padding == (0, 0, 0, 0) else (lambda x: torch.nn.functional.pad(x, padding))
-    Dg = pad(D * keep)
-    Cg = pad(C * keep)
-    key = (torch.round(Cg * KEY_Q) * KEY_CAM + cam_code) * (Dg > 0)  # ownership key, 0 = no point
-    tol = pad(tolerance(D, slope, cfg))
-    Ds = to_tiles(Dg[:, None], t)[:, 0]
-    Cs = to_tiles(Cg[:, None], t)[:, 0]
-    Ks = to_tiles(key[:, None], t)[:, 0]
-    rgb_f = rgbp.to(torch.float32)
-    col = rgb_f[:, 0] * 65536.0 + rgb_f[:, 1] * 256.0 + rgb_f[:, 2]
-    tab = torch.stack([Dg.reshape(-1), tol.reshape(-1), key.reshape(-1), col.reshape(-1)], 1)
-    return tab, Ds, Cs, Ks, rays_t * Ds, keep
+        keep = keep & (D <= cfg.max_depth)
+    key = torch.where(keep, torch.ceil(C * KEY_Q) * KEY_CAM + cam_code, 0.0)  # ceil: a kept C stays > tau
+    c = rgb.to(torch.float32)
+    col = c[..., 0] * 65536.0 + c[..., 1] * 256.0 + c[..., 2]
+    return torch.stack([to_tiles(x, t) for x in (torch.where(keep, D, 0.0), tolerance(D, slope, cfg), key, col)])
 
 
-def finish(sel, Pc, Cs, S_w, S_wr, S_ww, n_agree, S_c, S_rgb, rgb_s):
-    """Fused attributes of the owner pixels `sel` (flat tile-pixel indices), Eq. 15-16, in the source frame.
-
-    Eq. 16: sum_j w_j P_j with P_j = rho_j p + (1 - rho_j) c_j, accumulated as p sum(w rho) + sum(w (1 - rho) c).
-    Returns points (M,3), colours (M,3) float, confidence (M,) = sum_j w_j C_j / sum_j w_j, views (M,).
-    """
-
-    def g(x):
-        return x.reshape(-1).take(sel)
-
-    def gp(x):
-        return torch.stack([x[c].reshape(-1).take(sel) for c in range(3)], 1)
-
-    ci = g(Cs)
-    wsum = ci + g(S_w)
-    p = (gp(Pc) * (ci + g(S_wr))[:, None] + gp(S_c)) / wsum[:, None]
-    col = (gp(rgb_s).to(torch.float32) * ci[:, None] + gp(S_rgb)) / wsum[:, None]
-    conf = (ci * ci + g(S_ww)) / wsum
-    return p, col, conf, 1 + g(n_agree)
-
-
-def associate(Pc, Ds, tiles, valid_row, A, b, wh, offset, centre, tab, row: int):
+def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
 
-    Pc (3,Nt,TT) source points in their camera frame and Ds (Nt,TT) their depth (0 = no point), of which rows
-    `tiles` (r,) are associated (valid_row (r,): False = padding row); A (r,3,3) / b (r,3):
-    source frame -> pixel-homogeneous target coordinates, wh (r,2) target width/height, offset (r,) start of the
-    target camera in the flat table, centre (r,3) target centre in the source frame; tab (N*Hp*Wp, 4): gated depth,
-    tolerance, ownership key and RGB packed as r * 65536 + g * 256 + b of every target pixel.
-    Returns per source pixel: agree, free (0/1), w = C_j V_j, w * rho, w^2, w (1 - rho) centre (3,r,TT),
-    w * colour (3,r,TT), and the agreeing target's ownership key (0 if none). rho = d / z puts j's observation
-    on j's ray through the point at the depth d that j measured: P_j = c_j + rho (p - c_j).
+    tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (r,) source tile per row; par (r, 18) per row:
+    A (9) and b (3) source pixel -> target (pair_transforms), cz the target centre's depth in the source frame,
+    target width and height, the tile's first pixel (u, v), 1 (0 = padding row); offset (r,) the target camera's
+    first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
+    Returns (r, ACC, t*t) per source pixel: counts = agree + FREE * free + HIGHER * (agreeing and owning: key
+    higher than the source's), w = C_j V_j (Eq. 15), w * z_obs, w^2, w * (r, g, b). z_obs is the depth along the
+    source ray of j's observation: the point on j's ray through p at the depth d_j that j measured,
+    P_j = c_j + rho (p - c_j), rho = d_j / z_j, so z_obs = rho d + (1 - rho) cz.
     """
-    P = Pc[:, tiles]
-    src_depth = Ds[tiles] * valid_row[:, None]
-    X = [A[:, c, 0:1] * P[0] + A[:, c, 1:2] * P[1] + A[:, c, 2:3] * P[2] + b[:, c : c + 1] for c in range(3)]
-    z = X[2]
-    inv = 1.0 / z
-    u = torch.floor(X[0] * inv + 0.5)
-    v = torch.floor(X[1] * inv + 0.5)
-    ok = (z > 1e-6) & (u >= 0) & (v >= 0) & (u < wh[:, 0:1]) & (v < wh[:, 1:2]) & (src_depth > 0)
-    idx = torch.where(ok, v * row + u, torch.zeros_like(u)).to(torch.int64) + offset[:, None]
-    g = tab[idx]  # (r, TT, 4): depth, tolerance, key, packed colour of the target pixel
-    d = g[..., 0]
-    _, agree, free = classify(z, d, g[..., 1], ok)
-    kj = g[..., 2] * agree
-    w = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j (Eq. 15 numerator)
-    wr = w * d * inv.clamp(min=0.0, max=1e6)
-    sc = (w - wr)[None] * centre.T[:, :, None]
-    c = g[..., 3]
+    TT = t * t
+    d = tab[0].view(-1, TT)[tiles] * par[:, 17:18]  # (r, TT): contiguous rows
+    u = par[:, 15:16] + luv[0]
+    v = par[:, 16:17] + luv[1]
+    x, y, z = (d * (par[:, 3 * c : 3 * c + 1] * u + par[:, 3 * c + 1 : 3 * c + 2] * v + par[:, 3 * c + 2 : 3 * c + 3]) + par[:, 9 + c : 10 + c] for c in range(3))
+    uj, vj, ok = project_pixels(x, y, z, par[:, 13:14], par[:, 14:15], d > 0)
+    idx = tile_index(uj, vj, ok, t, tiles_x) + offset[:, None]  # target pixels
+    dj = tab[0][idx]
+    _, agree, free = classify(z, dj, tab[1][idx], ok)
+    kj = tab[2][idx] * agree
+    w = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j
+    rho = dj / torch.where(ok, z, 1.0)  # dj = 0 where not ok
+    z_obs = rho * d + (1.0 - rho) * par[:, 12:13]
+    higher = kj > tab[2].view(-1, TT)[tiles]
+    counts = agree.to(torch.float32) + FREE * free.to(torch.float32) + HIGHER * higher.to(torch.float32)
+    rgb = unpack_rgb(tab[3][idx]) * w
+    return torch.stack([counts, w, w * z_obs, w * w, rgb[0], rgb[1], rgb[2]], 1)
+
+
+def unpack_rgb(c: torch.Tensor) -> torch.Tensor:
+    """(3, ...) float r, g, b from colours packed as r * 65536 + g * 256 + b."""
     r = torch.floor(c * (1.0 / 65536.0))
-    gg = torch.floor((c - r * 65536.0) * (1.0 / 256.0))
-    rgb = torch.stack([r, gg, c - r * 65536.0 - gg * 256.0]) * w[None]
-    return agree.to(torch.float32), free.to(torch.float32), w, wr, w * w, sc, rgb, kj
+    g = torch.floor((c - r * 65536.0) * (1.0 / 256.0))
+    return torch.stack([r, g, c - r * 65536.0 - g * 256.0])
+
+
+def decode_counts(counts: torch.Tensor):
+    """(agree, free, higher) from the packed counts channel."""
+    higher = torch.floor(counts * (1.0 / HIGHER))
+    rest = counts - higher * HIGHER
+    free = torch.floor(rest * (1.0 / FREE))
+    return rest - free * FREE, free, higher
+
+
+def owners(tab, acc, drop_free: bool):
+    """(N*tiles, TT) 1.0 / 0.0: the gated pixels that emit a point - no agreeing view has a higher key, and
+    (drop_free) no more neighbours see free space through it than agree with it. Float, not bool: inductor's
+    CPU code stores bool tensors ~20x slower than float ones."""
+    agree, free, higher = decode_counts(acc[:, 0])
+    own = (tab[0].view(acc.shape[0], -1) > 0) & (higher < 0.5)
+    return torch.where(own & (free <= agree) if drop_free else own, 1.0, 0.0)
+
+
+def finish(sel, tab, acc, tile_ray, shift: int):
+    """Fused attributes of the owner pixels `sel` (flat tile-major pixel indices, tiles of 2^shift pixels square),
+    Eq. 15-16, in the owner's camera frame: depth z = (C_i d_i + sum_j w_j z_obs_j) / (C_i + sum_j w_j) on the
+    owner's ray; colour likewise; confidence = (C_i^2 + sum_j w_j^2) / (C_i + sum_j w_j), the C-weighted mean of
+    the views' C. tile_ray (tiles, 4): per tile the ray (x/z, y/z) of its first pixel and 1/fx, 1/fy.
+    Returns points (M,3), colours (M,3) float, confidence (M,), views (M,) = 1 + agreeing views.
+    """
+    tile, loc = sel >> (2 * shift), sel & ((1 << 2 * shift) - 1)  # shifts: vectorized, unlike int64 division
+    a = [acc[tile, c, loc] for c in range(ACC)]
+    ci = torch.floor(tab[2][sel] * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
+    wsum = ci + a[1]
+    z = (ci * tab[0][sel] + a[2]) / wsum
+    x = (tile_ray[tile, 0] + (loc & ((1 << shift) - 1)).to(torch.float32) * tile_ray[tile, 2]) * z
+    y = (tile_ray[tile, 1] + (loc >> shift).to(torch.float32) * tile_ray[tile, 3]) * z
+    rgb = unpack_rgb(tab[3][sel])
+    col = torch.stack([(rgb[c] * ci + a[4 + c]) / wsum for c in range(3)], 1)
+    conf = (ci * ci + a[3]) / wsum
+    return torch.stack([x, y, z], 1), col, conf, 1 + decode_counts(a[0])[0]

@@ -16,14 +16,14 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from spark_cli.fusion.visibility import classify, pixel_lookup
+from spark_cli.fusion.visibility import classify, project_pixels, tile_index
 
 
-def sample_covisibility(depth_s, rays_s, K, T, tol_tab, depth_tab, sizes, row: int):
+def sample_covisibility(depth_s, rays_s, K, T, tab, sizes, tile: int, tiles_x: int):
     """Per-sample co-visibility of every camera pair.
 
     depth_s (N,S) gated depth at the samples, rays_s (N,3,S) camera rays (z = 1), K (N,3,3), T (N,4,4) T_world_cam,
-    depth_tab/tol_tab (N, Hp*Wp) flat target maps, sizes (N,2) [width, height], row = row length of the (padded) maps.
+    tab (>=2, N*S*tile*tile): the planar tile-major tables of gated depth and tolerance, sizes (N,2) [width, height].
     Returns agree, free (N_i, N_j, S) bool; the diagonal is False.
     """
     N, S = depth_s.shape
@@ -34,14 +34,12 @@ def sample_covisibility(depth_s, rays_s, K, T, tol_tab, depth_tab, sizes, row: i
     Pall = Pw.permute(1, 0, 2).reshape(1, 3, N * S)
     M = K @ R.transpose(1, 2)  # (N,3,3)
     X = M @ (Pall - t[:, :, None])  # (Nj,3,N*S)
-    W, H = sizes[:, 0:1], sizes[:, 1:2]
     src_ok = (depth_s > 0).reshape(1, N * S)
-    idx, z, ok = pixel_lookup(X, W, H, src_ok, row=row)
-    idx = idx + torch.arange(N, device=idx.device)[:, None] * depth_tab.shape[1]
-    d = depth_tab.reshape(-1)[idx]
-    tol = tol_tab.reshape(-1)[idx]
-    _, agree, free = classify(z, d, tol, ok)
-    eye = torch.eye(N, dtype=torch.bool, device=idx.device)
+    z = X[:, 2]
+    u, v, ok = project_pixels(X[:, 0], X[:, 1], z, sizes[:, 0:1], sizes[:, 1:2], src_ok)
+    idx = tile_index(u, v, ok, tile, tiles_x) + torch.arange(N, device=X.device)[:, None] * (S * tile * tile)
+    _, agree, free = classify(z, tab[0][idx], tab[1][idx], ok)
+    eye = torch.eye(N, dtype=torch.bool, device=X.device)
     agree = agree.view(N, N, S).transpose(0, 1) & ~eye[:, :, None]
     free = free.view(N, N, S).transpose(0, 1) & ~eye[:, :, None]
     return agree, free

@@ -23,18 +23,34 @@ def tolerance(depth: torch.Tensor, slope: torch.Tensor, cfg: FuseConfig) -> torc
     return cfg.assoc_min + cfg.assoc_sigmas * sigma_z(depth, cfg) + cfg.assoc_slope * slope
 
 
-def pixel_lookup(X: torch.Tensor, width, height, src_ok: torch.Tensor | None = None, row=None):
-    """Image-homogeneous points X (..., 3, P) = K_j [R|t] p  ->  (nearest pixel index v * row + u (..., P) int64,
-    depth z (..., P), in-view mask). `width`/`height` may be tensors broadcastable to (..., 1); row defaults to
-    width (set it for maps padded to a larger row length)."""
-    z = X[..., 2, :]
+def project_pixels(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, width, height, src_ok: torch.Tensor | None = None):
+    """Image-homogeneous coordinates (x, y, z) = K_j [R|t] p, each (..., P)  ->  nearest pixel u, v (float, integral
+    values) and the in-view mask. `width`/`height` may be tensors broadcastable to (..., 1). The components come
+    separately so that a compiled caller never materializes a stacked (..., 3, P) tensor."""
     inv = 1.0 / z
-    u = torch.floor(X[..., 0, :] * inv + 0.5)
-    v = torch.floor(X[..., 1, :] * inv + 0.5)
+    u = torch.floor(x * inv + 0.5)
+    v = torch.floor(y * inv + 0.5)
     ok = (z > 1e-6) & (u >= 0) & (v >= 0) & (u < width) & (v < height)
     if src_ok is not None:
-        ok &= src_ok
-    idx = (v * (width if row is None else row) + u).masked_fill_(~ok, 0).to(torch.int64)
+        ok = ok & src_ok
+    return u, v, ok
+
+
+def tile_index(u: torch.Tensor, v: torch.Tensor, ok: torch.Tensor, tile: int, tiles_x: int) -> torch.Tensor:
+    """Flat index (int64) of pixel (u, v) in one camera's tile-major map (tile rows of tile*tile pixels, tiles_x
+    tiles per image row); 0 where not ok (callers mask what they read). Float arithmetic on purpose: exact for
+    maps below 2^24 pixels, and vectorized, where int64 division is not (3x slower association)."""
+    tu = torch.floor(u * (1.0 / tile))
+    tv = torch.floor(v * (1.0 / tile))
+    loc = (tv * tiles_x + tu) * (tile * tile) + (v - tv * tile) * tile + (u - tu * tile)
+    return torch.where(ok, loc, 0.0).to(torch.int64)
+
+
+def pixel_lookup(X: torch.Tensor, width, height):
+    """(row-major pixel index v * width + u (..., P) int64, depth z, in-view mask) of image-homogeneous points X."""
+    z = X[..., 2, :]
+    u, v, ok = project_pixels(X[..., 0, :], X[..., 1, :], z, width, height)
+    idx = torch.where(ok, v * width + u, 0.0).to(torch.int64)
     return idx, z, ok
 
 
