@@ -41,7 +41,7 @@ KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = round(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 
 
-ACC = 7  # accumulated channels per source pixel: counts, w, w z_obs, w^2, w r, w g, w b (see associate)
+ACC = 6  # accumulated channels per source pixel: counts, w, w z_obs, w r, w g, w b (see associate)
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
 
@@ -199,12 +199,46 @@ class FuseFlow:
             if torch.get_num_threads() != prev:
                 torch.set_num_threads(prev)
 
+    def _associate_pairs(self, tab, Tw, pairs, agree_s, free_s) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """acc (N*tiles + 1, ACC, TT): the association sums of every source pixel (the last row is scratch),
+        touched (N*tiles,) 1.0 where a tile was associated (acc of the others is left uninitialized), and the
+        number of associated (pair, tile) rows. A tile's first row is copied into acc, later ones are added: no
+        memset of the whole buffer, no read of zeros."""
+        N, tiles, TT, t, dev = self.N, self.tiles, self.TT, self.t, self.device
+        acc = torch.empty((N * tiles + 1, ACC, TT), device=dev)
+        touched = torch.zeros(N * tiles, device=dev)
+        if not len(pairs):
+            return acc, touched, 0
+        tm = pair_tiles(agree_s, free_s, pairs, (self.ty, self.tx)).view(len(pairs), tiles)
+        tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
+        pidx, tloc = tm.nonzero(as_tuple=True)
+        src_tile = pairs[pidx, 0] * tiles + tloc
+        rows = len(pidx)
+        # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row).
+        par = torch.cat([pair_transforms(Tw, self.K, self.Kinv, pairs), self.sizes[pairs[:, 1]]], 1)[pidx]
+        par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
+        offset = (pairs[:, 1] * (tiles * TT))[pidx]
+        touched[src_tile] = 1.0
+        order = torch.argsort(src_tile, stable=True)
+        first = torch.ones(rows, dtype=torch.bool, device=dev)
+        first[1:] = src_tile[order[1:]] != src_tile[order[:-1]]
+        chunk = max(1, self.cfg.chunk_tiles)
+        for part, write in ((order[first], acc.index_copy_), (order[~first], acc.index_add_)):
+            st, pr, off = src_tile[part], par[part], offset[part]
+            if self.compiled and len(part) % chunk:  # one static shape for the compiled kernel: empty padding rows
+                pad = chunk - len(part) % chunk  # ... that write into the scratch row
+                st = torch.cat([st, st.new_full((pad,), N * tiles)])
+                pr, off = (torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) for x in (pr, off))
+            for s0 in range(0, len(st), chunk):  # bounded memory; not a loop over points
+                c = slice(s0, s0 + chunk)
+                write(0, st[c], self._associate(tab, st[c], pr[c], off[c], self.luv, t, self.tx))
+        return acc, touched, rows
+
     def _fuse(self, Dp: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
         cfg, dev, N, t, TT, tiles = self.cfg, self.device, self.N, self.t, self.TT, self.tiles
         clock = _StageClock(dev, self.profile)
         # 1-2. Confidence and gate (Eq. 10, 14) -> the tile-major pixel table.
         tab = self._prepare(Dp, self.inside, rgb, self.fx, self.fy, self.cam_code, cfg, t)
-        gated = tab[0].view(N, tiles, TT) > 0
         clock("confidence")
         # 3. Neighbour graph and co-visible tiles.
         depth_s = tab[0].view(N, tiles, TT)[:, :, self.centre]
@@ -212,40 +246,21 @@ class FuseFlow:
         pairs = neighbor_pairs(overlap_matrix(agree_s, depth_s), cfg.neighbors, cfg.min_overlap)
         clock("tiles+graph")
         # 4. Association of the co-visible tiles of every pair (Eq. 11-12, 15), accumulated per source pixel.
-        acc = torch.zeros((N * tiles, ACC, TT), device=dev)
-        rows = 0
-        if len(pairs):
-            tm = pair_tiles(agree_s, free_s, pairs, (self.ty, self.tx)).view(len(pairs), tiles)
-            tm &= gated.any(2)[pairs[:, 0]]  # source tiles without a gated pixel cost nothing
-            pidx, tloc = tm.nonzero(as_tuple=True)
-            src_tile = pairs[pidx, 0] * tiles + tloc
-            rows = len(pidx)
-            # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row).
-            par = torch.cat([pair_transforms(Tw, self.K, self.Kinv, pairs), self.sizes[pairs[:, 1]]], 1)[pidx]
-            par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
-            offset = (pairs[:, 1] * (tiles * TT))[pidx]
-            chunk = max(1, cfg.chunk_tiles)
-            if self.compiled and rows % chunk:  # one static shape for the compiled kernel: pad with empty rows
-                pad = chunk - rows % chunk
-                src_tile, par, offset = (torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) for x in (src_tile, par, offset))
-            for s0 in range(0, len(src_tile), chunk):  # bounded memory; not a loop over points
-                st = src_tile[s0 : s0 + chunk]
-                acc.index_add_(0, st, self._associate(tab, st, par[s0 : s0 + chunk], offset[s0 : s0 + chunk], self.luv, t, self.tx))
+        acc, touched, rows = self._associate_pairs(tab, Tw, pairs, agree_s, free_s)
         clock("association")
         # 5. Owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
-        own = self._owners(tab, acc, cfg.free_space == "drop")
-        sel = own.reshape(-1).nonzero().squeeze(1)
+        acc = acc[: N * tiles]  # without the scratch row
+        own = self._owners(tab, acc, touched, cfg.free_space == "drop")
+        sel = flat_nonzero(own.reshape(-1) > 0)
         if self.compiled:
             torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count, the rest static
-        p, col, conf, views = self._finish(sel, tab, acc, self.tile_ray, t.bit_length() - 1)
+        p, col, conf, views = self._finish(sel, tab, acc, touched, self.tile_ray, t.bit_length() - 1)
         # Camera -> world: points are camera-major (tiles are), one small matmul per camera.
-        counts = own.view(N, -1).sum(1).to(torch.int64).tolist()
+        counts = torch.bucketize(torch.arange(1, N + 1, device=dev) * (tiles * TT), sel).diff(prepend=sel.new_zeros(1)).tolist()
         p = torch.cat([q @ Tw[i, :3, :3].T + Tw[i, :3, 3] for i, q in enumerate(torch.split(p, counts))]) if len(p) else p
         clock("fusion+output")
         views_np = views.clamp_(max=255).to(torch.uint8).cpu().numpy()
         self.last_stats = {
-            "valid": int((Dp[:, 2:-2, 2:-2] > 0).sum()),
-            "gated": int(gated.sum()),
             "pairs": int(len(pairs)) // 2,
             "tiles_associated": int(rows),
             "points": int(len(sel)),
@@ -254,11 +269,18 @@ class FuseFlow:
         }
         cloud = FusedCloud(
             p.cpu().numpy().astype(np.float32, copy=False),
-            col.round_().clamp_(0, 255).to(torch.uint8).cpu().numpy(),
+            col.to(torch.uint8).cpu().numpy(),
             conf.cpu().numpy().astype(np.float32, copy=False),
             views_np,
         )
         return voxel_mean(cloud, cfg.voxel)
+
+
+def flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
+    """Indices (int64) of the True entries of a 1-D bool mask; on CPU through numpy (SIMD, ~6x torch.nonzero)."""
+    if mask.device.type == "cpu":
+        return torch.from_numpy(np.flatnonzero(mask.numpy()))
+    return mask.nonzero().squeeze(1)
 
 
 class _StageClock:
@@ -312,16 +334,18 @@ def prepare(Dp, inside, rgb, fx, fy, cam_code, cfg: FuseConfig, t: int):
 def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
 
-    tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (r,) source tile per row; par (r, 18) per row:
+    tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (r,) source tile per row (N*tiles = padding row);
+    par (r, 18) per row:
     A (9) and b (3) source pixel -> target (pair_transforms), cz the target centre's depth in the source frame,
     target width and height, the tile's first pixel (u, v), 1 (0 = padding row); offset (r,) the target camera's
     first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
     Returns (r, ACC, t*t) per source pixel: counts = agree + FREE * free + HIGHER * (agreeing and owning: key
-    higher than the source's), w = C_j V_j (Eq. 15), w * z_obs, w^2, w * (r, g, b). z_obs is the depth along the
+    higher than the source's), w = C_j V_j (Eq. 15), w * z_obs, w * (r, g, b). z_obs is the depth along the
     source ray of j's observation: the point on j's ray through p at the depth d_j that j measured,
     P_j = c_j + rho (p - c_j), rho = d_j / z_j, so z_obs = rho d + (1 - rho) cz.
     """
     TT = t * t
+    tiles = tiles.clamp(max=tab.shape[1] // TT - 1)  # padding rows name the scratch row of acc: read a real tile
     d = tab[0].view(-1, TT)[tiles] * par[:, 17:18]  # (r, TT): contiguous rows
     u = par[:, 15:16] + luv[0]
     v = par[:, 16:17] + luv[1]
@@ -337,7 +361,7 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     higher = kj > tab[2].view(-1, TT)[tiles]
     counts = agree.to(torch.float32) + FREE * free.to(torch.float32) + HIGHER * higher.to(torch.float32)
     rgb = unpack_rgb(tab[3][idx]) * w
-    return torch.stack([counts, w, w * z_obs, w * w, rgb[0], rgb[1], rgb[2]], 1)
+    return torch.stack([counts, w, w * z_obs, rgb[0], rgb[1], rgb[2]], 1)
 
 
 def unpack_rgb(c: torch.Tensor) -> torch.Tensor:
@@ -355,30 +379,31 @@ def decode_counts(counts: torch.Tensor):
     return rest - free * FREE, free, higher
 
 
-def owners(tab, acc, drop_free: bool):
+def owners(tab, acc, touched, drop_free: bool):
     """(N*tiles, TT) 1.0 / 0.0: the gated pixels that emit a point - no agreeing view has a higher key, and
     (drop_free) no more neighbours see free space through it than agree with it. Float, not bool: inductor's
-    CPU code stores bool tensors ~20x slower than float ones."""
-    agree, free, higher = decode_counts(acc[:, 0])
+    CPU code stores bool tensors ~20x slower than float ones. touched (tiles,): 0 = acc holds no data there."""
+    agree, free, higher = decode_counts(torch.where(touched[:, None] > 0, acc[:, 0], 0.0))
     own = (tab[0].view(acc.shape[0], -1) > 0) & (higher < 0.5)
     return torch.where(own & (free <= agree) if drop_free else own, 1.0, 0.0)
 
 
-def finish(sel, tab, acc, tile_ray, shift: int):
+def finish(sel, tab, acc, touched, tile_ray, shift: int):
     """Fused attributes of the owner pixels `sel` (flat tile-major pixel indices, tiles of 2^shift pixels square),
     Eq. 15-16, in the owner's camera frame: depth z = (C_i d_i + sum_j w_j z_obs_j) / (C_i + sum_j w_j) on the
-    owner's ray; colour likewise; confidence = (C_i^2 + sum_j w_j^2) / (C_i + sum_j w_j), the C-weighted mean of
-    the views' C. tile_ray (tiles, 4): per tile the ray (x/z, y/z) of its first pixel and 1/fx, 1/fy.
-    Returns points (M,3), colours (M,3) float, confidence (M,), views (M,) = 1 + agreeing views.
+    owner's ray; colour likewise; confidence = (C_i + sum_j w_j) / (1 + agreeing views), the mean C of the views
+    that measured the point (w_j = C_j for an agreeing view). tile_ray (tiles, 4): per tile the ray (x/z, y/z) of its first pixel and 1/fx, 1/fy.
+    Returns points (M,3), colours (M,3) float (rounded), confidence (M,), views (M,) = 1 + agreeing views.
     """
     tile, loc = sel >> (2 * shift), sel & ((1 << 2 * shift) - 1)  # shifts: vectorized, unlike int64 division
-    a = [acc[tile, c, loc] for c in range(ACC)]
+    hit = touched[tile] > 0
+    a = [torch.where(hit, acc[tile, c, loc], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
     ci = torch.floor(tab[2][sel] * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
     wsum = ci + a[1]
     z = (ci * tab[0][sel] + a[2]) / wsum
     x = (tile_ray[tile, 0] + (loc & ((1 << shift) - 1)).to(torch.float32) * tile_ray[tile, 2]) * z
     y = (tile_ray[tile, 1] + (loc >> shift).to(torch.float32) * tile_ray[tile, 3]) * z
     rgb = unpack_rgb(tab[3][sel])
-    col = torch.stack([(rgb[c] * ci + a[4 + c]) / wsum for c in range(3)], 1)
-    conf = (ci * ci + a[3]) / wsum
-    return torch.stack([x, y, z], 1), col, conf, 1 + decode_counts(a[0])[0]
+    col = torch.stack([torch.floor((rgb[c] * ci + a[3 + c]) / wsum + 0.5).clamp(0.0, 255.0) for c in range(3)], 1)
+    views = 1 + decode_counts(a[0])[0]
+    return torch.stack([x, y, z], 1), col, wsum / views, views
