@@ -76,6 +76,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--skip-baselines", action="store_true")
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile variant (scaling then runs eager)")
+    ap.add_argument("--threads-list", default=f"1,{os.cpu_count()}", help="torch CPU threads of the compiled SPARK runs (one row each)")
+    ap.add_argument("--scaling-threads", type=int, default=1, help="torch CPU threads of the scaling table (1 = least noisy)")
+    ap.add_argument("--scaling-layout", choices=("ring", "arc", "both"), default="both", help="ring: N cameras spread around the ring; arc: N neighbouring cameras")
     ap.add_argument("--out", type=Path, default=REPO / "out/bench")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -95,11 +98,13 @@ def main(argv=None) -> dict:
 
     print(f"main comparison: {len(reader.cameras)} cameras {reader.cameras[0].width}x{reader.cameras[0].height}, {len(frames)} frames x {args.repeats} repeats, SPARK on {dev}")
     methods = {"spark": lambda f, p: fuser.fuse_frame(f, p)}
+    threads_list = [int(x) for x in args.threads_list.split(",") if x.strip()] if dev.type == "cpu" else [0]
     if not args.no_compile:
-        ccfg = SparkConfig().fuse
-        ccfg.device, ccfg.compile = args.device, "on"
-        cfuser = FuseFlow(ccfg, reader.cameras, args.device)
-        methods["spark-compiled"] = lambda f, p: cfuser.fuse_frame(f, p)
+        for nt in threads_list:
+            ccfg = SparkConfig().fuse
+            ccfg.device, ccfg.compile, ccfg.threads = args.device, "on", nt
+            cfuser = FuseFlow(ccfg, reader.cameras, args.device)
+            methods[f"spark-compiled-{nt}t" if dev.type == "cpu" else "spark-compiled"] = cfuser.fuse_frame
     if not args.skip_baselines:
         methods["open3d-naive"] = METHODS["open3d-naive"]
         methods["open3d-tsdf"] = METHODS["open3d-tsdf"]
@@ -107,7 +112,7 @@ def main(argv=None) -> dict:
     for name, fn in methods.items():
         s, pts = time_method(fn, frames, poses, args.repeats, sync if name.startswith("spark") else (lambda: None))
         table[name] = {"seconds_per_frame": s, "fps": 1.0 / s, "points_per_frame": pts}
-        print(f"  {name:13s} {1.0 / s:7.2f} FPS  ({s * 1e3:7.1f} ms/frame, {pts} points)", flush=True)
+        print(f"  {name:18s} {1.0 / s:7.2f} FPS  ({s * 1e3:7.1f} ms/frame, {pts} points)", flush=True)
     res["compute"] = table
     if "open3d-naive" in table:
         res["ratios"] = {}
@@ -120,7 +125,7 @@ def main(argv=None) -> dict:
     res["end_to_end"] = {}
     for name, comp in [("spark", False)] + ([] if args.no_compile else [("spark-compiled", True)]):
         ecfg = SparkConfig()
-        ecfg.fuse.device, ecfg.fuse.compile = args.device, "on" if comp else "off"
+        ecfg.fuse.device, ecfg.fuse.compile = args.device, "on" if comp else "off"  # fuse.threads: the default
         if comp:  # compile outside the timed run (FusePipeline builds its own FuseFlow: warm the kernel cache)
             FuseFlow(ecfg.fuse, reader.cameras, args.device).fuse_frame(frames[0], poses)
         with tempfile.TemporaryDirectory(dir=args.out) as tmp:
@@ -128,59 +133,65 @@ def main(argv=None) -> dict:
         res["end_to_end"][name] = {k: s[k] for k in ("frames", "compute_fps", "end_to_end_fps", "mean_points_per_frame", "write_seconds")}
         print(f"  {name} end to end ({s['frames']} frames, decode + fuse + PLY write): {s['end_to_end_fps']:.2f} FPS (compute {s['compute_fps']:.2f} FPS)")
 
-    # Scaling in cameras (Table VI style): evenly spread subsets of the big ring.
+    # Scaling in cameras (Table VI style), two ways of taking N cameras from the big ring:
+    #   ring: N cameras spread evenly (a sparser ring for small N: fewer, smaller overlaps per camera);
+    #   arc:  N neighbouring cameras (the rig's density stays the same: each camera overlaps alike).
     counts = [int(c) for c in args.cams_list.split(",") if c.strip()]
     big = ensure_rig(args.scaling_rig, max(counts), args.scaling_frames)
     full = RigReader(big)
     bframes = [full[i] for i in range(min(args.scaling_frames, len(full)))]
     total = len(full.cameras)
-    rows = []
     scfg = SparkConfig().fuse
-    scfg.device, scfg.compile = args.device, "off" if args.no_compile else "on"
+    scfg.device, scfg.compile, scfg.threads = args.device, "off" if args.no_compile else "on", args.scaling_threads
     res["scaling_compiled"] = not args.no_compile
-    for n in counts:
-        if n > total:
-            continue
-        sel = spread(n, total)
-        sub = RigReader(big, cams=[str(i) for i in sel]) if n < total else full
-        fr = [type(f)(f.index, f.timestamp, [f.cameras[i] for i in sel], [f.color[i] for i in sel], [f.depth[i] for i in sel]) for f in bframes]
-        ff = FuseFlow(scfg, sub.cameras, args.device)
-        s, pts = time_method(lambda f, p: ff.fuse_frame(f, p), fr, rig_poses(sub), args.repeats, sync)
-        st = ff.last_stats
-        rows.append({
-            "cameras": n, "fps": 1.0 / s, "ms_per_frame": s * 1e3, "ms_per_camera": s * 1e3 / n, "points_per_frame": pts,
-            "pairs": st.get("pairs"), "tiles_associated_per_camera": st.get("tiles_associated", 0) / n, "mean_views": st.get("mean_views"),
-        })
-        print(f"  {n:3d} cams: {1.0 / s:7.2f} FPS  {s * 1e3:8.1f} ms/frame  {s * 1e3 / n:6.1f} ms/camera  {pts} points"
-              f"  (mean views {st.get('mean_views', 0):.2f}, associated tiles/camera {st.get('tiles_associated', 0) / n:.0f})", flush=True)
-    res["scaling"] = rows
-    per = {r["cameras"]: r["ms_per_camera"] for r in rows}
-    if 4 in per and 32 in per:
-        res["per_camera_ratio_32_vs_4"] = per[32] / per[4]
-        print(f"  time per camera at 32 / at 4 cameras: {per[32] / per[4]:.2f}")
+    res["scaling"], res["per_camera_ratio_32_vs_4"] = {}, {}
+    for layout in ("ring", "arc") if args.scaling_layout == "both" else (args.scaling_layout,):
+        rows = []
+        for n in counts:
+            if n > total:
+                continue
+            sel = spread(n, total) if layout == "ring" else list(range(n))
+            sub = RigReader(big, cams=[str(i) for i in sel]) if n < total else full
+            fr = [type(f)(f.index, f.timestamp, [f.cameras[i] for i in sel], [f.color[i] for i in sel], [f.depth[i] for i in sel]) for f in bframes]
+            ff = FuseFlow(scfg, sub.cameras, args.device)
+            s, pts = time_method(ff.fuse_frame, fr, rig_poses(sub), args.repeats, sync)
+            st = ff.last_stats
+            rows.append({
+                "cameras": n, "fps": 1.0 / s, "ms_per_frame": s * 1e3, "ms_per_camera": s * 1e3 / n, "points_per_frame": pts,
+                "pairs": st.get("pairs"), "tiles_associated_per_camera": st.get("tiles_associated", 0) / n, "mean_views": st.get("mean_views"),
+            })
+            print(f"  {layout} {n:3d} cams: {1.0 / s:7.2f} FPS  {s * 1e3:8.1f} ms/frame  {s * 1e3 / n:6.1f} ms/camera  {pts} points"
+                  f"  (mean views {st.get('mean_views', 0):.2f}, associated tiles/camera {st.get('tiles_associated', 0) / n:.0f})", flush=True)
+        res["scaling"][layout] = rows
+        per = {r["cameras"]: r["ms_per_camera"] for r in rows}
+        if 4 in per and 32 in per:
+            res["per_camera_ratio_32_vs_4"][layout] = per[32] / per[4]
+            print(f"  {layout}: time per camera at 32 / at 4 cameras: {per[32] / per[4]:.2f}")
 
     (args.out / "fuse_bench.json").write_text(json.dumps(res, indent=1))
-    plot(rows, args.out / "fuse_scaling.png", str(dev))
+    plot(res["scaling"], args.out / "fuse_scaling.png", str(dev))
     print(markdown(res))
     return res
 
 
-def plot(rows, path: Path, device: str) -> None:
+def plot(layouts: dict, path: Path, device: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = [r["cameras"] for r in rows]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    ax[0].plot(n, [r["fps"] for r in rows], "o-")
+    for layout, rows in layouts.items():
+        n = [r["cameras"] for r in rows]
+        ax[0].plot(n, [r["fps"] for r in rows], "o-", label=layout)
+        ax[1].plot(n, [r["ms_per_camera"] for r in rows], "o-", label=layout)
+        for a in ax:
+            a.set_xticks(n, [str(x) for x in n])
     ax[0].set(xlabel="cameras (640x480)", ylabel="compute FPS", title=f"SPARK fuse FPS ({device})", xscale="log", yscale="log")
-    ax[0].set_xticks(n, [str(x) for x in n])
-    ax[1].plot(n, [r["ms_per_camera"] for r in rows], "o-")
     ax[1].set(xlabel="cameras (640x480)", ylabel="ms per camera", title="time per camera (flat = linear)", xscale="log", ylim=(0, None))
-    ax[1].set_xticks(n, [str(x) for x in n])
     for a in ax:
         a.grid(True, alpha=0.3)
+        a.legend(title="subset")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     print(f"plot: {path}")
@@ -190,12 +201,13 @@ def markdown(res: dict) -> str:
     lines = ["", "| method | FPS | ms/frame | points/frame |", "|---|---|---|---|"]
     for k, v in res["compute"].items():
         lines.append(f"| {k} | {v['fps']:.2f} | {v['seconds_per_frame'] * 1e3:.1f} | {v['points_per_frame']} |")
-    lines += ["", "| cameras | FPS | ms/frame | ms/camera | points/frame | mean views | assoc. tiles/camera |", "|---|---|---|---|---|---|---|"]
-    for r in res["scaling"]:
-        lines.append(
-            f"| {r['cameras']} | {r['fps']:.2f} | {r['ms_per_frame']:.1f} | {r['ms_per_camera']:.1f} | {r['points_per_frame']} "
-            f"| {r.get('mean_views') or 0:.2f} | {r.get('tiles_associated_per_camera') or 0:.0f} |"
-        )
+    for layout, rows in res["scaling"].items():
+        lines += ["", f"| {layout}: cameras | FPS | ms/frame | ms/camera | points/frame | mean views | assoc. tiles/camera |", "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            lines.append(
+                f"| {r['cameras']} | {r['fps']:.2f} | {r['ms_per_frame']:.1f} | {r['ms_per_camera']:.1f} | {r['points_per_frame']} "
+                f"| {r.get('mean_views') or 0:.2f} | {r.get('tiles_associated_per_camera') or 0:.0f} |"
+            )
     return "\n".join(lines)
 
 

@@ -73,7 +73,7 @@ class FuseConfig:
     chunk_tiles: int = 1024  # tiles per association batch (bounds memory at any camera count; ~1 MB per channel stays in cache)
     voxel: float = 0.0  # optional output voxel size in metres (0 = none)
     format: str = "ply"  # ply | npz
-    threads: int = 0  # torch CPU threads for fusion (0 = all cores but one, left to decoding and writing)
+    threads: int = 0  # torch CPU threads for fusion (0 = auto: all cores; inside `spark fuse` all but one, left to decoding and writing)
     compile: str = "auto"  # on | off | auto (= on for `spark fuse` runs of >= 20 frames): torch.compile the kernels, ~2x on CPU after 15-35 s
 
 
@@ -111,9 +111,12 @@ class CalibConfig:
     dense_samples: int = 1500  # source pixels per camera and frame for the dense term
     dense_frames: int = 2  # frames whose depth enters the offline dense term
     dense_dist_start: float = 0.15  # metres, association gate of the first outer round (coarse priors)
-    dense_dist_end: float = 0.01  # metres, gate of the last round (geometric schedule)
+    dense_dist_end: float = 0.02  # metres, gate of the last rounds (geometric schedule; 1 cm stopped start-dependent on real Kinect data)
     outer_iters: int = 5  # re-association rounds offline
     rig_outer_iters: int = 20  # rounds when starting from rig.yaml (several deg / cm off: the gate must shrink slowly)
+    converge_rounds: int = 15  # extra rounds at the last gate until no camera moves more than converge_rot_deg / converge_t
+    converge_rot_deg: float = 0.01  # degrees per round
+    converge_t: float = 0.0005  # metres per round
     rig_dense_samples: int = 2000  # dense_samples when starting from rig.yaml
     depth_sigma0: float = 0.0012  # metres, depth noise at <= 0.4 m: sigma(z) = s0 + s2 (z - 0.4)^2
     depth_sigma2: float = 0.0019  # 1/metres, quadratic growth of depth noise

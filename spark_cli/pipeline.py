@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 from typing import Callable, Iterator
@@ -63,6 +64,8 @@ class FusePipeline:
         if fuse_cfg.compile == "auto":  # compiling (15-35 s once) pays off from a few dozen frames on
             fuse_cfg = dataclasses.replace(fuse_cfg, compile="on" if len(self.reader) >= AUTO_COMPILE_FRAMES else "off")
         self.fuser = FuseFlow(fuse_cfg, self.reader.cameras, cfg.fuse.device)
+        if cfg.fuse.threads <= 0:  # a compute thread that fights the decoding / PLY threads for a core stalls every op
+            self.fuser.threads = max(1, (os.cpu_count() or 2) - 1)
         self.out_dir = None if out_dir is None else Path(out_dir)
 
     @property

@@ -83,10 +83,9 @@ class FuseFlow:
         self.cfg = cfg
         self.cameras = list(cameras)
         self.device = resolve_device(device if device not in (None, "auto") else cfg.device)
-        # CPU threads for the dense work: by default all cores but one, which stays free for the reader's
-        # image decoding and the PLY writer (on a 2-core machine: 1; two compute threads that fight the
-        # I/O threads for the cores make every op wait for the slower one).
-        self.threads = cfg.threads if cfg.threads > 0 else max(1, (os.cpu_count() or 2) - 1)
+        # CPU threads for the dense work (fuse.threads, 0 = all cores); FusePipeline leaves one core to decoding
+        # and writing.
+        self.threads = cfg.threads if cfg.threads > 0 else (os.cpu_count() or 1)
         if self.device.type == "cpu":
             tune_malloc()
         N = len(self.cameras)
@@ -137,18 +136,9 @@ class FuseFlow:
         self._kernels(self.compiled)
 
     def _kernels(self, compiled: bool) -> None:
-        """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once)."""
-        self._prepare, self._associate, self._owners, self._finish = prepare, associate, owners, finish
-        if compiled:
-            import torch._inductor.config as inductor_config
-
-            # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
-            # checks inductor adds to indirect loads only cost time.
-            inductor_config.assert_indirect_indexing = False
-            self._prepare = torch.compile(prepare, dynamic=False)
-            self._associate = torch.compile(associate, dynamic=False)
-            self._owners = torch.compile(owners, dynamic=False)
-            self._finish = torch.compile(finish)  # only the point count is dynamic (marked in _fuse)
+        """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once per process)."""
+        kernels = (prepare, associate, owners, finish)
+        self._prepare, self._associate, self._owners, self._finish = (compiled_kernel(k) for k in kernels) if compiled else kernels
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N, Hp+4, Wp+4) float32 (pad_depth) and colour (N, Hp, Wp, 3) uint8 on the device, padded."""
@@ -274,6 +264,23 @@ class FuseFlow:
             views_np,
         )
         return voxel_mean(cloud, cfg.voxel)
+
+
+_COMPILED: dict = {}
+
+
+def compiled_kernel(fn):
+    """torch.compile(fn), once per process: every FuseFlow (e.g. one per rig in `spark eval`) shares the traced
+    kernels instead of tracing them again. Shapes are static except finish's point count (marked in _fuse)."""
+    key = (fn.__name__, id(torch.compile))  # a replaced torch.compile (tests) gets its own entry
+    if key not in _COMPILED:
+        import torch._inductor.config as inductor_config
+
+        # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
+        # checks inductor adds to indirect loads only cost time.
+        inductor_config.assert_indirect_indexing = False
+        _COMPILED[key] = torch.compile(fn) if fn is finish else torch.compile(fn, dynamic=False)
+    return _COMPILED[key]
 
 
 def flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
