@@ -126,8 +126,9 @@ def main(argv=None) -> dict:
     for name, comp in [("spark", False)] + ([] if args.no_compile else [("spark-compiled", True)]):
         ecfg = SparkConfig()
         ecfg.fuse.device, ecfg.fuse.compile = args.device, "on" if comp else "off"  # fuse.threads: the default
-        if comp:  # compile outside the timed run (FusePipeline builds its own FuseFlow: warm the kernel cache)
-            FuseFlow(ecfg.fuse, reader.cameras, args.device).fuse_frame(frames[0], poses)
+        if comp:  # compile outside the timed run: a first pipeline over 2 frames (same threads, same kernels)
+            with tempfile.TemporaryDirectory(dir=args.out) as tmp:
+                FusePipeline(rig, ecfg, frames=slice(0, 2), out_dir=tmp).run(progress=False)
         with tempfile.TemporaryDirectory(dir=args.out) as tmp:
             s = FusePipeline(rig, ecfg, frames=slice(0, len(reader)), out_dir=tmp).run(progress=False)
         res["end_to_end"][name] = {k: s[k] for k in ("frames", "compute_fps", "end_to_end_fps", "mean_points_per_frame", "write_seconds")}

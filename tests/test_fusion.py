@@ -7,11 +7,13 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from fusion_synth import camera, frame_of, gt_distance, plane_depth, synth_rig, two_cameras_on_wall  # noqa: F401
+from fusion_synth import F, H, W, camera, frame_of, gt_distance, plane_depth, synth_rig, two_cameras_on_wall  # noqa: F401
 from spark_cli.baselines import METHODS
 from spark_cli.config import FuseConfig
+from spark_cli.errors import SparkError
 from spark_cli.fusion.fuseflow import FuseFlow
 from spark_cli.geometry import se3
+from spark_cli.rig.format import CameraSpec, Intrinsics
 from spark_cli.rig.groundtruth import GroundTruth
 from spark_cli.rig.reader import RigReader
 from spark_cli.synth.noise import apply_noise
@@ -101,6 +103,33 @@ def test_frames_are_fused_statelessly(synth_rig):
     fuser.fuse_frame(f1, p1)
     again = fuser.fuse_frame(f0, p0)
     assert np.array_equal(first.points, again.points) and np.array_equal(first.views, again.views)
+
+
+def test_tile_must_be_a_power_of_two():
+    with pytest.raises(SparkError, match="power of two"):
+        FuseFlow(FuseConfig(tile=12), [camera("a", np.eye(4))], "cpu")
+
+
+def test_cameras_of_different_sizes_fuse_on_the_surface():
+    """A frontal 160x120 camera and a 30-degree 80x60 one on a wall: points on the wall, the shared patch once (the
+    frontal camera has the higher C there, so it owns it), both views agreeing there."""
+    poses = np.stack([se3.look_at(np.array([1.5, 0.0, 1.0]), np.array([0.0, 0.0, 1.0])), two_cameras_on_wall(60.0, 1.5)[1]])
+    a = camera("a", poses[0])
+    b = CameraSpec("b", W // 2, H // 2, Intrinsics(F / 2, F / 2, W / 4 - 0.5, H / 4 - 0.5), poses[1])
+    n = np.array([1.0, 0.0, 0.0])
+    depths = [plane_depth(poses[0], n, 0.0, a.intrinsics.K), plane_depth(poses[1], n, 0.0, b.intrinsics.K, (H // 2, W // 2))]
+    fused = FuseFlow(FuseConfig(), [a, b], "cpu").fuse_frame(frame_of([a, b], depths), poses)
+    # Exact depths; what is left is the nearest-pixel look-up in the coarse camera (2.3 cm pixels at a 30-degree
+    # slant: up to 6.6 mm in its depth, weighted about one half), well below Kinect noise at 1.5 m.
+    assert np.median(np.abs(fused.points[:, 0])) < 2e-3 and np.abs(fused.points[:, 0]).max() < 5e-3
+    raw_a = METHODS["raw"](frame_of([a], depths[:1]), poses[:1]).points
+
+    def region(p):
+        return (np.abs(p[:, 1]) < 0.25) & (np.abs(p[:, 2] - 1.0) < 0.2)
+
+    na, nf = region(raw_a).sum(), region(fused.points).sum()
+    assert na > 500 and 0.8 * na <= nf <= 1.2 * na, (na, nf)
+    assert (fused.views[region(fused.points)] == 2).mean() > 0.9
 
 
 def test_single_camera_is_the_gated_cloud():

@@ -5,7 +5,7 @@ import torch
 
 from fusion_synth import F, H, W, plane_depth
 from spark_cli.config import FuseConfig
-from spark_cli.fusion.visibility import classify, tolerance, visibility
+from spark_cli.fusion.visibility import classify, tile_index, tolerance, visibility
 from spark_cli.geometry import se3
 
 CFG = FuseConfig()
@@ -61,3 +61,11 @@ def test_tolerance_grows_with_depth_and_classify():
     z = torch.tensor([1.0 + 0.5 * float(tol[0]), 4.0 - 2.0 * float(tol[1])])
     vis, agree, free = classify(z, d, tol, torch.ones(2, dtype=torch.bool))
     assert agree.tolist() == [True, False] and free.tolist() == [False, True] and vis.all()
+
+
+def test_tile_index_is_tile_major():
+    """16-px tiles, 3 per image row: (u, v) = (17, 2) is tile 1, local row 2, column 1 -> 256 + 2 * 16 + 1."""
+    u = torch.tensor([17.0, 0.0, 47.0, 5.0])
+    v = torch.tensor([2.0, 16.0, 31.0, 3.0])
+    ok = torch.tensor([True, True, True, False])
+    assert tile_index(u, v, ok, 16, 3).tolist() == [256 + 2 * 16 + 1, 3 * 256, 5 * 256 + 15 * 16 + 15, 0]
