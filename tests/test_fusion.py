@@ -105,6 +105,21 @@ def test_frames_are_fused_statelessly(synth_rig):
     assert np.array_equal(first.points, again.points) and np.array_equal(first.views, again.views)
 
 
+def test_colours_are_averaged_with_the_confidence_weights():
+    """Noise-free wall, both cameras at 15 degrees (equal C): a shared point's colour is the mean of the two views'
+    colours, a point only one camera sees keeps that camera's colour exactly."""
+    poses = two_cameras_on_wall(30.0, 1.5)
+    cams = [camera("a", poses[0]), camera("b", poses[1])]
+    depths = [plane_depth(T, np.array([1.0, 0.0, 0.0]), 0.0, c.intrinsics.K) for T, c in zip(poses, cams)]
+    colors = [np.full((H, W, 3), rgb, np.uint8) for rgb in ((200, 10, 0), (0, 30, 100))]
+    fused = FuseFlow(FuseConfig(), cams, "cpu").fuse_frame(frame_of(cams, depths, colors), poses)
+    two = fused.views == 2
+    assert two.mean() > 0.3
+    assert np.abs(fused.colors[two].astype(float) - [100, 20, 50]).max() <= 2
+    one = fused.colors[~two]
+    assert ((one == [200, 10, 0]).all(1) | (one == [0, 30, 100]).all(1)).all()
+
+
 def test_tile_must_be_a_power_of_two():
     with pytest.raises(SparkError, match="power of two"):
         FuseFlow(FuseConfig(tile=12), [camera("a", np.eye(4))], "cpu")

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 import warnings
 
@@ -153,14 +154,16 @@ class FuseFlow:
             for i, d in enumerate(frame.depth):  # per camera, not per pixel
                 h, w = d.shape
                 Dp[i, : h + 4, : w + 4] = pad_depth(torch.from_numpy(d.astype(np.float32, copy=False)).to(dev)[None])[0]
-        rgb = torch.zeros((N, Hp, Wp, 3), dtype=torch.uint8, device=dev)
+        # Colour as RGB0 bytes read as one int32 per pixel: r + 256 g + 65536 b on a little-endian host, packed
+        # by a byte copy instead of per-pixel arithmetic on interleaved bytes (a scalar loop when compiled).
+        rgb0 = torch.zeros((N, Hp, Wp, 4), dtype=torch.uint8, device=dev)
         if frame.color is not None and all(c is not None for c in frame.color):
-            if self.same_size and (Hp, Wp) == (H, W) and all(c.shape[:2] == (H, W) for c in frame.color):
-                rgb = torch.from_numpy(np.stack(frame.color)).to(dev)
-            else:
-                for i, c in enumerate(frame.color):
-                    rgb[i, : c.shape[0], : c.shape[1]] = torch.from_numpy(c).to(dev)
-        return Dp, rgb
+            for i, c in enumerate(frame.color):  # per camera, not per pixel
+                rgb0[i, : c.shape[0], : c.shape[1], :3] = torch.from_numpy(np.ascontiguousarray(c)).to(dev)
+        if sys.byteorder == "little":
+            return Dp, rgb0.view(torch.int32)[..., 0]
+        c = rgb0.to(torch.int32)
+        return Dp, c[..., 0] + 256 * c[..., 1] + 65536 * c[..., 2]
 
     def fuse_frame(self, frame, poses: np.ndarray) -> FusedCloud:
         """Fuse one Frame with camera-to-world poses (N,4,4) into a FusedCloud (world frame)."""
@@ -319,10 +322,10 @@ def pair_transforms(Tw: torch.Tensor, K: torch.Tensor, Kinv: torch.Tensor, pairs
 
 
 def prepare(Dp, inside, rgb, fx, fy, cam_code, cfg: FuseConfig, t: int):
-    """Per-pixel work before the association, for depth Dp (N,Hp+4,Wp+4) m (pad_depth) and colour rgb (N,Hp,Wp,3):
-    confidence and gate (Eq. 10, 14) and the planar tables (4, N*Hp*Wp) of gated depth (0 = no point),
-    association tolerance, ownership key ceil(C * KEY_Q) * KEY_CAM + camera code and RGB packed as
-    r * 65536 + g * 256 + b (exact in float32: < 2^24), tile-major: a source tile is one contiguous block, and
+    """Per-pixel work before the association, for depth Dp (N,Hp+4,Wp+4) m (pad_depth) and colour rgb (N,Hp,Wp)
+    int32 packed as r + 256 g + 65536 b: confidence and gate (Eq. 10, 14) and the planar tables (4, N*Hp*Wp) of
+    gated depth (0 = no point), association tolerance, ownership key ceil(C * KEY_Q) * KEY_CAM + camera code and
+    the packed colour (exact in float32: < 2^24), tile-major: a source tile is one contiguous block, and
     the pixels a tile projects to in another camera lie in a few blocks there (the look-ups stay in cache)."""
     G, sigma, slope, bad = depth_statistics_padded(Dp, fx, fy, cfg)
     C = confidence_from_stats(G, sigma, bad, cfg)
@@ -333,8 +336,7 @@ def prepare(Dp, inside, rgb, fx, fy, cam_code, cfg: FuseConfig, t: int):
     if cfg.max_depth > 0:
         keep = keep & (D <= cfg.max_depth)
     key = torch.where(keep, torch.ceil(C * KEY_Q) * KEY_CAM + cam_code, 0.0)  # ceil: a kept C stays > tau
-    c = rgb.to(torch.float32)
-    col = c[..., 0] * 65536.0 + c[..., 1] * 256.0 + c[..., 2]
+    col = rgb.to(torch.float32)
     return torch.stack([to_tiles(x, t) for x in (torch.where(keep, D, 0.0), tolerance(D, slope, cfg), key, col)])
 
 
@@ -372,10 +374,10 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
 
 
 def unpack_rgb(c: torch.Tensor) -> torch.Tensor:
-    """(3, ...) float r, g, b from colours packed as r * 65536 + g * 256 + b."""
-    r = torch.floor(c * (1.0 / 65536.0))
-    g = torch.floor((c - r * 65536.0) * (1.0 / 256.0))
-    return torch.stack([r, g, c - r * 65536.0 - g * 256.0])
+    """(3, ...) float r, g, b from colours packed as r + 256 g + 65536 b."""
+    b = torch.floor(c * (1.0 / 65536.0))
+    g = torch.floor((c - b * 65536.0) * (1.0 / 256.0))
+    return torch.stack([c - b * 65536.0 - g * 256.0, g, b])
 
 
 def decode_counts(counts: torch.Tensor):
