@@ -73,7 +73,7 @@ class FuseConfig:
     chunk_tiles: int = 1024  # tiles per association batch (bounds memory at any camera count; ~1 MB per channel stays in cache)
     voxel: float = 0.0  # optional output voxel size in metres (0 = none)
     format: str = "ply"  # ply | npz
-    threads: int = 0  # torch CPU threads for fusion (0 = auto: all cores; inside `spark fuse` all but one, left to decoding and writing)
+    threads: int = 0  # torch CPU threads for fusion (0 = auto: the cores free now, by load average; `spark fuse` leaves one to decoding and writing)
     compile: str = "auto"  # on | off | auto (= on for `spark fuse` runs of >= 20 frames): torch.compile the kernels, ~2x on CPU after 15-35 s
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 from typing import Callable, Iterator
@@ -19,7 +18,7 @@ from tqdm import tqdm
 from spark_cli.config import SparkConfig, config_to_dict
 from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
-from spark_cli.fusion.fuseflow import FuseFlow
+from spark_cli.fusion.fuseflow import FuseFlow, auto_threads
 from spark_cli.io.atomic import atomic_file
 from spark_cli.io.extrinsics import load_extrinsics
 from spark_cli.io.ply import write_npz, write_ply
@@ -64,8 +63,8 @@ class FusePipeline:
         if fuse_cfg.compile == "auto":  # compiling (15-35 s once) pays off from a few dozen frames on
             fuse_cfg = dataclasses.replace(fuse_cfg, compile="on" if len(self.reader) >= AUTO_COMPILE_FRAMES else "off")
         self.fuser = FuseFlow(fuse_cfg, self.reader.cameras, cfg.fuse.device)
-        if cfg.fuse.threads <= 0:  # a compute thread that fights the decoding / PLY threads for a core stalls every op
-            self.fuser.threads = max(1, (os.cpu_count() or 2) - 1)
+        if cfg.fuse.threads <= 0:  # leave a core to decoding and the PLY writer: a contested core stalls every op
+            self.fuser.threads = auto_threads(reserve=1)
         self.out_dir = None if out_dir is None else Path(out_dir)
 
     @property

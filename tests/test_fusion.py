@@ -120,6 +120,17 @@ def test_colours_are_averaged_with_the_confidence_weights():
     assert ((one == [200, 10, 0]).all(1) | (one == [0, 30, 100]).all(1)).all()
 
 
+def test_auto_threads_leave_busy_cores_alone(monkeypatch):
+    from spark_cli.fusion import fuseflow
+
+    monkeypatch.setattr(fuseflow.os, "cpu_count", lambda: 8)
+    monkeypatch.setattr(fuseflow.os, "getloadavg", lambda: (2.6, 0.0, 0.0))
+    assert fuseflow.auto_threads() == 5 and fuseflow.auto_threads(reserve=1) == 4  # 8 cores - 3 busy (- 1)
+    monkeypatch.setattr(fuseflow.os, "getloadavg", lambda: (10.0, 0.0, 0.0))
+    assert fuseflow.auto_threads() == 1
+    assert FuseFlow(FuseConfig(threads=3), [camera("a", np.eye(4))], "cpu").threads == 3
+
+
 def test_tile_must_be_a_power_of_two():
     with pytest.raises(SparkError, match="power of two"):
         FuseFlow(FuseConfig(tile=12), [camera("a", np.eye(4))], "cpu")

@@ -84,9 +84,7 @@ class FuseFlow:
         self.cfg = cfg
         self.cameras = list(cameras)
         self.device = resolve_device(device if device not in (None, "auto") else cfg.device)
-        # CPU threads for the dense work (fuse.threads, 0 = all cores); FusePipeline leaves one core to decoding
-        # and writing.
-        self.threads = cfg.threads if cfg.threads > 0 else (os.cpu_count() or 1)
+        self.threads = cfg.threads if cfg.threads > 0 else auto_threads()
         if self.device.type == "cpu":
             tune_malloc()
         N = len(self.cameras)
@@ -267,6 +265,18 @@ class FuseFlow:
             views_np,
         )
         return voxel_mean(cloud, cfg.voxel)
+
+
+def auto_threads(reserve: int = 0) -> int:
+    """fuse.threads = 0: the cores that are free now (cores - `reserve` - the 1-minute load average, at least 1).
+    A torch parallel region waits for its slowest thread: with a core taken by another process, 2 threads on this
+    2-core machine ran a frame 8x (compiled) to 7x (eager) slower than 1 thread; on an idle machine 2x faster."""
+    cores = os.cpu_count() or 1
+    try:
+        busy = int(os.getloadavg()[0] + 0.5)
+    except OSError:
+        busy = 0
+    return max(1, cores - reserve - busy)
 
 
 _COMPILED: dict = {}
