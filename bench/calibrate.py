@@ -17,17 +17,19 @@ Timings are wall-clock on this machine (shared with other jobs while measured: n
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from spark_cli.calib.agreement import pair_icp, surface_gap  # noqa: E402
 from spark_cli.calib.runner import calibrate  # noqa: E402
 from spark_cli.config import CalibConfig, SynthConfig  # noqa: E402
 from spark_cli.geometry import se3  # noqa: E402
@@ -89,32 +91,6 @@ def jitter(ex, cams=None) -> tuple[float, float]:
     return float(r.mean()), float(1000 * d.mean())
 
 
-def surface_gap(root: Path, poses: np.ndarray, ids: list[str], voxel: float = 0.01, near: float = 0.05) -> float:
-    """Median distance (mm) from each camera's voxelized points to every other camera's, over overlapping points (< near)."""
-    reader = RigReader(root, color=False)
-    fr = reader[0]
-    col = [reader.rig.ids.index(c) for c in ids]
-    clouds = []
-    for k, T in zip(col, poses):
-        d, K = fr.depth[k][::2, ::2], fr.cameras[k].intrinsics.K.copy()
-        K[:2] /= 2
-        v, u = np.nonzero(d > 0)
-        z = d[v, u]
-        p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
-        p = se3.apply(T, p)
-        _, keep = np.unique(np.floor(p / voxel).astype(np.int64), axis=0, return_index=True)
-        clouds.append(p[keep])
-    trees = [cKDTree(c) for c in clouds]
-    gaps = []
-    for i in range(len(clouds)):
-        for j in range(len(clouds)):
-            if i != j:
-                dist, _ = trees[j].query(clouds[i], distance_upper_bound=near)
-                gaps.append(dist[np.isfinite(dist)])
-    g = np.concatenate(gaps)
-    return float(1000 * np.median(g)) if len(g) else float("nan")
-
-
 def real_rig(work: Path, fmt: str, src: Path, name: str) -> Path | None:
     from spark_cli.rig.importers import import_recording
 
@@ -161,6 +137,124 @@ def sparse_rows(work: Path, rows: list, res: dict) -> None:
             print(rows[-1], flush=True)
 
 
+def load() -> str:
+    """1-minute load average (the machine is shared: timings are only comparable at similar load)."""
+    return f"{os.getloadavg()[0]:.2f}"
+
+
+def online_rows(work: Path, rows: list, res: dict) -> None:
+    """Online refinement at 8 x VGA: the steady-state per-frame cost (median), accuracy at the last frame, jitter,
+    and a bump (cam03 3 deg / 8 cm at frame 5): detection, frames until back under the target, re-init cost."""
+    for scene in ("structured", "complex", "dynamic"):
+        root = synth(work, f"{scene}8", scene=scene, cams=8, frames=8, width=640, height=480, noise="kinect", seed=1)
+        l0 = load()
+        ex, s = run(root, CalibConfig(prior="features"), online=True)
+        t = ex.report["timing"]
+        r, d = errors(ex, root)
+        jr, jt = jitter(ex)
+        res.setdefault("online", {})[scene] = {"rot_deg": r, "trans_mm": d, "jitter_deg": jr, "jitter_mm": jt, "timing": t, "load": [l0, load()]}
+        rows.append(f"| {scene} 8 x VGA | online, last frame | {r:.3f} | {d:.2f} | jitter {jr:.4f} deg / {jt:.3f} mm | "
+                    f"{t['online_median_ms']:.0f} ms median ({t['online_ms_per_frame']:.0f} mean) | load {l0}-{load()} |")
+        print(rows[-1], flush=True)
+        if scene == "structured":
+            # The same with depth decoded between the steps instead of by background threads: the step's own cost
+            # (on 2 shared cores the decoding threads otherwise compete with the step for the same CPU).
+            l0 = load()
+            ex, s = run(root, CalibConfig(prior="features", online_prefetch=0), online=True)
+            t = ex.report["timing"]
+            res["online"]["structured, decode between steps"] = {"timing": t, "load": [l0, load()]}
+            rows.append(f"| {scene} 8 x VGA | online, depth decoded between steps | | | | {t['online_median_ms']:.0f} ms median "
+                        f"({t['online_ms_per_frame']:.0f} mean) | load {l0}-{load()} |")
+            print(rows[-1], flush=True)
+    root = synth(work, "bump8", scene="structured", cams=8, frames=14, width=640, height=480, noise="kinect", seed=2, bump="3@5:3deg,8cm")
+    l0 = load()
+    ex, s = run(root, CalibConfig(prior="features"), online=True)
+    moved = [(e["camera"], e["frame"]) for e in ex.report["events"] if e["event"] == "moved"]
+    gt = GroundTruth(root).poses(ex.cam_ids)
+    under = []
+    for k, t in enumerate(ex.frames):
+        rr, dd = se3.pose_error(se3.relative_to(ex.series[k], 0)[3], se3.relative_to(gt[t], 0)[3])
+        under.append(bool(rr <= 0.1 and dd <= 0.005))
+    back = next((t - 5 for k, t in enumerate(ex.frames) if t >= 5 and all(under[k:])), None)
+    others = [k for k in range(1, 8) if k != 3]
+    jr, jt = jitter(ex, others)
+    tm = ex.report["timing"]
+    res.setdefault("online", {})["bump"] = {"moved": moved, "frames_to_target": back, "timing": tm, "jitter_others": [jr, jt]}
+    rows.append(f"| bump cam03 3deg/8cm @5, 8 x VGA | detected {moved} | under 0.1 deg / 5 mm from {back} frames after on | "
+                f"jitter of the others {jr:.4f} deg / {jt:.3f} mm | {tm['online_median_ms']:.0f} ms median, re-init frame "
+                f"{tm.get('online_reinit_ms', float('nan')):.0f} ms | load {l0}-{load()} |")
+    print(rows[-1], flush=True)
+
+
+def real_rows(work: Path, rows: list, res: dict) -> None:
+    """Virtual rigs from the shared recordings: our poses against the data set's reference poses (not truth).
+
+    Per camera: the difference to the reference (relative to cam00), the same after refining from the reference
+    poses instead of from nothing (start-independence), and for every overlapping pair with it an independent
+    point-to-plane ICP (Open3D, 1 cm voxels) started from the *reference* relative pose: how far it moves and
+    how far from our relative pose it ends. Plus the median cross-view surface gap with either pose set."""
+    for fmt, src, name, prior in (("redwood", SHARED / "livingroom1-part", "livingroom6", "features"),
+                                  ("7scenes", SHARED / "7scenes-part", "7scenes6", "geometric")):
+        root = real_rig(work, fmt, src, name)
+        if root is None:
+            continue
+        l0 = load()
+        ex, s = run(root, CalibConfig(prior=prior))
+        fr = RigReader(root, color=False)[0]
+        ids = [c.id for c in fr.cameras]
+        cams = [ids.index(c) for c in ex.cam_ids]
+        P = se3.relative_to(ex.poses, 0)
+        G = se3.relative_to(GroundTruth(root).poses(ex.cam_ids)[0], 0)
+        # Refinement started from the reference poses (rig.yaml = reference), with the same method.
+        exr, _ = run(perturbed_copy(root, 0.0, 0.0), CalibConfig(prior="rig"))
+        R = se3.relative_to(exr.poses, 0)
+        rr, dd = se3.pose_error(P, G)
+        sr, sd = se3.pose_error(P, R)
+        ours, ref = surface_gap(fr, P, cams), surface_gap(fr, G, cams)
+        pair_T = {}
+        icp = {}  # camera -> list of (partner, ICP move from reference (deg, mm), ICP end vs ours (deg, mm))
+        for a_ in range(len(cams)):
+            for b_ in range(a_ + 1, len(cams)):
+                Tref = np.linalg.inv(G[a_]) @ G[b_]
+                T, fit = pair_icp(fr, cams[a_], cams[b_], Tref)
+                if fit < 0.15:  # too little overlap for a pairwise ICP to mean anything
+                    continue
+                pair_T[(a_, b_)] = T
+                mv, eo = se3.pose_error(T, Tref), se3.pose_error(T, np.linalg.inv(P[a_]) @ P[b_])
+                for k, other in ((a_, b_), (b_, a_)):
+                    icp.setdefault(k, []).append((other, mv[0], 1000 * mv[1], eo[0], 1000 * eo[1]))
+        # Do the pairwise ICP results fit together? Loop error of every triangle of overlapping pairs: rigid poses
+        # can only be as consistent as the depth itself is.
+        loops = []
+        for a_, b_, c_ in itertools.combinations(range(len(cams)), 3):
+            if (a_, b_) in pair_T and (b_, c_) in pair_T and (a_, c_) in pair_T:
+                e = se3.pose_error(pair_T[(a_, b_)] @ pair_T[(b_, c_)] @ np.linalg.inv(pair_T[(a_, c_)]), np.eye(4))
+                loops.append((e[0], 1000 * e[1]))
+        loops = np.array(loops).reshape(-1, 2)
+        per = []
+        for k in range(1, len(cams)):
+            v = icp.get(k, [])
+            per.append({"camera": ex.cam_ids[k], "vs_ref": [float(rr[k]), float(1000 * dd[k])], "from_ref_start": [float(sr[k]), float(1000 * sd[k])],
+                        "icp_from_ref_moves_max": [max((x[1] for x in v), default=0.0), max((x[2] for x in v), default=0.0)],
+                        "icp_from_ref_end_vs_ours_max": [max((x[3] for x in v), default=0.0), max((x[4] for x in v), default=0.0)],
+                        "pairs": len(v)})
+        res["real"][name] = {"prior": prior, "seconds": s, "failed": ex.report["failed"], "gap_ours_mm": ours, "gap_ref_mm": ref,
+                             "gap_from_ref_start_mm": surface_gap(fr, R, cams), "cameras": per, "load": [l0, load()],
+                             "icp_loop_error": {"triangles": len(loops), "median": np.median(loops, 0).tolist() if len(loops) else None,
+                                                "max": loops.max(0).tolist() if len(loops) else None}}
+        rows.append(f"| {name} ({prior}) | vs reference poses: max {rr.max():.2f} deg / {1000 * dd.max():.1f} mm, mean {rr[1:].mean():.2f} / "
+                    f"{1000 * dd[1:].mean():.1f} | surface gap ours {ours:.2f} mm, reference {ref:.2f} mm | | {s:.1f} |")
+        print(rows[-1], flush=True)
+        if len(loops):
+            print(f"|   pairwise ICP loop error over {len(loops)} triangles: median {np.median(loops[:, 0]):.2f} deg / {np.median(loops[:, 1]):.1f} mm, "
+                  f"max {loops[:, 0].max():.2f} / {loops[:, 1].max():.1f} |", flush=True)
+        for c in per:
+            print(f"|   {c['camera']} | vs reference {c['vs_ref'][0]:.2f} deg / {c['vs_ref'][1]:.1f} mm | refined from the reference: "
+                  f"{c['from_ref_start'][0]:.2f} / {c['from_ref_start'][1]:.1f} from ours | ICP from the reference ({c['pairs']} pairs) moves up to "
+                  f"{c['icp_from_ref_moves_max'][0]:.2f} / {c['icp_from_ref_moves_max'][1]:.1f}, ends within {c['icp_from_ref_end_vs_ours_max'][0]:.2f} / "
+                  f"{c['icp_from_ref_end_vs_ours_max'][1]:.1f} of ours |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, required=True)
@@ -168,10 +262,24 @@ def main() -> None:
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--sparse-only", action="store_true", help="only the 4-camera (symmetric room) and 8-camera 320x240 rows")
+    ap.add_argument("--online-only", action="store_true", help="only the 8 x VGA online rows (per-frame cost, jitter, bump)")
+    ap.add_argument("--real-only", action="store_true", help="only the virtual rigs from ../shared/data, with per-camera evidence")
     a = ap.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
     res: dict = {"synthetic": {}, "real": {}}
     rows = []
+    if a.real_only:
+        real_rows(a.work, rows, res)
+        if a.json:
+            a.json.write_text(json.dumps(res, indent=1, default=float))
+        return
+    if a.online_only:
+        online_rows(a.work, rows, res)
+        print("\n| rig | run | rot err deg | trans err mm | jitter | online per frame | load |\n|---|---|---|---|---|---|---|")
+        print("\n".join(rows))
+        if a.json:
+            a.json.write_text(json.dumps(res, indent=1, default=float))
+        return
     sparse_rows(a.work, rows, res)
     if a.sparse_only:
         print("\n| rig | run | per camera at the last frame (deg/mm), failed | moved | seconds | online |\n|---|---|---|---|---|---|")
@@ -215,19 +323,7 @@ def main() -> None:
     rows.append(f"| bump cam03 3deg/8cm @5 | detected {[(e['camera'], e['frame']) for e in moved]} | under 0.1 deg / 5 mm after {back} frames | | {s:.1f} |")
     print(rows[-1], flush=True)
     if not a.skip_real:
-        for fmt, src, name, prior in (("redwood", SHARED / "livingroom1-part", "livingroom6", "features"), ("7scenes", SHARED / "7scenes-part", "7scenes6", "geometric")):
-            root = real_rig(a.work, fmt, src, name)
-            if root is None:
-                continue
-            ex, s = run(root, CalibConfig(prior=prior))
-            gt = GroundTruth(root).poses(ex.cam_ids)[0]
-            rr, dd = se3.pose_error(se3.relative_to(ex.poses, 0), se3.relative_to(gt, 0))
-            ours = surface_gap(root, se3.relative_to(ex.poses, 0), ex.cam_ids)
-            ref = surface_gap(root, se3.relative_to(gt, 0), ex.cam_ids)
-            res["real"][name] = {"rot_deg_max": float(rr.max()), "trans_mm_max": float(1000 * dd.max()), "gap_ours_mm": ours, "gap_ref_mm": ref,
-                                 "seconds": s, "failed": ex.report["failed"]}
-            rows.append(f"| {name} ({prior}) | vs reference poses: max {rr.max():.2f} deg / {1000 * dd.max():.1f} mm | surface gap ours {ours:.2f} mm, reference {ref:.2f} mm | | {s:.1f} |")
-            print(rows[-1], flush=True)
+        real_rows(a.work, rows, res)
     print("\n| rig | run | rot err deg | trans err mm | seconds | online |\n|---|---|---|---|---|---|")
     print("\n".join(rows))
     if a.json:

@@ -73,9 +73,12 @@ calib:
   dense_samples: 1500
   dense_frames: 2
   dense_dist_start: 0.15
-  dense_dist_end: 0.01
+  dense_dist_end: 0.02
   outer_iters: 5
   rig_outer_iters: 20
+  converge_rounds: 15
+  converge_rot_deg: 0.01
+  converge_t: 0.0005
   rig_dense_samples: 2000
   depth_sigma0: 0.0012
   depth_sigma2: 0.0019

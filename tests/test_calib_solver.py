@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from spark_cli.calib.dense import Associations
 from spark_cli.calib.posegraph import Edge, spanning_tree
@@ -93,3 +94,57 @@ def test_solver_recovers_poses_and_methods_agree(method):
     sol = solve(pb, 50, method)
     r, t = se3.pose_error(sol.T, G)
     assert r.max() < 1e-5 and t.max() < 1e-6, (r, t)
+
+
+def test_normal_equations_equal_the_sparse_jacobian_products():
+    """The LM forms J^T W J and J^T W r straight from the residual blocks (grouped by camera pair, unsorted
+    input included); they must equal the products of the sparse Jacobian least_squares gets, Huber weights W."""
+    from spark_cli.calib.solver import _huber, _normal_eqs
+
+    rng = np.random.default_rng(4)
+    G = np.stack([np.eye(4), random_pose(rng), random_pose(rng)])
+    start = np.stack([G[0]] + [g @ random_pose(rng, 0.02, 0.02) for g in G[1:]])  # some residuals beyond Huber's k
+    pb = _problem(rng, G)
+    pb.T0 = start
+    pb.prior, pb.prior_sqrt_info = G, np.tile(np.eye(6) * 5, (3, 1, 1))
+    pb.temp, pb.temp_sqrt_info, pb.mu = G, np.tile(np.eye(6) * 2, (3, 1, 1)), 0.5
+    x = rng.normal(0, 1e-3, 12)
+    r, J = residuals(pb, x)
+    cost, w = _huber(r, pb.robust_k)
+    assert 0 < (w < 1).sum() < len(w)  # both branches of the robust loss are exercised
+    J = J.toarray()
+    c2, g, H, H_geo, m = _normal_eqs(pb, x)
+    assert m == len(r) and c2 == pytest.approx(cost, rel=1e-12)
+    np.testing.assert_allclose(H, J.T @ (w[:, None] * J), rtol=1e-10, atol=1e-8 * np.abs(H).max())
+    np.testing.assert_allclose(g, J.T @ (w * r), rtol=1e-10, atol=1e-8 * np.abs(g).max())
+    geo = slice(0, len(r) - 24)  # the last rows: L_net and L_temp, 6 each for the two free cameras
+    np.testing.assert_allclose(H_geo, J[geo].T @ (w[geo, None] * J[geo]), rtol=1e-10, atol=1e-8 * np.abs(H_geo).max())
+
+
+def test_dense_points_and_normals_on_a_tilted_plane():
+    """Depth of a tilted plane with a step: the patch-mean points stay on the plane, the normals (taken only at
+    looked-up pixels) are the plane's, facing the camera; pixels whose patch meets the step or the border are
+    not used; two cameras seeing the plane associate with zero point-to-plane residual."""
+    from spark_cli.calib import dense
+
+    H, W = 60, 80
+    K = np.array([[70.0, 0, 39.5], [0, 70, 29.5], [0, 0, 1]])
+    nrm = np.array([0.2, -0.3, -1.0]) / np.linalg.norm([0.2, -0.3, -1.0])
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    depth = (2.0 / -(rays @ nrm)).astype(np.float32)  # n . X = -2 m
+    depth[:, 60:] += 0.5  # a step: occlusion boundary at column 60
+    views = dense.prepare([depth, depth], np.stack([K, K]), 200, np.random.default_rng(0))
+    valid = views.valid.reshape(2, H, W)[0].numpy()
+    # Patches touching the step's flagged columns (59, 60) are those of columns 56-63.
+    assert not valid[:3].any() and not valid[:, :3].any() and not valid[:, 56:64].any()
+    assert valid[10:50, 10:56].all() and valid[10:50, 64:77].all()
+    flat = torch.nonzero(views.valid).squeeze(1)[:500]
+    P, N = views.pts[flat].double().numpy(), views.normals(flat).double().numpy()
+    left = (flat.numpy() % W) < 53  # 53-55: the normal's stencil reaches the step (see dense._smoothed)
+    np.testing.assert_allclose(P[left] @ nrm, -2.0, atol=2e-5)
+    np.testing.assert_allclose(N[left], np.broadcast_to(nrm, N[left].shape), atol=1e-4)
+    # Camera 1 = camera 0 (same depth): every association is exact.
+    a = dense.associate(views, np.stack([np.eye(4), np.eye(4)]), [(0, 1), (1, 0)], 0.02, 0.0012, 0.0019)
+    assert len(a) > 300
+    np.testing.assert_allclose(((a.p - a.q) * a.n).sum(1), 0.0, atol=1e-6)

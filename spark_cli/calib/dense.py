@@ -110,7 +110,10 @@ def _smoothed(D: torch.Tensor, K: torch.Tensor, r: int, max_edge: float) -> tupl
     Bx = _box(torch.stack([valid_d.to(D.dtype), x, y, D, (jump >= max_edge * D).to(D.dtype)], 1), k, r)
     cnt = Bx[:, 0]
     ok = valid_d & (cnt > 0.9) & (Bx[:, 4] < 0.5 / (k * k))
-    # Room for the normal's stencil (r pixels each way) inside the image.
+    # Room for the normal's stencil (r pixels each way) inside the image. The stencil's patches themselves may
+    # reach over a depth edge within 2r of it (tilted normals there; the association's normal-agreement test
+    # and the robust loss take care of those): requiring them edge-free too removed so much of the overlap of
+    # sparse rigs and real Kinect depth that the 4-camera ring failed and 7-Scenes ended 2.7 deg off.
     valid = torch.zeros_like(ok)
     valid[:, r:-r, r:-r] = ok[:, r:-r, r:-r]
     S = (Bx[:, 1:4] / cnt.clamp(min=1e-6)[:, None]).permute(0, 2, 3, 1).contiguous()

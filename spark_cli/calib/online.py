@@ -108,7 +108,8 @@ class OnlineCalibrator:
         edges: list[Edge] = []
         if self.use_features:
             frame = self.with_color(frame)
-            edges, _ = feature_edges([m for m in feature_matches([frame], cams, cfg) if k in (m.i, m.j)], cfg)
+            pairs = [(k, p) for p in partners]  # only the moved camera's pairs are matched (as before: k first)
+            edges, _ = feature_edges(feature_matches([frame], cams, cfg, pairs), cfg)
         if not edges:
             edges = geometric_edges(frame, cams, [(min(k, p), max(k, p)) for p in partners], cfg, photo=self.use_features)
         if not edges:

@@ -45,12 +45,12 @@ def _pairs(n: int, cams: list[int]) -> list[tuple[int, int]]:
     return [(i, j) for a, i in enumerate(cams) for j in cams[a + 1 :]]
 
 
-def feature_matches(frames: list[Frame], cams: list[int], cfg: CalibConfig) -> list[PairMatches]:
-    """Pooled keypoint matches of every camera pair over the given frames (same-frame matches only)."""
+def feature_matches(frames: list[Frame], cams: list[int], cfg: CalibConfig, pairs: list[tuple[int, int]] | None = None) -> list[PairMatches]:
+    """Pooled keypoint matches of every camera pair (or of `pairs`) over the given frames (same-frame matches only)."""
     pooled: dict[tuple[int, int], list[PairMatches]] = {}
     for fr in frames:
         kps = {c: detect(fr.color[c], fr.depth[c], fr.cameras[c].intrinsics.K, cfg.feature, cfg.max_features) for c in cams}
-        for i, j in _pairs(len(fr.cameras), cams):
+        for i, j in (_pairs(len(fr.cameras), cams) if pairs is None else pairs):
             pooled.setdefault((i, j), []).append(match_pair(kps[i], kps[j], i, j, cfg.ratio))
     return [concat(v) for v in pooled.values()]
 

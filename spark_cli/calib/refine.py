@@ -11,6 +11,7 @@ from spark_cli.calib import dense
 from spark_cli.calib.features import PairMatches
 from spark_cli.calib.solver import Matches, Problem, information, solve, sqrt_info
 from spark_cli.config import CalibConfig
+from spark_cli.geometry import se3
 from spark_cli.rig.reader import Frame
 
 
@@ -136,22 +137,28 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
         keep = [m for m in matches if m.i in cams and m.j in cams]
         return Matches.from_pairs(keep) if (keep and cfg.sparse_weight > 0) else None
 
-    def run_rounds(cams, gates):
+    def run_rounds(cams, gates, converge=0):
+        """Association + solve per gate, then up to `converge` more rounds at the last gate until no camera moves
+        more than converge_rot_deg / converge_t in a round (re-association is ICP-like: a fixed number of
+        rounds stops early in a shallow valley, and where it stops depends on the start)."""
         nonlocal T
         free = [k for k in cams if k != ref]
         sol = None
-        for gate in gates:
+        for r, gate in enumerate(list(gates) + [gates[-1]] * converge):
             assoc = associate_all(views, T, ordered_pairs(cams), gate, cfg)
             pb = Problem(T, free, K, matches_of(cams), assoc, prior_poses, L_prior, lam=lam, sigma_px=cfg.sigma_px / max(cfg.sparse_weight, 1e-9),
                          robust_k=cfg.robust_k)
             if variant == "prior":
                 break
             sol = solve(pb, cfg.max_nfev, cfg.solver)
+            rot, tr = se3.pose_error(sol.T[free], T[free]) if free else (np.zeros(1), np.zeros(1))
             T = sol.T
+            if r >= len(gates) - 1 and rot.max() < cfg.converge_rot_deg and tr.max() < cfg.converge_t:
+                break
         return sol
 
     cams = list(active)
-    sol = run_rounds(cams, gate_schedule(cfg.dense_dist_start, cfg.dense_dist_end, cfg.outer_iters))
+    sol = run_rounds(cams, gate_schedule(cfg.dense_dist_start, cfg.dense_dist_end, cfg.outer_iters), cfg.converge_rounds)
     # Failure checks at the final pose, with the final gate; failed cameras leave and the rest is solved again.
     for _ in range(2):
         free = [k for k in cams if k != ref]
@@ -172,7 +179,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
         failed.update(bad)
         cams = [k for k in cams if k not in bad]
         if variant != "prior":
-            sol = run_rounds(cams, [cfg.dense_dist_end])
+            sol = run_rounds(cams, [cfg.dense_dist_end], cfg.converge_rounds)
     free = [k for k in cams if k != ref]
     assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
     H = information(Problem(T, free, K, matches_of(cams), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
