@@ -25,14 +25,17 @@ def _virtual_rig(fmt, src, out):
     return RigReader(out, color=False)[0], ref
 
 
-def test_livingroom_features_poses_are_what_the_depth_says(livingroom, tmp_path):
-    out = tmp_path / "lr"
-    fr, G = _virtual_rig("redwood", livingroom, out)
-    ex = calibrate(RigReader(out), CalibConfig(prior="features"), progress=False)
+def _calibrated(fmt, src, out, cfg):
+    """The virtual rig's frame and reference poses, our poses (relative to camera 0), and both surface gaps."""
+    fr, G = _virtual_rig(fmt, src, out)
+    ex = calibrate(RigReader(out), cfg, progress=False)
     assert not ex.report["failed"] and len(ex.cam_ids) == 6
     P = se3.relative_to(ex.poses, 0)
-    cams = list(range(6))
-    ours, ref = surface_gap(fr, P, cams), surface_gap(fr, G, cams)
+    return fr, G, P, surface_gap(fr, P, list(range(6))), surface_gap(fr, G, list(range(6)))
+
+
+def test_livingroom_features_poses_are_what_the_depth_says(livingroom, tmp_path):
+    fr, G, P, ours, ref = _calibrated("redwood", livingroom, tmp_path / "lr", CalibConfig(prior="features"))
     assert ours < ref - 0.5, (ours, ref)  # measured 4.10 vs 5.10 mm
     rr, dd = se3.pose_error(P, G)
     # Measured: mean 0.39 deg / 10.7 mm; cam05 0.67 deg / 21.9 mm (the 0.5 deg / 2 cm target holds for cam01-04).
@@ -50,13 +53,8 @@ def test_livingroom_features_poses_are_what_the_depth_says(livingroom, tmp_path)
 
 def test_sevenscenes_geometric_agrees_better_and_does_not_depend_on_the_start(sevenscenes, tmp_path):
     out = tmp_path / "7s"
-    fr, G = _virtual_rig("7scenes", sevenscenes, out)
     # One RANSAC restart: this room has no look-alike solution (3 restarts gave the identical poses, 6 s slower).
-    ex = calibrate(RigReader(out), CalibConfig(prior="geometric", geo_hypotheses=1), progress=False)
-    assert not ex.report["failed"] and len(ex.cam_ids) == 6
-    P = se3.relative_to(ex.poses, 0)
-    cams = list(range(6))
-    ours, ref = surface_gap(fr, P, cams), surface_gap(fr, G, cams)
+    fr, G, P, ours, ref = _calibrated("7scenes", sevenscenes, out, CalibConfig(prior="geometric", geo_hypotheses=1))
     assert ours < ref - 1.0, (ours, ref)  # measured 11.46 vs 13.27 mm
     rr, dd = se3.pose_error(P, G)
     # Measured: rotation <= 2.07 deg (target 3); translation mean 56 mm, cam04 106 mm (target 8 cm not met there:
