@@ -9,9 +9,8 @@ Per frame, for N cameras at once:
   4. association + visibility (visibility.py, Eq. 11-12): every point of camera i is projected into each
      neighbour j and compared with j's measured depth: agree (same surface: V_j = 1), occluded (V_j = 0) or
      free space (j looks through the point: evidence against it);
-  5. fusion (Eq. 15-16): a point's depth and colour are the C*V-weighted mean of its own and its agreeing
-     observations; j's observation is the point on j's ray through p at j's measured depth, and its depth
-     along the owner's ray is averaged (the fused point stays on the owner's pixel ray: no lateral blur).
+  5. fusion (Eq. 15-16): a point's position and colour are the C*V-weighted mean of its own and its agreeing
+     observations; j's observation is the point on j's ray through p at j's measured depth.
      Each surface point is emitted once, by its owner: the view with the highest C among the agreeing ones
      (ties broken by camera index) - all other views that agree defer to it. A point that more neighbours see
      as free space than agree with it is dropped (flying pixels, misaligned layers; cfg.free_space).
@@ -42,7 +41,7 @@ KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = round(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 
 
-ACC = 6  # accumulated channels per source pixel: counts, w, w z_obs, w r, w g, w b (see associate)
+ACC = 9  # accumulated channels per source pixel: counts, w, w rho, w (1 - rho) c_j (3), w r, w g, w b (associate)
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
 
@@ -320,15 +319,15 @@ class _StageClock:
 
 def pair_transforms(Tw: torch.Tensor, K: torch.Tensor, Kinv: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
     """(P, 13) per directed pair [i, j]: A (9, row-major) and b (3) with K_j [R|t]_j<-i (d K_i^-1 [u v 1]) = d A [u v 1]
-    + b, i.e. source pixel (u, v) at depth d -> pixel-homogeneous coordinates in j; then cz = depth of j's centre
-    in i's frame."""
+    + b, i.e. source pixel (u, v) at depth d -> pixel-homogeneous coordinates in j; then c (3) = j's centre in
+    i's frame."""
     Ri, ti = Tw[pairs[:, 0], :3, :3], Tw[pairs[:, 0], :3, 3]
     Rj, tj = Tw[pairs[:, 1], :3, :3], Tw[pairs[:, 1], :3, 3]
     M = K[pairs[:, 1]] @ Rj.transpose(1, 2)
     A = M @ Ri @ Kinv[pairs[:, 0]]
     b = (M @ (ti - tj)[:, :, None])[:, :, 0]
-    cz = (Ri.transpose(1, 2) @ (tj - ti)[:, :, None])[:, 2]
-    return torch.cat([A.reshape(-1, 9), b, cz], 1)
+    c = (Ri.transpose(1, 2) @ (tj - ti)[:, :, None])[:, :, 0]
+    return torch.cat([A.reshape(-1, 9), b, c], 1)
 
 
 def prepare(Dp, inside, rgb, fx, fy, cam_code, cfg: FuseConfig, t: int):
@@ -354,33 +353,34 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
 
     tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (r,) source tile per row (N*tiles = padding row);
-    par (r, 18) per row:
-    A (9) and b (3) source pixel -> target (pair_transforms), cz the target centre's depth in the source frame,
+    par (r, 20) per row:
+    A (9) and b (3) source pixel -> target and c (3) the target's centre in the source frame (pair_transforms),
     target width and height, the tile's first pixel (u, v), 1 (0 = padding row); offset (r,) the target camera's
     first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
     Returns (r, ACC, t*t) per source pixel: counts = agree + FREE * free + HIGHER * (agreeing and owning: key
-    higher than the source's), w = C_j V_j (Eq. 15), w * z_obs, w * (r, g, b). z_obs is the depth along the
-    source ray of j's observation: the point on j's ray through p at the depth d_j that j measured,
-    P_j = c_j + rho (p - c_j), rho = d_j / z_j, so z_obs = rho d + (1 - rho) cz.
+    higher than the source's), w = C_j V_j (Eq. 15), w rho, w (1 - rho) c_j, w * (r, g, b): j's observation is
+    the point on j's ray through p at the depth d_j that j measured, P_j = c_j + rho (p - c_j) = rho p +
+    (1 - rho) c_j with rho = d_j / z_j, so that sum_j w_j P_j = p sum w rho + sum w (1 - rho) c_j.
     """
     TT = t * t
     tiles = tiles.clamp(max=tab.shape[1] // TT - 1)  # padding rows name the scratch row of acc: read a real tile
-    d = tab[0].view(-1, TT)[tiles] * par[:, 17:18]  # (r, TT): contiguous rows
-    u = par[:, 15:16] + luv[0]
-    v = par[:, 16:17] + luv[1]
+    d = tab[0].view(-1, TT)[tiles] * par[:, 19:20]  # (r, TT): contiguous rows
+    u = par[:, 17:18] + luv[0]
+    v = par[:, 18:19] + luv[1]
     x, y, z = (d * (par[:, 3 * c : 3 * c + 1] * u + par[:, 3 * c + 1 : 3 * c + 2] * v + par[:, 3 * c + 2 : 3 * c + 3]) + par[:, 9 + c : 10 + c] for c in range(3))
-    uj, vj, ok = project_pixels(x, y, z, par[:, 13:14], par[:, 14:15], d > 0)
+    uj, vj, ok = project_pixels(x, y, z, par[:, 15:16], par[:, 16:17], d > 0)
     idx = tile_index(uj, vj, ok, t, tiles_x) + offset[:, None]  # target pixels
     dj = tab[0][idx]
     _, agree, free = classify(z, dj, tab[1][idx], ok)
     kj = tab[2][idx] * agree
     w = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j
     rho = dj / torch.where(ok, z, 1.0)  # dj = 0 where not ok
-    z_obs = rho * d + (1.0 - rho) * par[:, 12:13]
+    wr = w * rho
+    sc = w - wr
     higher = kj > tab[2].view(-1, TT)[tiles]
     counts = agree.to(torch.float32) + FREE * free.to(torch.float32) + HIGHER * higher.to(torch.float32)
     rgb = unpack_rgb(tab[3][idx]) * w
-    return torch.stack([counts, w, w * z_obs, rgb[0], rgb[1], rgb[2]], 1)
+    return torch.stack([counts, w, wr, sc * par[:, 12:13], sc * par[:, 13:14], sc * par[:, 14:15], rgb[0], rgb[1], rgb[2]], 1)
 
 
 def unpack_rgb(c: torch.Tensor) -> torch.Tensor:
@@ -409,8 +409,7 @@ def owners(tab, acc, touched, drop_free: bool):
 
 def finish(sel, tab, acc, touched, tile_ray, shift: int):
     """Fused attributes of the owner pixels `sel` (flat tile-major pixel indices, tiles of 2^shift pixels square),
-    Eq. 15-16, in the owner's camera frame: depth z = (C_i d_i + sum_j w_j z_obs_j) / (C_i + sum_j w_j) on the
-    owner's ray; colour likewise; confidence = (C_i + sum_j w_j) / (1 + agreeing views), the mean C of the views
+    Eq. 15-16, in the owner's camera frame: P = (C_i p + sum_j w_j P_j) / (C_i + sum_j w_j); colour likewise; confidence = (C_i + sum_j w_j) / (1 + agreeing views), the mean C of the views
     that measured the point (w_j = C_j for an agreeing view). tile_ray (tiles, 4): per tile the ray (x/z, y/z) of its first pixel and 1/fx, 1/fy.
     Returns points (M,3), colours (M,3) float (rounded), confidence (M,), views (M,) = 1 + agreeing views.
     """
@@ -419,10 +418,11 @@ def finish(sel, tab, acc, touched, tile_ray, shift: int):
     a = [torch.where(hit, acc[tile, c, loc], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
     ci = torch.floor(tab[2][sel] * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
     wsum = ci + a[1]
-    z = (ci * tab[0][sel] + a[2]) / wsum
-    x = (tile_ray[tile, 0] + (loc & ((1 << shift) - 1)).to(torch.float32) * tile_ray[tile, 2]) * z
-    y = (tile_ray[tile, 1] + (loc >> shift).to(torch.float32) * tile_ray[tile, 3]) * z
+    z = tab[0][sel]
+    p = [(tile_ray[tile, 0] + (loc & ((1 << shift) - 1)).to(torch.float32) * tile_ray[tile, 2]) * z,
+         (tile_ray[tile, 1] + (loc >> shift).to(torch.float32) * tile_ray[tile, 3]) * z, z]  # fmt: skip
+    k = (ci + a[2]) / wsum
     rgb = unpack_rgb(tab[3][sel])
-    col = torch.stack([torch.floor((rgb[c] * ci + a[3 + c]) / wsum + 0.5).clamp(0.0, 255.0) for c in range(3)], 1)
+    col = torch.stack([torch.floor((rgb[c] * ci + a[6 + c]) / wsum + 0.5).clamp(0.0, 255.0) for c in range(3)], 1)
     views = 1 + decode_counts(a[0])[0]
-    return torch.stack([x, y, z], 1), col, wsum / views, views
+    return torch.stack([p[c] * k + a[3 + c] / wsum for c in range(3)], 1), col, wsum / views, views
