@@ -189,6 +189,13 @@ def test_compiled_kernels_match_eager():
         pytest.skip(f"torch.compile unavailable: {type(e).__name__}")
     assert len(a) == len(b) and np.array_equal(a.views, b.views)
     assert np.abs(a.points - b.points).max() < 1e-5 and np.abs(a.confidence - b.confidence).max() < 1e-5
+    # Frames with no point and with a single one (sizes torch.compile would specialize on) still fuse.
+    fuser = FuseFlow(FuseConfig(compile="on"), cams, "cpu")
+    empty = np.zeros((H, W), np.float32)
+    assert len(fuser.fuse_frame(frame_of(cams, [empty, empty]), poses)) == 0
+    blob = empty.copy()
+    blob[50:53, 50:53] = 2.0  # 3x3 valid pixels: only the centre has a full valid neighbourhood
+    assert len(fuser.fuse_frame(frame_of(cams, [blob, empty]), poses)) == 1 and fuser.compiled
 
 
 def test_compile_failure_falls_back_to_eager(monkeypatch):

@@ -38,9 +38,7 @@ from spark_cli.fusion.visibility import classify, project_pixels, tile_index, to
 from spark_cli.rig.format import CameraSpec
 
 KEY_Q = 2**14  # confidence quantization of the ownership key
-KEY_CAM = 256  # key = round(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
-
-
+KEY_CAM = 256  # key = ceil(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 ACC = 9  # accumulated channels per source pixel: counts, w, w rho, w (1 - rho) c_j (3), w r, w g, w b (associate)
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
@@ -118,12 +116,14 @@ class FuseFlow:
         vc = (torch.arange(self.ty, device=dev, dtype=torch.float32) * t + t // 2).repeat_interleave(self.tx)
         uc = (torch.arange(self.tx, device=dev, dtype=torch.float32) * t + t // 2).repeat(self.ty)
         self.rays_s = self.Kinv @ torch.stack([uc, vc, torch.ones_like(uc)])
-        # Every tile's first pixel (u, v) and camera; pixel offsets (u, v) inside a tile, (2, t*t).
+        # Every tile's first pixel (u, v), the ray (x/z, y/z) through it and 1/fx, 1/fy (finish); pixel offsets
+        # (u, v) inside a tile, (2, t*t).
         tid = torch.arange(self.tiles, device=dev)
         org = torch.stack([tid % self.tx, tid // self.tx], 1).to(torch.float32) * t
         self.tile_org = org.repeat(N, 1)
         f = intr.repeat_interleave(self.tiles, 0)  # (N*tiles, 4) fx fy cx cy
-        self.tile_ray = torch.stack([(self.tile_org[:, 0] - f[:, 2]) / f[:, 0], (self.tile_org[:, 1] - f[:, 3]) / f[:, 1], 1 / f[:, 0], 1 / f[:, 1]], 1)
+        u0, v0 = self.tile_org[:, 0], self.tile_org[:, 1]
+        self.tile_ray = torch.stack([(u0 - f[:, 2]) / f[:, 0], (v0 - f[:, 3]) / f[:, 1], 1 / f[:, 0], 1 / f[:, 1]], 1)
         lt = torch.arange(self.TT, device=dev)
         self.luv = torch.stack([lt % t, lt // t]).to(torch.float32)
         self.cam_code = (KEY_CAM - 1 - torch.arange(N, device=dev, dtype=torch.float32)).view(N, 1, 1)
@@ -139,7 +139,8 @@ class FuseFlow:
         self._prepare, self._associate, self._owners, self._finish = (compiled_kernel(k) for k in kernels) if compiled else kernels
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
-        """Depth (N, Hp+4, Wp+4) float32 (pad_depth) and colour (N, Hp, Wp, 3) uint8 on the device, padded."""
+        """Depth (N, Hp+4, Wp+4) float32 (pad_depth) and colour (N, Hp, Wp) int32 (r + 256 g + 65536 b) on the
+        device, padded."""
         N, H, W, Hp, Wp, dev = self.N, self.H, self.W, self.Hp, self.Wp, self.device
         if len(frame.depth) != N:
             raise SparkError(f"frame {frame.index} has {len(frame.depth)} cameras, FuseFlow was built for {N}")
@@ -227,7 +228,7 @@ class FuseFlow:
     def _fuse(self, Dp: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
         cfg, dev, N, t, TT, tiles = self.cfg, self.device, self.N, self.t, self.TT, self.tiles
         clock = _StageClock(dev, self.profile)
-        # 1-2. Confidence and gate (Eq. 10, 14) -> the tile-major pixel table.
+        # 1-2. Confidence and gate (Eq. 10, 14) -> the tile-major pixel tables.
         tab = self._prepare(Dp, self.inside, rgb, self.fx, self.fy, self.cam_code, cfg, t)
         clock("confidence")
         # 3. Neighbour graph and co-visible tiles.
@@ -242,9 +243,12 @@ class FuseFlow:
         acc = acc[: N * tiles]  # without the scratch row
         own = self._owners(tab, acc, touched, cfg.free_space == "drop")
         sel = flat_nonzero(own.reshape(-1) > 0)
-        if self.compiled:
+        fin = self._finish
+        if self.compiled and len(sel) > 1:
             torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count, the rest static
-        p, col, conf, views = self._finish(sel, tab, acc, touched, self.tile_ray, t.bit_length() - 1)
+        elif self.compiled:
+            fin = finish  # 0 or 1 points: sizes torch.compile would specialize on
+        p, col, conf, views = fin(sel, tab, acc, touched, self.tile_ray, t.bit_length() - 1)
         # Camera -> world: points are camera-major (tiles are), one small matmul per camera.
         counts = torch.bucketize(torch.arange(1, N + 1, device=dev) * (tiles * TT), sel).diff(prepend=sel.new_zeros(1)).tolist()
         p = torch.cat([q @ Tw[i, :3, :3].T + Tw[i, :3, 3] for i, q in enumerate(torch.split(p, counts))]) if len(p) else p
