@@ -33,7 +33,7 @@ from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.confidence import confidence_from_stats, depth_statistics_padded, pad_depth
 from spark_cli.fusion.device import resolve_device, synchronize, tune_malloc
-from spark_cli.fusion.overlap import neighbor_pairs, overlap_matrix, pair_tiles, sample_covisibility
+from spark_cli.fusion.overlap import all_pairs, neighbor_pairs, overlap_matrix, pair_covisibility, pair_tiles
 from spark_cli.fusion.visibility import classify, project_pixels, tile_index, tolerance
 from spark_cli.rig.format import CameraSpec
 
@@ -116,9 +116,13 @@ class FuseFlow:
         vc = (torch.arange(self.ty, device=dev, dtype=torch.float32) * t + t // 2).repeat_interleave(self.tx)
         uc = (torch.arange(self.tx, device=dev, dtype=torch.float32) * t + t // 2).repeat(self.ty)
         self.rays_s = self.Kinv @ torch.stack([uc, vc, torch.ones_like(uc)])
+        # The overlap estimate's samples: every s-th tile row and column, ~100 or more per camera (VGA: s = 3).
+        tid = torch.arange(self.tiles, device=dev)
+        s = max(1, int(math.sqrt(self.tiles / 100)))
+        self.coarse = (((tid // self.tx) % s == 0) & ((tid % self.tx) % s == 0)).nonzero().squeeze(1)
+        self.all_pairs = all_pairs(N, dev)
         # Every tile's first pixel (u, v), the ray (x/z, y/z) through it and 1/fx, 1/fy (finish); pixel offsets
         # (u, v) inside a tile, (2, t*t).
-        tid = torch.arange(self.tiles, device=dev)
         org = torch.stack([tid % self.tx, tid // self.tx], 1).to(torch.float32) * t
         self.tile_org = org.repeat(N, 1)
         f = intr.repeat_interleave(self.tiles, 0)  # (N*tiles, 4) fx fy cx cy
@@ -200,7 +204,7 @@ class FuseFlow:
         touched = torch.zeros(N * tiles, device=dev)
         if not len(pairs):
             return acc, touched, 0
-        tm = pair_tiles(agree_s, free_s, pairs, (self.ty, self.tx)).view(len(pairs), tiles)
+        tm = pair_tiles(agree_s, free_s, (self.ty, self.tx)).view(len(pairs), tiles)
         tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
         pidx, tloc = tm.nonzero(as_tuple=True)
         src_tile = pairs[pidx, 0] * tiles + tloc
@@ -233,8 +237,11 @@ class FuseFlow:
         clock("confidence")
         # 3. Neighbour graph and co-visible tiles.
         depth_s = tab[0].view(N, tiles, TT)[:, :, self.centre]
-        agree_s, free_s = sample_covisibility(depth_s, self.rays_s, self.K, Tw, tab, self.sizes, t, self.tx)
-        pairs = neighbor_pairs(overlap_matrix(agree_s, depth_s), cfg.neighbors, cfg.min_overlap)
+        graph = (self.K, Tw, tab, self.sizes, t, self.tx)
+        c = self.coarse
+        agree_c, _ = pair_covisibility(depth_s[:, c], self.rays_s[:, :, c], *graph, self.all_pairs)
+        pairs = neighbor_pairs(overlap_matrix(agree_c, self.all_pairs, depth_s[:, c]), cfg.neighbors, cfg.min_overlap)
+        agree_s, free_s = pair_covisibility(depth_s, self.rays_s, *graph, pairs)
         clock("tiles+graph")
         # 4. Association of the co-visible tiles of every pair (Eq. 11-12, 15), accumulated per source pixel.
         acc, touched, rows = self._associate_pairs(tab, Tw, pairs, agree_s, free_s)
