@@ -80,6 +80,12 @@ def confidence_from_stats(G: torch.Tensor, sigma: torch.Tensor, bad: torch.Tenso
     return torch.where(bad, 0.0, c)
 
 
+def confidence_padded(Dp: torch.Tensor, fx: torch.Tensor, fy: torch.Tensor, cfg: FuseConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """C (N,H,W) in [0,1] and the depth slope (m per pixel) of the image inside Dp (pad_depth); fx, fy (N,1,1)."""
+    G, sigma, slope, bad = depth_statistics_padded(Dp, fx, fy, cfg)
+    return confidence_from_stats(G, sigma, bad, cfg), slope
+
+
 def measurement_confidence(depth: torch.Tensor, K: torch.Tensor, cfg: FuseConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """C (N,H,W) in [0,1] and the depth slope (N,H,W, m per pixel) for depth (N,H,W) m and K (N,3,3)."""
     G, sigma, slope, bad = depth_statistics(depth, K[:, 0, 0], K[:, 1, 1], cfg)

@@ -31,7 +31,7 @@ import torch
 from spark_cli.config import FuseConfig
 from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
-from spark_cli.fusion.confidence import confidence_from_stats, depth_statistics_padded, pad_depth
+from spark_cli.fusion.confidence import confidence_padded, gate, pad_depth
 from spark_cli.fusion.device import resolve_device, synchronize, tune_malloc
 from spark_cli.fusion.overlap import all_pairs, neighbor_pairs, overlap_matrix, pair_covisibility, pair_tiles
 from spark_cli.fusion.visibility import classify, project_pixels, tile_index, tolerance
@@ -329,9 +329,9 @@ class _StageClock:
 
 
 def pair_transforms(Tw: torch.Tensor, K: torch.Tensor, Kinv: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
-    """(P, 13) per directed pair [i, j]: A (9, row-major) and b (3) with K_j [R|t]_j<-i (d K_i^-1 [u v 1]) = d A [u v 1]
-    + b, i.e. source pixel (u, v) at depth d -> pixel-homogeneous coordinates in j; then c (3) = j's centre in
-    i's frame."""
+    """(P, 15) per directed pair [i, j]: A (9, row-major) and b (3) with K_j [R|t]_j<-i (d K_i^-1 [u v 1]) =
+    d A [u v 1] + b, i.e. source pixel (u, v) at depth d -> pixel-homogeneous coordinates in j; then c (3) = j's
+    centre in i's frame."""
     Ri, ti = Tw[pairs[:, 0], :3, :3], Tw[pairs[:, 0], :3, 3]
     Rj, tj = Tw[pairs[:, 1], :3, :3], Tw[pairs[:, 1], :3, 3]
     M = K[pairs[:, 1]] @ Rj.transpose(1, 2)
@@ -347,10 +347,9 @@ def prepare(Dp, inside, rgb, fx, fy, cam_code, cfg: FuseConfig, t: int):
     gated depth (0 = no point), association tolerance, ownership key ceil(C * KEY_Q) * KEY_CAM + camera code and
     the packed colour (exact in float32: < 2^24), tile-major: a source tile is one contiguous block, and
     the pixels a tile projects to in another camera lie in a few blocks there (the look-ups stay in cache)."""
-    G, sigma, slope, bad = depth_statistics_padded(Dp, fx, fy, cfg)
-    C = confidence_from_stats(G, sigma, bad, cfg)
+    C, slope = confidence_padded(Dp, fx, fy, cfg)
     D = Dp[:, 2:-2, 2:-2]
-    keep = C > cfg.tau  # Eq. 14
+    keep = gate(C, cfg)  # Eq. 14
     if inside is not None:
         keep = keep & inside
     if cfg.max_depth > 0:
@@ -420,8 +419,10 @@ def owners(tab, acc, touched, drop_free: bool):
 
 def finish(sel, tab, acc, touched, tile_ray, shift: int):
     """Fused attributes of the owner pixels `sel` (flat tile-major pixel indices, tiles of 2^shift pixels square),
-    Eq. 15-16, in the owner's camera frame: P = (C_i p + sum_j w_j P_j) / (C_i + sum_j w_j); colour likewise; confidence = (C_i + sum_j w_j) / (1 + agreeing views), the mean C of the views
-    that measured the point (w_j = C_j for an agreeing view). tile_ray (tiles, 4): per tile the ray (x/z, y/z) of its first pixel and 1/fx, 1/fy.
+    Eq. 15-16, in the owner's camera frame: P = (C_i p + sum_j w_j P_j) / (C_i + sum_j w_j); colour likewise;
+    confidence = (C_i + sum_j w_j) / (1 + agreeing views), the mean C of the views that measured the point
+    (w_j = C_j for an agreeing view). tile_ray (tiles, 4): per tile the ray (x/z, y/z) of its first pixel and
+    1/fx, 1/fy.
     Returns points (M,3), colours (M,3) float (rounded), confidence (M,), views (M,) = 1 + agreeing views.
     """
     tile, loc = sel >> (2 * shift), sel & ((1 << 2 * shift) - 1)  # shifts: vectorized, unlike int64 division
