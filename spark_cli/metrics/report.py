@@ -32,6 +32,17 @@ MAIN_COLUMNS = [
     ("fps_end_to_end", "FPS e2e", "{:.1f}", 1.0),
 ]
 
+# (title, key of MAIN_COLUMNS[, format if not that column's]): the per-metric tables laid out like the paper.
+PAPER_TABLES = [
+    ("Multi-view geometric consistency E_geom (mm², Eq. 17; Table IV)", "e_geom_mm2"),
+    ("Temporal stability E_temp (mm², Eq. 18; Table V)", "e_temp_mm2", "{:.3f}"),  # Table V: fractions of a mm²
+    ("Surface accuracy, median distance to gt (mm)", "acc_median_mm"),
+    ("Completeness (% of visible gt surface within the completeness distance)", "completeness"),
+    ("Outlier rate (% of output points beyond the outlier distance)", "outlier_rate"),
+    ("Frame rate, compute only (FPS)", "fps_compute"),
+    ("Frame rate, end to end incl. reading (FPS)", "fps_end_to_end"),
+]
+
 
 def clean_json(o):
     """JSON-safe: NaN/inf -> null, numpy -> python."""
@@ -129,16 +140,10 @@ def format_markdown(report: dict, plots: dict[str, str]) -> str:
         header, rows = main_rows(rig)
         L += _table(header, rows) + [""]
     L += ["## Tables laid out like the paper (methods x scene types)", ""]
-    for title, key, spec, scale in [
-        ("Multi-view geometric consistency E_geom (mm², Eq. 17; Table IV)", "e_geom_mm2", "{:.2f}", 1.0),
-        ("Temporal stability E_temp (mm², Eq. 18; Table V)", "e_temp_mm2", "{:.3f}", 1.0),
-        ("Surface accuracy, median distance to gt (mm)", "acc_median_mm", "{:.2f}", 1.0),
-        ("Completeness (% of visible gt surface within the completeness distance)", "completeness", "{:.1f}", 100.0),
-        ("Outlier rate (% of output points beyond the outlier distance)", "outlier_rate", "{:.2f}", 100.0),
-        ("Frame rate, compute only (FPS)", "fps_compute", "{:.1f}", 1.0),
-        ("Frame rate, end to end incl. reading (FPS)", "fps_end_to_end", "{:.1f}", 1.0),
-    ]:
-        L += [f"### {title}", ""] + _by_rig_table(report, key, spec, scale) + [""]
+    column = {key: (spec, scale) for key, _, spec, scale in MAIN_COLUMNS}
+    for title, key, *own_spec in PAPER_TABLES:
+        spec, scale = column[key]
+        L += [f"### {title}", ""] + _by_rig_table(report, key, own_spec[0] if own_spec else spec, scale) + [""]
     rigs = report["rigs"]
     ext_rows = {}
     for r in rigs:
