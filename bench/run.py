@@ -138,7 +138,7 @@ def run_row(rig: Path, ex: Path, frames: int, out: Path, quiet: bool = True, rer
     cfg.fuse.compile = "on"
     cfg.live.quiet_fuse = quiet
     l0 = load()
-    s = run_live(rig, cfg, frames=slice(0, frames), extrinsics=ex, out_dir=out, rerun_path=out / "run.rrd" if rerun else None, progress=False,
+    s = run_live(rig, cfg, frames=slice(0, frames), extrinsics=ex, out_dir=out, rerun_path=out / "run.rrd" if rerun else None, progress=False, overwrite=True,
                  echo=lambda m: None)
     n, m = s["frames"], max(1, s["steady_frames"])
     stages = {k: 1000 * v / n for k, v in s["stage_seconds"].items()}

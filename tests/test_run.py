@@ -328,3 +328,18 @@ def test_extrinsics_without_a_selected_camera_is_a_one_line_error(tiny, tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and "one.json" in err[0] and "no camera 'cam01'" in err[0]
     assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_a_second_run_into_the_same_out_needs_overwrite(tiny, tmp_path, capsys):
+    out = tmp_path / "o"
+    main(["run", str(tiny), "--out", str(out), "--no-progress"])
+    first = sorted(p.name for p in out.glob("frame_*"))
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(tiny), "--frames", "0:1", "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "--overwrite" in err[0] and "--resume" not in err[0]
+    assert sorted(p.name for p in out.glob("frame_*")) == first  # nothing touched
+    main(["run", str(tiny), "--frames", "0:1", "--out", str(out), "--overwrite", "--no-progress"])
+    assert [p.name for p in out.glob("frame_*")] == [first[0]] and len(first) > 1  # the earlier run's other frames are gone
+    assert (out / "notes.txt").read_text() == "mine" and json.loads((out / "summary.json").read_text())["frames"] == 1

@@ -21,16 +21,18 @@ from spark_cli.rig.reader import parse_frames
 @click.option("--viewer", is_flag=True, help="Spawn the rerun viewer and stream to it (where a display exists).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Torch device of fusion (default: fuse.device).")
 @click.option("--format", "fmt", type=click.Choice(["ply", "npz"]), default=None, help="Output format per frame.")
+@click.option("--overwrite", is_flag=True, help="Replace what an earlier run wrote in OUT (frames, extrinsics.json, summary.json).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @config_option
-def command(rig, cams, extrinsics, frames, follow, idle_timeout, out, rerun_path, viewer, device, fmt, no_progress, config_path):
+def command(rig, cams, extrinsics, frames, follow, idle_timeout, out, rerun_path, viewer, device, fmt, overwrite, no_progress, config_path):
     """Calibrate online and fuse every frame of RIG with that frame's extrinsics: OUT/frame_NNNNNN.ply,
     OUT/extrinsics.json (per frame), OUT/summary.json. Ctrl-C / SIGTERM stop cleanly."""
     from spark_cli.live.session import run_live
 
     cfg = make_config(config_path, fuse__device=device, fuse__format=fmt, live__idle_timeout=idle_timeout)
     s = run_live(rig, cfg, cams=cams, frames=parse_frames(frames), extrinsics=extrinsics, follow=follow, out_dir=out,
-                 rerun_path=rerun_path, viewer=viewer, progress=not no_progress, echo=click.echo)
+                 rerun_path=rerun_path, viewer=viewer, progress=not no_progress, echo=click.echo,
+                 overwrite=overwrite)
     lat = s["latency_ms"]
     click.echo(
         f"ran {s['frames']} frames x {s['cameras']} cameras on {s['device']} ({s['ended']}): {s['mean_points_per_frame']:.0f} points/frame, "

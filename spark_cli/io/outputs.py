@@ -60,7 +60,8 @@ def check_output_file(path: str | Path, option: str = "--out") -> Path:
     return p
 
 
-def claim_output_dir(path: str | Path, owned: re.Pattern, resume: bool = False, overwrite: bool = False, option: str = "--out") -> Path:
+def claim_output_dir(path: str | Path, owned: re.Pattern, resume: bool = False, overwrite: bool = False, option: str = "--out",
+                     can_resume: bool = True) -> Path:
     """Make `path` ready for a streaming run. `owned` matches the names an earlier run of the same command writes
     (frames, summary, manifest): --overwrite removes exactly those; other files are never touched."""
     p = check_output_dir(path, option)
@@ -84,4 +85,5 @@ def claim_output_dir(path: str | Path, owned: re.Pattern, resume: bool = False, 
         return p
     ours = [n for n in entries if owned.match(n)]
     what = f"{len(entries)} entries, e.g. {(ours or entries)[0]}"
-    raise SparkError(f"{option} is not empty ({what}): pass --resume to continue that run or --overwrite to replace it", p)
+    how = "pass --resume to continue that run or --overwrite to replace it" if can_resume else "pass --overwrite to replace it"
+    raise SparkError(f"{option} is not empty ({what}): {how}", p)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import threading
 import time
@@ -19,12 +20,15 @@ from spark_cli.config import SparkConfig, config_to_dict
 from spark_cli.errors import SparkError
 from spark_cli.io.atomic import atomic_file
 from spark_cli.io.extrinsics import load_extrinsics, save_extrinsics
+from spark_cli.io.outputs import claim_output_dir
 from spark_cli.live.loop import LiveLoop, no_filter
 from spark_cli.live.outputs import FORMATS, LiveOutputs
 from spark_cli.live.source import FrameSource
 from spark_cli.live.tracker import GmacTracker
 
 STAGES = ("decode", "gmac", "filter", "fuse", "write", "rerun", "idle")
+# What a run writes in OUT: --overwrite removes exactly these; anything else there is never touched.
+OWNED = re.compile(r"^(frame_\d{6,}\.(ply|npz)|extrinsics\.json|summary\.json)$")
 
 
 class Stop(threading.Event):
@@ -66,11 +70,14 @@ def _start_poses(path, ids: list[str], first: int) -> np.ndarray:
 
 
 def run_live(rig, cfg: SparkConfig, cams=None, frames: slice | None = None, extrinsics=None, follow: bool = False,
-             out_dir=None, rerun_path=None, viewer: bool = False, progress: bool = True, echo=print, frame_filter=no_filter) -> dict:
+             out_dir=None, rerun_path=None, viewer: bool = False, progress: bool = True, echo=print, frame_filter=no_filter,
+             overwrite: bool = False) -> dict:
     if cfg.fuse.format not in FORMATS:
         raise SparkError(f"fuse.format must be one of {', '.join(FORMATS)}, got {cfg.fuse.format!r}", "--format")
     rig = Path(rig)
     out_dir = Path(out_dir) if out_dir else rig / "live"
+    # A live run is a stream from its first frame (the tracker's state): it does not resume, it starts again.
+    claim_output_dir(out_dir, OWNED, overwrite=overwrite, can_resume=False)
     stop = Stop()
     wall0 = time.perf_counter()
     with stop_on_signals(stop, echo):
