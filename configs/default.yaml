@@ -49,6 +49,15 @@ fuse:
   format: ply
   threads: 0
   compile: auto
+temporal:
+  stateless: false
+  k_sigma: 3.0
+  k_motion: 3.5
+  motion_radius: 2
+  max_history: 8
+  restart: 16
+  reset_rot_deg: 0.5
+  reset_t: 0.01
 calib:
   prior: auto
   ref: ''
@@ -108,7 +117,7 @@ calib:
   seed: 0
   device: cpu
 eval:
-  methods: spark,raw,raw-cut,open3d-naive,open3d-tsdf
+  methods: spark,spark-stateless,raw,raw-cut,open3d-naive,open3d-tsdf
   assoc_radius: 0.05
   temp_radius: 0.02
   dynamic_margin: 0.03

@@ -87,6 +87,20 @@ class FuseConfig:
 
 
 @dataclass
+class TemporalConfig:
+    # Temporal stage in front of per-frame fusion (spark_cli/fusion/temporal.py, docs/fusion.md "Temporal stage"):
+    # a per-camera, per-pixel running depth estimate with its variance in sigma_z(z) units (fuse.noise_*).
+    stateless: bool = False  # True (`--stateless`): the paper's strictly per-frame fusion, no temporal stage
+    k_sigma: float = 3.0  # a reading farther than k_sigma * sqrt(sigma_z^2 + estimate variance) resets its pixel
+    k_motion: float = 3.5  # ... and a patch whose mean innovation exceeds k_motion / sqrt(its pixels) (slow motion)
+    motion_radius: int = 2  # pixels: that patch is (2 r + 1)^2
+    max_history: int = 8  # frames: the gain never drops below 1 / max_history (bounded history, keeps adapting)
+    restart: int = 16  # frames: the two estimators restart in turn this often (exact chunk and --resume boundaries)
+    reset_rot_deg: float = 0.5  # a camera whose pose changes by more than this between frames is reset
+    reset_t: float = 0.01  # metres, the same for translation
+
+
+@dataclass
 class CalibConfig:
     prior: str = "auto"  # auto | features | geometric | file | rig
     ref: str = ""  # reference camera id (gauge); "" = first camera
@@ -156,7 +170,7 @@ class CalibConfig:
 
 @dataclass
 class EvalConfig:
-    methods: str = "spark,raw,raw-cut,open3d-naive,open3d-tsdf"
+    methods: str = "spark,spark-stateless,raw,raw-cut,open3d-naive,open3d-tsdf"  # spark: with the temporal stage; spark-stateless: without
     assoc_radius: float = 0.05  # metres: E_geom, camera i observes p if its depth along the ray to p is within this
     temp_radius: float = 0.02  # metres: E_temp correspondence (nearest neighbour at t+1); without gt also the motion threshold
     dynamic_margin: float = 0.03  # metres: with gt, output points this close to the dynamic mesh (t or t+1) are not static
@@ -212,6 +226,7 @@ class SparkConfig:
     reader: ReaderConfig = field(default_factory=ReaderConfig)
     synth: SynthConfig = field(default_factory=SynthConfig)
     fuse: FuseConfig = field(default_factory=FuseConfig)
+    temporal: TemporalConfig = field(default_factory=TemporalConfig)
     calib: CalibConfig = field(default_factory=CalibConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     importer: ImportConfig = field(default_factory=ImportConfig)  # `spark import` ("import" is a Python keyword)
@@ -320,6 +335,7 @@ RULES: dict[str, Rule] = {
     "fuse.tau": UNIT, "fuse.sigma_unit": POS, "fuse.min_overlap": UNIT, "fuse.tile": Rule(lo=2), "fuse.chunk_tiles": POS,
     "fuse.free_space": Rule(choices=("drop", "keep")), "fuse.format": Rule(choices=("ply", "npz")),
     "fuse.compile": Rule(choices=("on", "off", "auto")),
+    "temporal.k_sigma": POS, "temporal.k_motion": POS, "temporal.motion_radius": Rule(lo=1), "temporal.max_history": Rule(lo=1), "temporal.restart": Rule(lo=1), "temporal.reset_rot_deg": POS, "temporal.reset_t": POS,
     "calib.prior": Rule(choices=("auto", "features", "geometric", "file", "rig")),
     "calib.feature": Rule(choices=("sift", "orb")), "calib.solver": Rule(choices=("lm", "scipy")),
     "calib.device": Rule(choices=("cpu", "cuda", "auto")),

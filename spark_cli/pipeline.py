@@ -1,9 +1,10 @@
 """FusePipeline: rig directory -> FUSE-Flow per frame -> DIR/frame_NNNNNN.ply (+ summary.json), as a stream.
 
-In process (default): frames are decoded ahead by RigReader.stream (prefetch), fused one at a time (no state
-between frames) and handed to a writer thread, so reading, compute and disk I/O overlap. With an engine from
+In process (default): frames are decoded ahead by RigReader.stream (prefetch), denoised by the temporal stage
+(fusion/temporal.py, unless temporal.stateless), fused one at a time and handed to a writer thread, so reading, compute and disk I/O overlap. With an engine from
 spark_cli.engine (Ray), chunks of frames are fused by tasks that each rebuild this pipeline in their worker
-(`fuse_chunk`). Either way memory stays flat for any length: the run keeps running sums, never per-frame lists.
+(`fuse_chunk`); the temporal stage's output at a frame depends only on a bounded run of frames before it, which
+a chunk (or --resume) steps over first (depth only), so every engine writes the same bytes. Either way memory stays flat for any length: the run keeps running sums, never per-frame lists.
 
 Every frame file is written atomically and then recorded in OUT/manifest.jsonl, so `--resume` skips exactly the
 frames that are complete; a run that stops (error, disk full, signal) writes summary.json marked incomplete and
@@ -30,6 +31,7 @@ from spark_cli.config import SparkConfig, config_to_dict
 from spark_cli.errors import Interrupted, SparkError
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.fuseflow import FuseFlow, auto_threads
+from spark_cli.fusion.temporal import TemporalStage, depth_frame, moved_events, pose_jumped
 from spark_cli.io.atomic import atomic_file, remove_stale_temps
 from spark_cli.io.extrinsics import load_extrinsics
 from spark_cli.io.manifest import MANIFEST, FrameManifest, file_size
@@ -120,12 +122,15 @@ class FusePipeline:
                 raise SparkError(e.message, extrinsics_path) from None
             self.poses_at: Callable[[int], np.ndarray] = lambda t: ex.at(t, ids)
             self.extrinsics_source = str(extrinsics_path)
+            self.moved = moved_events(ex.report, ids)  # GMAC's `moved` events: the temporal stage resets those cameras
         else:
             static = rig_poses(self.reader)
             self.poses_at = lambda t: static
             self.extrinsics_source = str(Path(rig_root) / RIG_FILE)
+            self.moved = {}
         self.out_dir = None if out_dir is None else Path(out_dir)
         self._fuser: FuseFlow | None = None
+        self._temporal: TemporalStage | None = None
         self.governor: ThreadGovernor | None = None  # fuse.threads = 0 on the CPU: the measured-fastest thread count
         self._fused = 0  # frames fused by this pipeline (the first pays for compiling / allocation: not timed for the governor)
         self.expected_frames = len(self.reader)  # what fuse.compile = auto weighs (run() sets the frames to do)
@@ -159,6 +164,35 @@ class FusePipeline:
     def device(self) -> str:
         return str(self.fuser.device)
 
+    @property
+    def temporal(self) -> TemporalStage | None:
+        """The temporal stage (None with temporal.stateless), on fusion's device."""
+        if self._temporal is None and not self.cfg.temporal.stateless:
+            self._temporal = TemporalStage(self.cfg.temporal, self.cfg.fuse, str(self.fuser.device))
+        return self._temporal
+
+    def resets(self, p: int) -> list[int]:
+        """Cameras the temporal stage resets at reader position p: GMAC reported them moved since the previous
+        position, or their pose jumped (a per-frame extrinsics series). Depends on positions p-1 and p only."""
+        if p == 0:
+            return []
+        a, b = self.reader.indices[p - 1], self.reader.indices[p]
+        out = set(pose_jumped(self.poses_at(a), self.poses_at(b), self.cfg.temporal))
+        for t in range(a + 1, b + 1):
+            out |= self.moved.get(t, set())
+        return sorted(out)
+
+    def denoise(self, p: int, frame: Frame) -> Frame:
+        """The frame at reader position p through the temporal stage (first stepping over the positions before p
+        its output depends on, when this stage did not just do p - 1); unchanged with temporal.stateless."""
+        stage = self.temporal
+        if stage is None:
+            return frame
+        for q in stage.warm_positions(p):
+            stage.step(q, depth_frame(self.reader, q).depth, self.resets(q))
+        depth = stage.step(p, frame.depth, self.resets(p))
+        return Frame(frame.index, frame.timestamp, frame.cameras, frame.color, depth, frame.camera_times)
+
     def fuse_one(self, frame: Frame) -> tuple[FusedCloud, float]:
         fuser = self.fuser
         if self.governor is not None:
@@ -173,9 +207,11 @@ class FusePipeline:
 
     def clouds(self, positions=None) -> Iterator[tuple[int, FusedCloud, float]]:
         """(frame index, fused cloud, compute seconds) per frame, without writing anything."""
-        for frame in self.reader.stream(positions, prefetch=max(1, self.cfg.reader.prefetch)):
-            cloud, dt = self.fuse_one(frame)
-            yield frame.index, cloud, dt
+        positions = list(range(len(self.reader))) if positions is None else list(positions)
+        for p, frame in zip(positions, self.reader.stream(positions, prefetch=max(1, self.cfg.reader.prefetch))):
+            t0 = time.perf_counter()
+            cloud, _ = self.fuse_one(self.denoise(p, frame))
+            yield frame.index, cloud, time.perf_counter() - t0  # compute: the temporal stage and fusion
 
     def frame_path(self, t: int) -> Path:
         return self.out_dir / f"frame_{frame_name(t)}.{self.cfg.fuse.format}"
@@ -184,7 +220,8 @@ class FusePipeline:
         """What decides the output bytes; --resume refuses a folder written with other settings."""
         fuse = {k: v for k, v in dataclasses.asdict(self.cfg.fuse).items() if k not in ("device", "threads", "compile")}
         source = self.extrinsics_path if self.extrinsics_path is not None else self.rig_root / RIG_FILE
-        return {"rig_yaml_sha1": _sha1(self.rig_root / RIG_FILE), "cameras": self.reader.rig.ids, "extrinsics_sha1": _sha1(source), "fuse": fuse}
+        return {"rig_yaml_sha1": _sha1(self.rig_root / RIG_FILE), "cameras": self.reader.rig.ids, "extrinsics_sha1": _sha1(source), "fuse": fuse,
+                "temporal": dataclasses.asdict(self.cfg.temporal)}
 
     def entry(self, t: int, cloud: FusedCloud, dt: float, size: int, worker: str) -> dict:
         views = float(cloud.views.mean()) if len(cloud) else 0.0
@@ -324,6 +361,7 @@ class FusePipeline:
             "compute_seconds": float(stats.compute),
             "wall_seconds": float(wall),
             "write_seconds": float(getattr(self, "write_seconds", 0.0)),
+            "temporal_seconds": None if self._temporal is None else float(self._temporal.seconds),  # in-process: the stage's share of compute_seconds
             **getattr(self, "engine_info", {"engine": "in-process", "workers": 1}),
             "per_worker": per_worker,
             "format": self.cfg.fuse.format,
@@ -398,7 +436,9 @@ def fuse_chunk(spec: FuseSpec, positions: list[int]) -> tuple[dict, list]:
     out = []
     for p in positions:
         frame = pipe.reader[p]
-        cloud, dt = pipe.fuse_one(frame)
+        t1 = time.perf_counter()
+        cloud, _ = pipe.fuse_one(pipe.denoise(p, frame))
+        dt = time.perf_counter() - t1
         parts = cloud_parts(cloud, spec.cfg.fuse.format)
         if spec.collect:
             data = b"".join(parts)

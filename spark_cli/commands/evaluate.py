@@ -13,7 +13,7 @@ from spark_cli.commands.common import config_option, engine_options, make_config
 @click.argument("rigs", nargs=-1, required=True, type=click.Path(file_okay=False))
 @click.option("--fused", type=click.Path(file_okay=False), default=None, help="Evaluate what `spark fuse` wrote here (frame_NNNNNN.ply) as the spark method instead of running it.")
 @click.option("--extrinsics", type=click.Path(dir_okay=False), default=None, help="Extrinsics JSON every method fuses with (from `spark calibrate`); default: rig.yaml T_world_cam.")
-@click.option("--methods", default=None, help="Comma-separated: spark,raw,raw-cut,open3d-naive,open3d-tsdf (default: eval.methods).")
+@click.option("--methods", default=None, help="Comma-separated: spark,spark-stateless,raw,raw-cut,open3d-naive,open3d-tsdf (default: eval.methods; spark has the temporal stage unless temporal.stateless, spark-stateless never).")
 @click.option("--ablate", is_flag=True, help="Also calibrate with each loss variant (prior only, no L_geo, no L_temp, full), like Table II.")
 @click.option("--sweep-cams", default=None, help="Measure FPS with the first N cameras for each N, e.g. 1,2,4,6,8 (Tables VI/VII).")
 @click.option("--sweep-depth-cut", "sweep_depth_cut", is_flag=False, flag_value="default", default=None, help="Also run every baseline at each depth cut (metres or none, e.g. 2.5,3,none; alone: eval.depth_cuts) and report it at its best F-score and at SPARK's recall.")

@@ -22,17 +22,20 @@ from spark_cli.rig.reader import parse_frames
 @click.option("--voxel", "fuse__voxel", type=float, default=None, help="Optional output voxel size in metres (0 = none).")
 @click.option("--format", "fuse__format", type=click.Choice(["ply", "npz"]), default=None, help="Output format per frame.")
 @click.option("--compile/--no-compile", "compile_", default=None, help="torch.compile the kernels (CPU: ~2x faster after 15-35 s of compiling, less when cached). Default: fuse.compile (auto: when the expected work pays for it).")
+@click.option("--stateless", "stateless", is_flag=True, default=None, help="No temporal stage: every frame fused from its own depth maps only (the paper's per-frame fusion; temporal.stateless).")
 @engine_options(collect=True)
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @config_option
-def command(rig, cams, extrinsics, frames, out, resume, overwrite, fuse__device, fuse__voxel, fuse__format, compile_, engine, address, workers, chunk, collect, no_progress, config_path):
-    """Fuse every frame of RIG independently into OUT/frame_NNNNNN.ply and OUT/summary.json."""
+def command(rig, cams, extrinsics, frames, out, resume, overwrite, fuse__device, fuse__voxel, fuse__format, compile_, stateless, engine, address, workers, chunk, collect, no_progress, config_path):
+    """Fuse every frame of RIG into OUT/frame_NNNNNN.ply and OUT/summary.json (per frame, after a temporal
+    denoising stage of the input depth unless --stateless; docs/fusion.md "Temporal stage")."""
     from pathlib import Path
 
     from spark_cli.engine import make_engine
     from spark_cli.pipeline import FusePipeline
 
-    cfg = make_config(config_path, fuse__device=fuse__device, fuse__voxel=fuse__voxel, fuse__format=fuse__format, fuse__compile=None if compile_ is None else ("on" if compile_ else "off"))
+    cfg = make_config(config_path, fuse__device=fuse__device, fuse__voxel=fuse__voxel, fuse__format=fuse__format, fuse__compile=None if compile_ is None else ("on" if compile_ else "off"),
+                      temporal__stateless=True if stateless else None)
     eng = make_engine(engine, address, workers, chunk, collect)
     out_dir = Path(out) if out else Path(rig) / "fused"
     pipe = FusePipeline(rig, cfg, cams=cams, frames=parse_frames(frames), extrinsics_path=extrinsics, out_dir=out_dir)

@@ -1,8 +1,8 @@
 """LiveLoop: the paper's per-frame pipeline in one pass - GMAC online (Eq. 7), then FUSE-Flow (Eq. 9-16) with
 *that frame's* extrinsics. `process_frame` is the only verb; outputs are the caller's (live/outputs.py).
 
-Per frame:  tracker.step (poses, events)  ->  input filter (identity today; issue 16's temporal denoising goes
-here, told which cameras moved so it can reset them)  ->  FuseFlow.fuse_frame  ->  FrameResult.
+Per frame:  tracker.step (poses, events)  ->  input filter (the temporal stage, fusion/temporal.py, unless
+temporal.stateless; told which cameras GMAC found moved, it resets them)  ->  FuseFlow.fuse_frame  ->  FrameResult.
 The tracker's start needs its first `tracker.needs` frames (the calibration from nothing pools them), so the
 first results come out when that many frames have arrived; `finish()` flushes a shorter stream.
 """
@@ -19,6 +19,7 @@ import numpy as np
 from spark_cli.config import SparkConfig
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.fuseflow import FuseFlow, auto_threads
+from spark_cli.fusion.temporal import make_filter
 from spark_cli.live.source import Arrival
 from spark_cli.live.threads import QuietGate, ThreadGovernor, cores
 from spark_cli.live.tracker import PoseTracker
@@ -60,10 +61,10 @@ def subset(frame: Frame, keep: list[int]) -> Frame:
 class LiveLoop:
     """GMAC online + FUSE-Flow for the cameras of `rig`, one frame at a time, in arrival order."""
 
-    def __init__(self, rig, cfg: SparkConfig, tracker: PoseTracker, frame_filter: FrameFilter | Callable = no_filter,
+    def __init__(self, rig, cfg: SparkConfig, tracker: PoseTracker, frame_filter: FrameFilter | Callable | None = None,
                  expected_frames: int | None = None):
         self.rig, self.cfg, self.tracker = rig, cfg, tracker
-        self.filter = frame_filter
+        self.filter = frame_filter  # None: the temporal stage from cfg (set up in _start, on fusion's device)
         self.expected = expected_frames  # None: unknown (follow mode)
         self.pending: list[Arrival] = []
         self.started = False
@@ -83,6 +84,8 @@ class LiveLoop:
         cams = [self.rig.cameras[self.rig.ids.index(c)] for c in self.tracker.ids]
         self.keep = [self.rig.ids.index(c) for c in self.tracker.ids]
         self.fuser = FuseFlow(fc, cams, fc.device)
+        if self.filter is None:
+            self.filter = make_filter(self.cfg, str(self.fuser.device)) or no_filter
         if fc.threads <= 0 and self.fuser.device.type == "cpu":
             self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=auto_threads())
         self.started = True

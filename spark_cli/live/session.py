@@ -19,7 +19,7 @@ from spark_cli.config import SparkConfig, config_to_dict
 from spark_cli.errors import SparkError
 from spark_cli.io.atomic import atomic_file
 from spark_cli.io.extrinsics import load_extrinsics, save_extrinsics
-from spark_cli.live.loop import LiveLoop, no_filter
+from spark_cli.live.loop import LiveLoop
 from spark_cli.live.outputs import FORMATS, LiveOutputs
 from spark_cli.live.source import FrameSource
 from spark_cli.live.tracker import GmacTracker
@@ -66,7 +66,7 @@ def _start_poses(path, ids: list[str], first: int) -> np.ndarray:
 
 
 def run_live(rig, cfg: SparkConfig, cams=None, frames: slice | None = None, extrinsics=None, follow: bool = False,
-             out_dir=None, rerun_path=None, viewer: bool = False, progress: bool = True, echo=print, frame_filter=no_filter) -> dict:
+             out_dir=None, rerun_path=None, viewer: bool = False, progress: bool = True, echo=print, frame_filter=None) -> dict:
     if cfg.fuse.format not in FORMATS:
         raise SparkError(f"fuse.format must be one of {', '.join(FORMATS)}, got {cfg.fuse.format!r}", "--format")
     rig = Path(rig)

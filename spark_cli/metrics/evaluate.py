@@ -25,15 +25,17 @@ from spark_cli.config import SparkConfig
 from spark_cli.errors import SparkError, notice
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.fuseflow import FuseFlow
+from spark_cli.fusion.temporal import FrameTemporal
 from spark_cli.geometry import se3
 from spark_cli.io.extrinsics import Extrinsics, load_extrinsics
 from spark_cli.io.ply import read_cloud
 from spark_cli.metrics.extrinsics import extrinsic_errors
 from spark_cli.metrics.fps import FrameTimer, machine_info, resolve_device, stopwatch
-from spark_cli.metrics.geom import CameraObservations, geometric_consistency
+from spark_cli.metrics.geom import CameraObservations, geometric_consistency, subsample
 from spark_cli.metrics.report import clean_json, write_report
 from spark_cli.metrics.depthcut import fair_points
 from spark_cli.metrics.surface import FSCORE_TAUS, SurfaceGT, band_labels, band_summary, surface_metrics, tau_key
+from spark_cli.metrics.lag import moving_lag
 from spark_cli.metrics.temporal import temporal_stability
 from spark_cli.rig.format import RigSpec, frame_name, load_rig
 from spark_cli.rig.groundtruth import GroundTruth
@@ -46,12 +48,16 @@ FUSED_EXTS = (".ply", ".npz")  # what spark fuse writes: DIR/frame_NNNNNN.<fuse.
 
 Method = Callable[[Frame, np.ndarray], FusedCloud]
 # Per-frame surface metrics against gt (metrics/surface.py), averaged over frames in the summary.
+SPARK_METHODS = ("spark", "spark-stateless")  # SPARK with the temporal stage (unless temporal.stateless) and without
 SURFACE_KEYS = ("acc_median_mm", "acc_mean_mm", "completeness", "outlier_rate", *(f"{x}_{tau_key(t)}" for t in FSCORE_TAUS for x in "prf"))
+
+
+LAG_KEYS = ("lag_mm", "lag_points", "static_acc_median_mm")  # per frame, with gt (metrics/lag.py)
 
 
 def parse_methods(spec: str) -> list[str]:
     names = [m.strip() for m in spec.split(",") if m.strip()]
-    known = ["spark", *BASELINES]
+    known = [*SPARK_METHODS, *BASELINES]
     for m in names:
         if m not in known:
             raise SparkError(f"unknown method '{m}' (known: {', '.join(known)})")
@@ -74,15 +80,38 @@ def parse_counts(spec: str | None) -> list[int]:
 
 def make_method(name: str, cfg: SparkConfig, cameras, device: str, tsdf_grid: TSDFGrid | None = None) -> Method:
     """The fuse function of one method: (frame, poses (N,4,4)) -> FusedCloud. Baselines run at their default
-    depth cut (eval.depth_cut for raw-cut and Open3D, none for raw); TSDF runs may share one grid."""
-    if name == "spark":
+    depth cut (eval.depth_cut for raw-cut and Open3D, none for raw); TSDF runs may share one grid. `spark` has
+    the temporal stage in front (a TemporalMethod: frames must come in order), `spark-stateless` not."""
+    if name == "spark" and not cfg.temporal.stateless:
+        return TemporalMethod(FuseFlow(cfg.fuse, cameras, device=device), FrameTemporal(cfg.temporal, cfg.fuse, device))
+    if name in SPARK_METHODS:
         return FuseFlow(cfg.fuse, cameras, device=device).fuse_frame
     return make_baseline(name, cfg.eval.baseline_voxel, default_cut(name, cfg.eval.depth_cut), cfg.eval.tsdf_min_views, tsdf_grid)
 
 
+class TemporalMethod:
+    """SPARK with its temporal stage: (frame, poses) -> FusedCloud for consecutive reader positions."""
+
+    def __init__(self, fuser: FuseFlow, stage: FrameTemporal):
+        self.fuser, self.stage = fuser, stage
+
+    def __call__(self, frame: Frame, poses: np.ndarray) -> FusedCloud:
+        return self.fuser.fuse_frame(self.stage(frame, poses), poses)
+
+    def reset(self) -> None:
+        self.stage.reset()
+
+    def warm(self, reader: RigReader, first: int, poses_at) -> None:
+        """Step the stage over the depth maps before position `first` that its output there depends on, so that
+        a chunk (spark eval --engine ray) scores the frames an in-process run would."""
+        self.reset()
+        for frame in self.stage.warm(reader, first):
+            self.stage(frame, poses_at(frame.index))
+
+
 def method_cut(name: str, cfg: SparkConfig) -> str:
     """How a method treats far readings, for the report."""
-    if name == "spark":
+    if name in SPARK_METHODS:
         return "none" if cfg.fuse.max_depth <= 0 else cut_label(cfg.fuse.max_depth)
     return cut_label(default_cut(name, cfg.eval.depth_cut))
 
@@ -231,19 +260,24 @@ def evaluate_rig(
     for m in methods:
         runners[m] = None if (m == "spark" and fused is not None) else make_method(m, cfg, rig.cameras, device, grid)
     # Depth-cut sweep: each baseline family once per cut (a main run at the same family and cut is reused).
-    families = list(dict.fromkeys(family(m) for m in methods if m != "spark"))
+    families = list(dict.fromkeys(family(m) for m in methods if m not in SPARK_METHODS))
     if depth_cuts and surf is None:
         needs_gt.append("the depth-cut sweep scores precision and recall: it needs gt/scene.ply and gt/poses.npz")
     sweep_runs = {(f, c): make_baseline(f, ec.baseline_voxel, c, ec.tsdf_min_views, grid) for f in families for c in (depth_cuts or [])} if surf is not None else {}
-    main_of = {(family(m), default_cut(m, ec.depth_cut)): m for m in methods if m != "spark" and runners[m] is not None}
+    main_of = {(family(m), default_cut(m, ec.depth_cut)): m for m in methods if m not in SPARK_METHODS and runners[m] is not None}
     per_cut: dict[tuple, dict[str, list]] = {k: {x: [] for x in (*SURFACE_KEYS, "bands", "points")} for k in sweep_runs}
-    per: dict[str, dict[str, list]] = {m: {k: [] for k in ("e_geom_mm2", "e_temp_mm2", *SURFACE_KEYS, "bands", "points", "views_frac", "temp_matched_frac")} for m in methods}
+    per: dict[str, dict[str, list]] = {m: {k: [] for k in ("e_geom_mm2", "e_temp_mm2", *SURFACE_KEYS, "bands", "points", "views_frac", "temp_matched_frac", *LAG_KEYS)} for m in methods}
     timers = {m: FrameTimer() for m in methods}
     prev_pts: dict[str, np.ndarray] = {}
     prev_fs = None
     n_swept = len(range(0, len(reader), ec.depth_cut_every))
     bar = tqdm(total=len(reader) * len(methods) + n_swept * len(sweep_runs), desc=f"eval {rig.name}", unit="run", disable=not progress)
     warmed: set[str] = set()
+    if positions:  # a chunk of an engine run: stateful methods see the frames before it first
+        for m, run in runners.items():
+            if hasattr(run, "warm"):
+                run.warm(reader, positions[0], poses_at)
+                warmed.add(m)
     if engine is not None:  # the same loop, run by the workers on chunks of frames; their records merged here
         from spark_cli.engine.eval_tasks import score_with_engine
 
@@ -268,6 +302,8 @@ def evaluate_rig(
                 if m not in warmed:  # first calls pay one-off set-up (allocation, kernels): not timed
                     for _ in range(ec.warmup):
                         run(frame, poses)
+                    if hasattr(run, "reset"):  # a temporal model must not have seen this frame already
+                        run.reset()
                     warmed.add(m)
                 with stopwatch(device) as sw:
                     cloud = run(frame, poses)
@@ -276,6 +312,11 @@ def evaluate_rig(
             rec = per[m]
             for k, v in score_cloud(pts, obs, fs, to_gt, ec, t).items():
                 rec[k].append(v)
+            if fs is not None:
+                lag = moving_lag(se3.apply(to_gt, subsample(pts, ec.max_points, ec.seed + t)), fs, prev_fs, ec.dynamic_margin)
+                rec["lag_mm"].append(lag.mm if lag.points else None)
+                rec["lag_points"].append(lag.points)
+                rec["static_acc_median_mm"].append(lag.static_median_m * 1000.0 if np.isfinite(lag.static_median_m) else None)
             if m in prev_pts:
                 is_static = None
                 if fs is not None and prev_fs is not None:
@@ -306,6 +347,8 @@ def evaluate_rig(
             "e_geom_mm2": _nan_mean(geom),
             "e_geom_rms_mm": float(np.sqrt(np.mean(geom))) if geom else None,
             "e_temp_mm2": _nan_mean(rec["e_temp_mm2"]),
+            "lag_mm": _nan_mean(rec["lag_mm"]),  # moving objects: frame mean of the median distance to the current gt dynamic mesh
+            "static_acc_median_mm": _nan_mean(rec["static_acc_median_mm"]),
             "points_per_frame": float(np.mean(rec["points"])),
             "multi_view_frac": _nan_mean(rec["views_frac"]),  # share of output points with >= 2 observations
             "temp_matched_frac": _nan_mean(rec["temp_matched_frac"]),  # share of static points with a partner at t+1

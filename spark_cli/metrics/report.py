@@ -24,6 +24,8 @@ MAIN_COLUMNS = [
     ("e_geom_mm2", "E_geom mm²", "{:.2f}", 1.0),
     ("e_geom_rms_mm", "RMS mm", "{:.2f}", 1.0),
     ("e_temp_mm2", "E_temp mm²", "{:.2f}", 1.0),
+    ("lag_mm", "moving mm", "{:.2f}", 1.0),
+    ("static_acc_median_mm", "static acc mm", "{:.2f}", 1.0),
     ("acc_median_mm", "acc med mm", "{:.2f}", 1.0),
     ("acc_mean_mm", "acc mean mm", "{:.2f}", 1.0),
     ("completeness", "compl %", "{:.1f}", 100.0),
@@ -43,6 +45,7 @@ MAIN_COLUMNS = [
 PAPER_TABLES = [
     ("Multi-view geometric consistency E_geom (mm², Eq. 17; Table IV)", "e_geom_mm2"),
     ("Temporal stability E_temp (mm², Eq. 18; Table V)", "e_temp_mm2", "{:.3f}"),  # Table V: fractions of a mm²
+    ("Moving objects: median distance of their points to the current frame's gt dynamic mesh (mm; metrics/lag.py)", "lag_mm"),
     ("Surface accuracy, median distance to gt (mm)", "acc_median_mm"),
     ("Completeness (% of visible gt surface within the completeness distance)", "completeness"),
     ("Outlier rate (% of output points beyond the outlier distance)", "outlier_rate"),
