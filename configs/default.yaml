@@ -53,7 +53,7 @@ temporal:
   stateless: false
   k_sigma: 3.0
   k_motion: 3.5
-  motion_radius: 2
+  motion_block: 4
   max_history: 8
   restart: 16
   reset_rot_deg: 0.5

@@ -93,7 +93,7 @@ class TemporalConfig:
     stateless: bool = False  # True (`--stateless`): the paper's strictly per-frame fusion, no temporal stage
     k_sigma: float = 3.0  # a reading farther than k_sigma * sqrt(sigma_z^2 + estimate variance) resets its pixel
     k_motion: float = 3.5  # ... and a patch whose mean innovation exceeds k_motion / sqrt(its pixels) (slow motion)
-    motion_radius: int = 2  # pixels: that patch is (2 r + 1)^2
+    motion_block: int = 4  # pixels: that patch is a motion_block x motion_block block
     max_history: int = 8  # frames: the gain never drops below 1 / max_history (bounded history, keeps adapting)
     restart: int = 16  # frames: the two estimators restart in turn this often (exact chunk and --resume boundaries)
     reset_rot_deg: float = 0.5  # a camera whose pose changes by more than this between frames is reset
@@ -335,7 +335,7 @@ RULES: dict[str, Rule] = {
     "fuse.tau": UNIT, "fuse.sigma_unit": POS, "fuse.min_overlap": UNIT, "fuse.tile": Rule(lo=2), "fuse.chunk_tiles": POS,
     "fuse.free_space": Rule(choices=("drop", "keep")), "fuse.format": Rule(choices=("ply", "npz")),
     "fuse.compile": Rule(choices=("on", "off", "auto")),
-    "temporal.k_sigma": POS, "temporal.k_motion": POS, "temporal.motion_radius": Rule(lo=1), "temporal.max_history": Rule(lo=1), "temporal.restart": Rule(lo=1), "temporal.reset_rot_deg": POS, "temporal.reset_t": POS,
+    "temporal.k_sigma": POS, "temporal.k_motion": POS, "temporal.motion_block": Rule(lo=1), "temporal.max_history": Rule(lo=1), "temporal.restart": Rule(lo=1), "temporal.reset_rot_deg": POS, "temporal.reset_t": POS,
     "calib.prior": Rule(choices=("auto", "features", "geometric", "file", "rig")),
     "calib.feature": Rule(choices=("sift", "orb")), "calib.solver": Rule(choices=("lm", "scipy")),
     "calib.device": Rule(choices=("cpu", "cuda", "auto")),

@@ -168,7 +168,7 @@ class FusePipeline:
     def temporal(self) -> TemporalStage | None:
         """The temporal stage (None with temporal.stateless), on fusion's device."""
         if self._temporal is None and not self.cfg.temporal.stateless:
-            self._temporal = TemporalStage(self.cfg.temporal, self.cfg.fuse, str(self.fuser.device))
+            self._temporal = TemporalStage(self.cfg.temporal, self.cfg.fuse, str(self.fuser.device), compiled=self.fuser.compiled)
         return self._temporal
 
     def resets(self, p: int) -> list[int]:

@@ -1,6 +1,8 @@
 """Beyond one machine and one sitting: `--resume` after kill -9, the OUT policy, and `--engine ray` (a local Ray
 cluster of 2 CPUs, loopback only) for fuse and eval: byte-identical to in-process, and a worker killed with -9
-mid-run costs nothing but time."""
+mid-run costs nothing but time. The byte comparisons against `reference` run --stateless: frame t of the long rig
+fuses to reference[t % 4] only without the temporal stage's history (tests/test_temporal.py checks that chunked
+and resumed temporal runs equal an uninterrupted one); the eval comparison runs SPARK with its temporal stage."""
 
 from __future__ import annotations
 
@@ -25,7 +27,13 @@ from spark_cli.rig.repeat import repeat_rig
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-RENDERED = 4  # frames rendered; longer rigs repeat them (frame t fuses to the same bytes as frame t % 4)
+RENDERED = 4  # frames rendered; longer rigs repeat them (frame t fuses statelessly to the same bytes as frame t % 4)
+
+
+def stateless() -> SparkConfig:
+    cfg = SparkConfig()
+    cfg.temporal.stateless = True
+    return cfg
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +53,7 @@ def long_rig(rig, tmp_path_factory) -> Path:
 def reference(rig, tmp_path_factory) -> dict[int, bytes]:
     """The in-process bytes of each rendered frame."""
     out = tmp_path_factory.mktemp("ref") / "o"
-    FusePipeline(rig, SparkConfig(), out_dir=out).run(progress=False)
+    FusePipeline(rig, stateless(), out_dir=out).run(progress=False)
     return {t: (out / f"frame_{t:06d}.ply").read_bytes() for t in range(RENDERED)}
 
 
@@ -92,7 +100,7 @@ def test_existing_out_needs_resume_or_overwrite(rig, tmp_path, capsys):
 
 def test_resume_after_kill_9_is_identical_to_an_uninterrupted_run(long_rig, reference, tmp_path):
     out = tmp_path / "o"
-    args = [sys.executable, "-m", "spark_cli.cli", "fuse", str(long_rig), "--out", str(out), "--frames", "0:60", "--no-progress"]
+    args = [sys.executable, "-m", "spark_cli.cli", "fuse", str(long_rig), "--out", str(out), "--frames", "0:60", "--no-progress", "--stateless"]
     proc = subprocess.Popen(args, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     t0 = time.time()
     while not (out / "frame_000009.ply").exists():
@@ -132,7 +140,7 @@ def test_ray_fuse_is_byte_identical_and_collect_too(ray_cluster, long_rig, refer
     for collect in (False, True):
         out = tmp_path / f"o{int(collect)}"
         with RayEngine(workers=2, chunk=3, collect=collect) as eng:
-            s = FusePipeline(long_rig, SparkConfig(), frames=slice(0, 12), out_dir=out).run(progress=False, engine=eng)
+            s = FusePipeline(long_rig, stateless(), frames=slice(0, 12), out_dir=out).run(progress=False, engine=eng)
         frames_once(out, 12, reference)
         assert s["engine"] == "ray" and s["workers"] == 2 and s["collect"] is collect and s["complete"]
         assert sum(w["frames"] for w in s["per_worker"].values()) == 12 and all(w["fps"] > 0 for w in s["per_worker"].values())
@@ -163,7 +171,7 @@ def test_ray_worker_killed_mid_run(ray_cluster, long_rig, reference, tmp_path):
     th = threading.Thread(target=killer)
     th.start()
     with RayEngine(workers=2, chunk=4) as eng:
-        s = FusePipeline(long_rig, SparkConfig(), frames=slice(0, 60), out_dir=out).run(progress=False, engine=eng)
+        s = FusePipeline(long_rig, stateless(), frames=slice(0, 60), out_dir=out).run(progress=False, engine=eng)
     th.join()
     assert killed, "no worker was running a chunk to kill"
     frames_once(out, 60, reference)
@@ -192,11 +200,11 @@ def test_ray_eval_matches_in_process(ray_cluster, rig, tmp_path):
 def test_resume_after_a_torn_manifest_line_and_an_unrecorded_frame(rig, reference, tmp_path):
     """kill -9 can cut the manifest's last line, or land between a frame's rename and its line."""
     out = tmp_path / "o"
-    FusePipeline(rig, SparkConfig(), out_dir=out).run(progress=False)
+    FusePipeline(rig, stateless(), out_dir=out).run(progress=False)
     lines = (out / MANIFEST).read_text().splitlines(keepends=True)
     (out / MANIFEST).write_text("".join(lines[:-2]) + lines[-2][: len(lines[-2]) // 2])  # frame 2's line torn, frame 3's gone
     (out / "frame_000002.ply").unlink()  # frame 2 was never renamed; frame 3 was, but not recorded
-    s = FusePipeline(rig, SparkConfig(), out_dir=out).run(progress=False, resume=True)
+    s = FusePipeline(rig, stateless(), out_dir=out).run(progress=False, resume=True)
     frames_once(out, RENDERED, reference)
     assert s["frames"] == RENDERED and s["resumed_frames"] == 3 and s["per_worker"]["in-process"]["frames"] == 1
 
@@ -204,8 +212,8 @@ def test_resume_after_a_torn_manifest_line_and_an_unrecorded_frame(rig, referenc
 def test_cli_ray_resumes_an_in_process_run(ray_cluster, long_rig, reference, tmp_path, capsys):
     """`--resume` works across engines: frames 0..5 in process, then `--engine ray` fuses only 6..11."""
     out = tmp_path / "o"
-    main(["fuse", str(long_rig), "--frames", "0:6", "--out", str(out), "--no-progress"])
-    main(["fuse", str(long_rig), "--frames", "0:12", "--out", str(out), "--resume", "--engine", "ray", "--workers", "2", "--chunk", "2", "--no-progress"])
+    main(["fuse", str(long_rig), "--frames", "0:6", "--out", str(out), "--no-progress", "--stateless"])
+    main(["fuse", str(long_rig), "--frames", "0:12", "--out", str(out), "--resume", "--engine", "ray", "--workers", "2", "--chunk", "2", "--no-progress", "--stateless"])
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert "fused 12 frames (6 kept from the earlier run)" in line and "(ray, 2 worker(s))" in line
     frames_once(out, 12, reference)

@@ -25,24 +25,29 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from spark_cli.config import FuseConfig, TemporalConfig
-from spark_cli.fusion.confidence import box, sigma_z
+from spark_cli.fusion.confidence import sigma_z
 from spark_cli.fusion.device import resolve_device
+from spark_cli.fusion.fuseflow import compiled_kernel
 
 AGE = 1.25  # variance growth per frame without a reading: a pixel unseen for ~max_history frames takes the next one as new
 V_MAX = 1.0  # m^2: aged variance stops growing here (finite: inf / inf would be nan)
 THREADS = 1  # CPU threads of the stage: a few memory-bound passes; on a contested core more threads stall (fuseflow.auto_threads)
 
 
-def box_mean(x: torch.Tensor, w: torch.Tensor, r: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean of x over the pixels with weight w of each (2r+1)^2 window of (N,H,W) maps, and their count."""
-    s = box(F.pad(torch.stack([x * w, w]), (r, r, r, r)), r)  # shifted slices: ~10x F.avg_pool2d on the CPU
-    return s[0] / s[1].clamp(min=1.0), s[1]
+def block_mean(x: torch.Tensor, w: torch.Tensor, b: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean of x over the pixels with weight w of each b x b block of (N,H,W) maps (H, W multiples of b), and
+    their count, both back at full resolution. Blocks, not sliding windows: two passes instead of (2b)^2 taps."""
+    N, H, W = x.shape
+    s = torch.stack([x * w, w]).view(2, N, H // b, b, W // b, b).sum((3, 5))
+    mean = s[0] / s[1].clamp(min=1.0)
+    up = lambda y: y[:, :, None, :, None].expand(N, H // b, b, W // b, b).reshape(N, H, W)  # noqa: E731
+    return up(mean), up(s[1])
 
 
 def update(m: torch.Tensor, v: torch.Tensor, z: torch.Tensor, cfg: TemporalConfig, fc: FuseConfig):
@@ -54,8 +59,9 @@ def update(m: torch.Tensor, v: torch.Tensor, z: torch.Tensor, cfg: TemporalConfi
     ok = valid & (v > 0) & (u.abs() <= cfg.k_sigma)
     # Motion too slow for one pixel to show (a ramp of < 1 sigma per frame: a surface sliding sideways, a slow
     # approach) moves the innovations of a whole patch the same way; on a static patch their mean over n pixels
-    # scatters by 1/sqrt(n). A patch whose mean innovation exceeds k_motion / sqrt(n) is reset.
-    um, n = box_mean(u, ok.to(u.dtype), cfg.motion_radius)
+    # scatters by 1/sqrt(n). A patch (motion_block^2 pixels) whose mean innovation exceeds k_motion / sqrt(n) is
+    # reset. (H, W: multiples of motion_block, TemporalStage pads.)
+    um, n = block_mean(u, ok.to(u.dtype), cfg.motion_block)
     ok = ok & (um.abs() * torch.sqrt(n) <= cfg.k_motion)
     g = torch.clamp(v / (v + r).clamp(min=1e-12), min=1.0 / cfg.max_history)
     m2 = torch.where(ok, m + g * d, torch.where(valid, z, m))
@@ -66,11 +72,14 @@ def update(m: torch.Tensor, v: torch.Tensor, z: torch.Tensor, cfg: TemporalConfi
 class TemporalStage:
     """The stage for one camera set: `step(position, depth, reset)` per reader position, in order."""
 
-    def __init__(self, cfg: TemporalConfig, fuse_cfg: FuseConfig, device: str = "cpu"):
+    def __init__(self, cfg: TemporalConfig, fuse_cfg: FuseConfig, device: str = "cpu", compiled: bool = False):
         if cfg.max_history < 1 or cfg.restart < 1:
             raise ValueError("temporal.max_history and temporal.restart must be >= 1")
         self.cfg, self.fc = cfg, fuse_cfg
         self.device = resolve_device(device)
+        # Compiled with fusion (fuse.compile): one fused loop, ~8x the eager ops on the CPU (docs/fusion.md).
+        self.compiled = compiled
+        self._update = compiled_kernel(update) if compiled else update
         self.state: list | None = None  # per estimator [m, v], each (N, H, W): all cameras, zero-padded to the largest
         self.shapes: list | None = None
         self.last: int | None = None  # position of the last step
@@ -115,10 +124,11 @@ class TemporalStage:
 
     def _step(self, p: int, depth: list[np.ndarray], reset: list[int]) -> list[np.ndarray]:
         shapes = [tuple(d.shape) for d in depth]
-        H, W = max(s[0] for s in shapes), max(s[1] for s in shapes)
+        b = self.cfg.motion_block
+        H, W = -(-max(s[0] for s in shapes) // b) * b, -(-max(s[1] for s in shapes) // b) * b
         if all(s == (H, W) for s in shapes):
             z = torch.from_numpy(np.stack(depth).astype(np.float32, copy=False)).to(self.device)
-        else:  # cameras of different sizes: zero-padded (no reading, no state) to the largest
+        else:  # cameras of different sizes: zero-padded (no reading, no state) to the largest, in whole blocks
             z = torch.zeros((len(depth), H, W), dtype=torch.float32, device=self.device)
             for k, d in enumerate(depth):  # per camera, not per pixel
                 z[k, : d.shape[0], : d.shape[1]] = torch.from_numpy(np.asarray(d, dtype=np.float32)).to(self.device)
@@ -134,11 +144,21 @@ class TemporalStage:
         use = 0 if p < h else (p // h - 1) % 2  # the older estimator
         out = None
         for e in range(2):
-            m, v, f = update(*self.state[e], z, self.cfg, self.fc)
+            m, v, f = self._run(*self.state[e], z)
             self.state[e] = [m, v]
             if e == use:
                 out = f.cpu().numpy()
         return [out[k, : s[0], : s[1]] for k, s in enumerate(shapes)]
+
+    def _run(self, m, v, z):
+        if not self.compiled:
+            return update(m, v, z, self.cfg, self.fc)
+        try:
+            return self._update(m, v, z, self.cfg, self.fc)
+        except Exception as e:  # noqa: BLE001 - torch.compile raises backend-specific errors; as FuseFlow: run eager
+            warnings.warn(f"temporal stage: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); running eager")
+            self.compiled = False
+            return update(m, v, z, self.cfg, self.fc)
 
     def _empty(self, z: torch.Tensor) -> list[torch.Tensor]:
         return [torch.zeros_like(z), torch.zeros_like(z)]
@@ -169,8 +189,8 @@ class FrameTemporal:
     """The stage as a FrameFilter (live loop, `spark eval`): frames in arrival order, one position each; a camera
     is reset when it is named in `moved` or its pose jumps. Camera sets that change (a camera dropped) start over."""
 
-    def __init__(self, cfg: TemporalConfig, fuse_cfg: FuseConfig, device: str = "cpu"):
-        self.stage = TemporalStage(cfg, fuse_cfg, device)
+    def __init__(self, cfg: TemporalConfig, fuse_cfg: FuseConfig, device: str = "cpu", compiled: bool = False):
+        self.stage = TemporalStage(cfg, fuse_cfg, device, compiled)
         self.cfg = cfg
         self.ids: list[str] | None = None
         self.prev_poses: np.ndarray | None = None
@@ -211,6 +231,6 @@ def depth_frame(reader, p: int):
     return reader.correct(read_frame(reader.root, reader.rig, reader.indices[p], load_color=False))
 
 
-def make_filter(cfg, device: str = "cpu"):
-    """The live loop's / eval's input filter from a SparkConfig: None when temporal.stateless."""
-    return None if cfg.temporal.stateless else FrameTemporal(cfg.temporal, cfg.fuse, device)
+def make_filter(cfg, device: str = "cpu", compiled: bool = False):
+    """The live loop's input filter from a SparkConfig: None when temporal.stateless."""
+    return None if cfg.temporal.stateless else FrameTemporal(cfg.temporal, cfg.fuse, device, compiled)

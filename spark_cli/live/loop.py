@@ -85,7 +85,7 @@ class LiveLoop:
         self.keep = [self.rig.ids.index(c) for c in self.tracker.ids]
         self.fuser = FuseFlow(fc, cams, fc.device)
         if self.filter is None:
-            self.filter = make_filter(self.cfg, str(self.fuser.device)) or no_filter
+            self.filter = make_filter(self.cfg, str(self.fuser.device), self.fuser.compiled) or no_filter
         if fc.threads <= 0 and self.fuser.device.type == "cpu":
             self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=auto_threads())
         self.started = True

@@ -83,7 +83,8 @@ def make_method(name: str, cfg: SparkConfig, cameras, device: str, tsdf_grid: TS
     depth cut (eval.depth_cut for raw-cut and Open3D, none for raw); TSDF runs may share one grid. `spark` has
     the temporal stage in front (a TemporalMethod: frames must come in order), `spark-stateless` not."""
     if name == "spark" and not cfg.temporal.stateless:
-        return TemporalMethod(FuseFlow(cfg.fuse, cameras, device=device), FrameTemporal(cfg.temporal, cfg.fuse, device))
+        ff = FuseFlow(cfg.fuse, cameras, device=device)
+        return TemporalMethod(ff, FrameTemporal(cfg.temporal, cfg.fuse, device, ff.compiled))
     if name in SPARK_METHODS:
         return FuseFlow(cfg.fuse, cameras, device=device).fuse_frame
     return make_baseline(name, cfg.eval.baseline_voxel, default_cut(name, cfg.eval.depth_cut), cfg.eval.tsdf_min_views, tsdf_grid)
