@@ -47,7 +47,7 @@ def test_every_metric_finite_for_every_method(sample_run):
     report, _, _ = sample_run
     rig = report["rigs"][0]
     assert rig["frames"] == [0, 1, 2] and rig["gt"]["poses"] and rig["gt"]["scene_mesh"]
-    assert list(rig["methods"]) == ["spark", "raw", "raw-cut", "open3d-naive", "open3d-tsdf"]
+    assert list(rig["methods"]) == ["spark", "spark-stateless", "raw", "raw-cut", "open3d-naive", "open3d-tsdf"]
     for name, m in rig["methods"].items():
         for k in METRICS:
             assert m[k] is not None and math.isfinite(m[k]), (name, k, m[k])
