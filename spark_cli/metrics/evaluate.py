@@ -517,7 +517,7 @@ def evaluate(
                          f"got {ec.depth_cut}, {ec.tsdf_min_views}, {ec.depth_cut_every}, {ec.band_near}, {ec.band_far}")
     counts = parse_counts(sweep_cams)
     cuts = parse_cuts(cfg.eval.depth_cuts if sweep_depth_cut in ("", "default") else sweep_depth_cut) if sweep_depth_cut is not None else None
-    if cuts and names == ["spark"]:
+    if cuts and all(n in SPARK_METHODS for n in names):
         raise SparkError("--sweep-depth-cut sweeps the baselines: add raw, raw-cut, open3d-naive or open3d-tsdf to --methods")
     fused = Path(fused) if fused is not None else None
     if fused is not None and not fused.is_dir():
