@@ -25,7 +25,7 @@ from spark_cli.config import SparkConfig
 from spark_cli.errors import SparkError, notice
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.fuseflow import FuseFlow
-from spark_cli.fusion.temporal import FrameTemporal
+from spark_cli.fusion.temporal import FrameTemporal, moved_events
 from spark_cli.geometry import se3
 from spark_cli.io.extrinsics import Extrinsics, load_extrinsics
 from spark_cli.io.ply import read_cloud
@@ -95,9 +95,13 @@ class TemporalMethod:
 
     def __init__(self, fuser: FuseFlow, stage: FrameTemporal):
         self.fuser, self.stage = fuser, stage
+        self.events: dict[int, set[int]] = {}  # GMAC's `moved` events of the extrinsics file: {frame: camera indices}
 
     def __call__(self, frame: Frame, poses: np.ndarray) -> FusedCloud:
-        return self.fuser.fuse_frame(self.stage(frame, poses), poses)
+        return self.fuser.fuse_frame(self.stage(frame, poses, self._moved(frame)), poses)
+
+    def _moved(self, frame: Frame) -> list[str]:
+        return [frame.cameras[k].id for k in self.events.get(frame.index, ()) if k < len(frame.cameras)]
 
     def reset(self) -> None:
         self.stage.reset()
@@ -107,7 +111,7 @@ class TemporalMethod:
         a chunk (spark eval --engine ray) scores the frames an in-process run would."""
         self.reset()
         for frame in self.stage.warm(reader, first):
-            self.stage(frame, poses_at(frame.index))
+            self.stage(frame, poses_at(frame.index), self._moved(frame))
 
 
 def method_cut(name: str, cfg: SparkConfig) -> str:
@@ -260,6 +264,8 @@ def evaluate_rig(
     runners: dict[str, Method | None] = {}
     for m in methods:
         runners[m] = None if (m == "spark" and fused is not None) else make_method(m, cfg, rig.cameras, device, grid)
+        if isinstance(runners[m], TemporalMethod) and ex is not None:
+            runners[m].events = moved_events(ex.report, ids)
     # Depth-cut sweep: each baseline family once per cut (a main run at the same family and cut is reused).
     families = list(dict.fromkeys(family(m) for m in methods if m not in SPARK_METHODS))
     if depth_cuts and surf is None:
