@@ -118,6 +118,23 @@ def _tabletop_things(ids: _Ids, rng: np.random.Generator, T: np.ndarray, height:
     return parts
 
 
+def _box_stack(ids: _Ids, rng: np.random.Generator, x: float, y: float) -> list[Mesh]:
+    """1-3 boxes (15-50 cm) stacked at (x, y), each turned and shifted a little."""
+    parts, z = [], 0.0
+    for _ in range(rng.integers(1, 4)):
+        s = rng.uniform(0.15, 0.5, size=3)
+        parts.append(box(-s / 2 * [1, 1, 0], s / 2 * [1, 1, 2], ids(), _at(x, y, z, rng.uniform(0, 90))))
+        z += s[2]
+        x, y = x + rng.uniform(-0.05, 0.05), y + rng.uniform(-0.05, 0.05)
+    return parts
+
+
+def _shelf(obj: int, T: np.ndarray) -> list[Mesh]:
+    """An open shelf 1 x 0.3 x 1.42 m (five 2 cm boards between two sides), long axis along local x."""
+    parts = [box((-0.5, -0.15, 0.35 * k), (0.5, 0.15, 0.35 * k + 0.02), obj, T) for k in range(5)]
+    return parts + [box((sx, -0.15, 0), (sx + 0.02, 0.15, 1.42), obj, T) for sx in (-0.5, 0.48)]
+
+
 @functools.lru_cache(maxsize=8)
 def _structured_static(seed: int) -> Mesh:
     rng = np.random.default_rng([seed, 1])
@@ -155,13 +172,7 @@ def _complex_static(seed: int) -> Mesh:
     parts = _room(ids, corridor=False)
     # Stacks of boxes.
     for _ in range(6):
-        x, y = rng.uniform(-1.2, 1.2), rng.uniform(-0.9, 0.9)
-        z = 0.0
-        for _ in range(rng.integers(1, 4)):
-            s = rng.uniform(0.15, 0.5, size=3)
-            parts.append(box(-s / 2 * [1, 1, 0], s / 2 * [1, 1, 2], ids(), _at(x, y, z, rng.uniform(0, 90))))
-            z += s[2]
-            x, y = x + rng.uniform(-0.05, 0.05), y + rng.uniform(-0.05, 0.05)
+        parts += _box_stack(ids, rng, rng.uniform(-1.2, 1.2), rng.uniform(-0.9, 0.9))
     # Spheres and cylinders of many sizes.
     for _ in range(10):
         x, y = rng.uniform(-1.3, 1.3), rng.uniform(-1.0, 1.0)
@@ -182,11 +193,7 @@ def _complex_static(seed: int) -> Mesh:
         parts.append(box((x, y0, 0), (x + 0.02, y0 + 0.02, 1.0), fid))
     parts.append(box((-1.0, y0, 0.95), (0.6, y0 + 0.02, 1.0), fid))
     sh = _at(-2.3, rng.uniform(-1.0, 1.0), yaw_deg=90 + rng.uniform(-8, 8))  # against the x- wall
-    sid = ids()
-    for k in range(5):
-        parts.append(box((-0.5, -0.15, 0.35 * k), (0.5, 0.15, 0.35 * k + 0.02), sid, sh))
-    for sx in (-0.5, 0.48):
-        parts.append(box((sx, -0.15, 0), (sx + 0.02, 0.15, 1.42), sid, sh))
+    parts += _shelf(ids(), sh)
     # A tree: trunk and recursive thin branches.
     base = np.array([rng.uniform(0.2, 0.6), rng.uniform(-0.5, 0.5), 0.0])
     stack = [(base, np.array([0, 0, 1.0]), 0.7, 0.05, 0)]
@@ -221,17 +228,26 @@ def _tr(x, y, z) -> np.ndarray:
 
 
 def _person(t: float, seed: int) -> Mesh:
-    """A walking person: torso, head, arms and legs as primitives driven by a gait cycle (non-rigid as a whole)."""
+    """The dynamic scene's walker: back and forth along x at y0, inside the camera ring."""
     rng = np.random.default_rng([seed, 3])
-    y0, x_span, speed = -0.8 + rng.uniform(-0.03, 0.03), 1.1, 0.6  # back and forth along x at y0, inside the camera ring
+    y0 = -0.8 + rng.uniform(-0.03, 0.03)
+    return walker(t, (-1.1, y0), (1.1, y0), 0.6, rng.uniform(0, 1))
+
+
+def walker(t: float, a, b, speed: float, phase0: float, first_id: int = _DYNAMIC_ID) -> Mesh:
+    """A walking person: torso, head, arms and legs as primitives driven by a gait cycle (non-rigid as a whole),
+    walking back and forth between floor points a and b (x, y) at `speed` m/s; phase0 in [0, 1) offsets the
+    walk; object ids start after first_id (a second walker needs its own range)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    x_span = np.linalg.norm(b - a) / 2
     period = 4 * x_span / speed
-    s = (t * speed / (2 * x_span) + rng.uniform(0, 1)) % 2.0  # 0..2: forward then back
-    x = -x_span + (s if s < 1 else 2 - s) * 2 * x_span
-    heading = 0.0 if s < 1 else 180.0
+    s = (t * speed / (2 * x_span) + phase0) % 2.0  # 0..2: forward then back
+    x, y0 = a + (s if s < 1 else 2 - s) * (b - a)
+    heading = float(np.degrees(np.arctan2(*(b - a)[::-1]))) + (0.0 if s < 1 else 180.0)
     phase = 2 * np.pi * 0.9 * t + 2 * np.pi * t / period
     bob = 0.025 * abs(np.cos(phase))
     body = _at(x, y0, bob, heading)
-    ids = _Ids(_DYNAMIC_ID)
+    ids = _Ids(first_id)
     parts = []
 
     def rigid(local: Mesh, T: np.ndarray, off) -> Mesh:

@@ -4,7 +4,9 @@ Every camera that sees a surface point computes the same color for it, so keypoi
 A smooth sinusoid gives too few SIFT matches between views 45 deg apart, and so does smooth fractal noise (~100
 inliers here); what works is layered sharp-edged spots at five scales (2-33 cm): 300-860 RANSAC inliers per
 neighbour pair of an 8-camera VGA ring (tests/test_synth_texture.py).
-Shading is Lambertian from the face normal with a fixed light direction: view-independent, like the albedo.
+Objects with ids >= PLAIN get a plain albedo instead (smooth, low-contrast: painted walls; the random scene's
+low-texture rooms, synth/random_scene.py). Shading is Lambertian from the face normal with a fixed light
+direction: view-independent, like the albedo.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ OCTAVES = (3.0, 6.0, 12.0, 24.0, 48.0)  # spot-layer frequencies, cycles per met
 SPOT_THRESHOLD = 0.55  # a layer covers where its noise exceeds this (~40% of the surface)
 SPOT_LEVELS = (0.08, 1.0, 0.3, 0.85, 0.05)  # brightness of each layer's spots (dark/bright alternate)
 _MASK32 = 0xFFFFFFFF
+PLAIN = 1 << 20  # object ids from here on are plain-painted (the other scenes' ids stay far below)
+PLAIN_FREQS = (0.7, 2.0)  # cycles per metre of the plain albedo's two smooth shading layers
+PLAIN_CONTRAST = (0.08, 0.04)  # their brightness amplitude (+-): a few grey levels, no edges
 
 
 def _hash(ix: torch.Tensor, iy: torch.Tensor, iz: torch.Tensor, salt: torch.Tensor) -> torch.Tensor:
@@ -101,7 +106,19 @@ def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int, footprint: torch.Ten
         else:
             alpha = (2.0 * (0.5 / freq) / footprint - 1.0).clamp(0, 1)[:, None]  # half a cycle: 0.5 px -> 0, 1 px -> 1
             col = torch.where(spot, col + alpha * (paint - col), col)
+    plain = obj >= PLAIN
+    if bool(plain.any()):
+        col = torch.where(plain[:, None], _plain(tex, offs, c1, seed), col)
     return col.clamp(0, 1)
+
+
+def _plain(tex: torch.Tensor, offs: torch.Tensor, c1: torch.Tensor, seed: int) -> torch.Tensor:
+    """Paint: the object's color pulled towards light grey, modulated by +-12% of smooth noise (no sharp edges)."""
+    base = 0.45 * c1 + 0.45
+    shade = torch.ones_like(tex[:, :1])
+    for k, (freq, amp) in enumerate(zip(PLAIN_FREQS, PLAIN_CONTRAST)):
+        shade = shade + amp * (2 * value_noise(tex * freq + offs, seed, len(OCTAVES) + 1 + k)[:, None] - 1)
+    return base * shade
 
 
 def shade(normals: torch.Tensor) -> torch.Tensor:
