@@ -21,6 +21,13 @@ synth:
   png_compression: 1
   flying: 0.3
   threads: 4
+  rig_poses: true
+  random_shape: any
+  random_texture: any
+  random_layout: any
+  random_people: any
+  random_symmetric: any
+  random_cams: 0
 fuse:
   device: auto
   alpha: 0.5

@@ -28,7 +28,7 @@ class ReaderConfig:
 
 @dataclass
 class SynthConfig:
-    scene: str = "structured"  # structured | complex | dynamic
+    scene: str = "structured"  # structured | complex | dynamic | random (a room family drawn from the seed)
     cams: int = 8
     frames: int = 10
     width: int = 640
@@ -45,6 +45,14 @@ class SynthConfig:
     png_compression: int = 1  # zlib level 0-9 of the PNGs (speed vs size; fixed => byte-identical output)
     flying: float = 0.3  # probability that a depth-edge pixel becomes a flying pixel (all models but stereo, which fattens edges)
     threads: int = 4  # image-encoding threads (overlap with rendering)
+    rig_poses: bool = True  # write T_world_cam into rig.yaml (false: extrinsics unknown, calibration starts from nothing)
+    # scene random (synth/random_scene.py): each choice is drawn from the seed unless forced here
+    random_shape: str = "any"  # any | box | L | open (one wall missing)
+    random_texture: str = "any"  # any | plain (smooth, low-contrast everywhere) | mixed (plain walls) | textured
+    random_layout: str = "any"  # any | ring | arc | facing (two opposite walls) | corners (ceiling height)
+    random_people: str = "any"  # any | none | walking (1-2 walkers)
+    random_symmetric: str = "any"  # any | yes (a bare, possibly square box) | no
+    random_cams: int = 0  # cameras; 0 = drawn from the seed (4-16); `spark synth --cams N --scene random` sets it
 
 
 @dataclass
@@ -310,8 +318,13 @@ UNIT = Rule(lo=0.0, hi=1.0)  # a fraction / probability
 RULES: dict[str, Rule] = {
     "reader.threads": POS,
     "reader.summary_frames": POS,
-    "synth.scene": Rule(choices=("structured", "complex", "dynamic")),
-    "synth.noise": Rule(choices=("none", "kinect", "realsense")),
+    "synth.scene": Rule(choices=("structured", "complex", "dynamic", "random")),
+    "synth.noise": Rule(choices=("none", "kinect", "realsense", "kinect-steps", "stereo", "multipath")),
+    "synth.random_shape": Rule(choices=("any", "box", "L", "open")),
+    "synth.random_texture": Rule(choices=("any", "plain", "mixed", "textured")),
+    "synth.random_layout": Rule(choices=("any", "ring", "arc", "facing", "corners")),
+    "synth.random_people": Rule(choices=("any", "none", "walking")), "synth.random_symmetric": Rule(choices=("any", "yes", "no")),
+    "synth.random_cams": Rule(hi=64),
     "synth.cams": POS, "synth.frames": POS, "synth.width": POS, "synth.height": POS, "synth.fps": POS,
     "synth.depth_scale": POS, "synth.threads": POS, "synth.flying": UNIT,
     "synth.color_format": Rule(choices=("png", "jpg")),

@@ -8,6 +8,8 @@ encoding to a thread pool so it overlaps the next frame's rendering. Same seed -
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
+import json
 import re
 import zipfile
 from collections import deque
@@ -28,7 +30,10 @@ from spark_cli.rig.groundtruth import POSES, save_poses
 from spark_cli.synth.layout import kinect_intrinsics, ring_layout
 from spark_cli.synth.noise import MODELS, apply_noise, to_uint16
 from spark_cli.synth.render import Hits, MeshRaycaster, composite, make_rays, rays_at
+from spark_cli.synth import random_scene
 from spark_cli.synth.scenes import CENTER, SCENES, build_scene
+
+ALL_SCENES = SCENES + ("random",)
 
 CHUNK = 8  # cameras rendered and noised together (one ray-cast call each); bounds memory for big rigs
 _ANGLE = {"deg": 1.0, "rad": 180.0 / np.pi}
@@ -84,8 +89,12 @@ def parse_bumps(spec: str, cams: int, frames: int) -> list[Bump]:
 
 def check_config(cfg: SynthConfig) -> None:
     """Every user-facing value is checked before anything is rendered (one-line SparkErrors)."""
-    if cfg.scene not in SCENES:
-        raise SparkError(f"unknown scene {cfg.scene!r} (choose {', '.join(SCENES)})", "--scene")
+    if cfg.scene not in ALL_SCENES:
+        raise SparkError(f"unknown scene {cfg.scene!r} (choose {', '.join(ALL_SCENES)})", "--scene")
+    if cfg.scene == "random":
+        random_scene.check(cfg)
+    if cfg.perturb and not cfg.rig_poses:
+        raise SparkError("--perturb disturbs the rig.yaml extrinsics, which synth.rig_poses false leaves out", "--perturb")
     if cfg.noise not in MODELS:
         raise SparkError(f"unknown noise model {cfg.noise!r} (choose {', '.join(MODELS)})", "--noise")
     for name, lo in (("cams", 1), ("frames", 1), ("width", 16), ("height", 16), ("threads", 1)):
@@ -105,9 +114,27 @@ def check_config(cfg: SynthConfig) -> None:
         raise SparkError("png_compression must be 0..9 and jpeg_quality 1..100", "synth")
 
 
-def gt_poses(cfg: SynthConfig, bumps: list[Bump]) -> np.ndarray:
-    """(T,N,4,4) exact per-frame T_world_cam: the ring layout, with each bump applied from its frame on."""
-    base = ring_layout(cfg.cams, cfg.seed, CENTER)
+@dataclass
+class Scene:
+    """What generate renders: the static mesh, the moving one at time t (None: nothing moves), the frame-0
+    camera poses (N,4,4) and, for the random scene, what was drawn (gt/scene.json)."""
+
+    static: object
+    dynamic: object
+    poses: np.ndarray
+    params: dict | None = None
+
+
+def make_scene(cfg: SynthConfig) -> Scene:
+    if cfg.scene == "random":
+        rs = random_scene.build(cfg)
+        return Scene(rs.static, rs.dynamic if rs.walkers else None, rs.poses, rs.params)
+    dynamic = (lambda t: build_scene(cfg.scene, cfg.seed, t)[1]) if cfg.scene == "dynamic" else None
+    return Scene(build_scene(cfg.scene, cfg.seed, 0.0)[0], dynamic, ring_layout(cfg.cams, cfg.seed, CENTER))
+
+
+def gt_poses(cfg: SynthConfig, bumps: list[Bump], base: np.ndarray) -> np.ndarray:
+    """(T,N,4,4) exact per-frame T_world_cam: the layout `base`, with each bump applied from its frame on."""
     poses = np.repeat(base[None], cfg.frames, axis=0)
     rng = np.random.default_rng([cfg.seed, 21])
     for b in bumps:
@@ -235,9 +262,11 @@ def generate(out: Path, cfg: SynthConfig, progress: bool = True, overwrite: bool
 
 def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> Path:
     check_config(cfg)
+    scene = make_scene(cfg)
+    cfg = dataclasses.replace(cfg, cams=len(scene.poses))  # the random scene draws its camera count
     bumps = parse_bumps(cfg.bump, cfg.cams, cfg.frames) if cfg.bump else []
-    poses = gt_poses(cfg, bumps)
-    advertised = rig_poses(cfg, poses[0])
+    poses = gt_poses(cfg, bumps, scene.poses)
+    advertised = rig_poses(cfg, poses[0]) if cfg.rig_poses else [None] * cfg.cams
     intr = kinect_intrinsics(cfg.width, cfg.height)
     K = intr.K
     ids = [f"cam{i:02d}" for i in range(cfg.cams)]
@@ -245,7 +274,7 @@ def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> P
     ext = "." + cfg.color_format
     cparams = [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality] if ext == ".jpg" else [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression]
     pparams = [cv2.IMWRITE_PNG_COMPRESSION, cfg.png_compression]
-    dynamic_scene = cfg.scene == "dynamic"
+    dynamic_scene = scene.dynamic is not None
 
     with atomic_dir(out, overwrite=overwrite) as tmp:
         cams = [CameraSpec(cid, W, H, intr, advertised[i]) for i, cid in enumerate(ids)]
@@ -253,8 +282,10 @@ def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> P
         gt = tmp / "gt"
         save_poses(gt, poses, ids)
         _fix_zip_times(gt / POSES)
-        static_mesh, _ = build_scene(cfg.scene, cfg.seed, 0.0)
+        static_mesh = scene.static
         static_mesh.save_ply(gt / "scene.ply")
+        if scene.params is not None:
+            (gt / "scene.json").write_text(json.dumps(scene.params, indent=1))
         for cid in ids:
             for sub in (tmp / cid / "color", tmp / cid / "depth", gt / "masks" / cid):
                 sub.mkdir(parents=True, exist_ok=True)
@@ -281,7 +312,7 @@ def _generate(out: Path, cfg: SynthConfig, progress: bool, overwrite: bool) -> P
                     for i in sel:
                         color_bytes.pop(i, None)
                 if dynamic_scene:
-                    _, dyn_mesh = build_scene(cfg.scene, cfg.seed, t / cfg.fps)
+                    dyn_mesh = scene.dynamic(t / cfg.fps)
                     dyn_caster = MeshRaycaster(dyn_mesh, cfg.seed, intr.fx)
                 gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, 30, t]).generate_state(1, np.uint64)[0] >> 1))
                 name = frame_name(t)
