@@ -405,7 +405,7 @@ def _check_cameras(static: Mesh, poses: np.ndarray) -> tuple[str | None, np.ndar
                 seen.add(int(j))
                 todo.append(int(j))
     if len(seen) < n:
-        return f"cameras {sorted(set(range(n)) - seen)} overlap no connected neighbour by >= {OVERLAP_MIN:.0%}", overlap
+        return f"camera {' '.join(map(str, sorted(set(range(n)) - seen)))} not connected to camera 0 by overlaps >= {OVERLAP_MIN:.0%}", overlap
     return None, overlap
 
 
