@@ -1,7 +1,7 @@
 """Speed of `spark synth` (8 cameras, 640x480 by default): frames/s of the cached renderer, side by side with
 the uncached peer (every frame re-casts and re-shades the static scene, as a naive renderer would).
 
-    .venv/bin/python bench/bench_synth.py [--scene structured] [--frames 20] [--cams 8]
+    .venv/bin/python bench/bench_synth.py [--scene structured|complex|dynamic|random] [--seed 0] [--frames 20] [--cams 8]
 
 Numbers from a shared machine are noisy: run it alone when you can.
 """
@@ -17,9 +17,9 @@ import numpy as np
 
 from spark_cli.config import SynthConfig
 from spark_cli.synth import generate
-from spark_cli.synth.layout import kinect_intrinsics, ring_layout
+from spark_cli.synth.generate import make_scene
+from spark_cli.synth.layout import kinect_intrinsics
 from spark_cli.synth.render import MeshRaycaster, make_rays
-from spark_cli.synth.scenes import CENTER, build_scene
 
 
 def run_generate(cfg: SynthConfig) -> tuple[float, float]:
@@ -36,9 +36,9 @@ def run_generate(cfg: SynthConfig) -> tuple[float, float]:
 
 def run_naive(cfg: SynthConfig, frames: int) -> float:
     """Seconds per frame of re-casting and re-shading everything (no cache, no files): the peer."""
-    static, _ = build_scene(cfg.scene, cfg.seed, 0.0)
-    caster = MeshRaycaster(static, cfg.seed)
-    P = ring_layout(cfg.cams, cfg.seed, CENTER)
+    scene = make_scene(cfg)
+    caster = MeshRaycaster(scene.static, cfg.seed)
+    P = scene.poses
     K = kinect_intrinsics(cfg.width, cfg.height).K
     t0 = time.perf_counter()
     for _ in range(frames):
@@ -54,8 +54,10 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--noise", default="kinect")
+    ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
-    cfg = SynthConfig(scene=a.scene, cams=a.cams, frames=a.frames, width=a.width, height=a.height, noise=a.noise)
+    cfg = SynthConfig(scene=a.scene, cams=a.cams, frames=a.frames, width=a.width, height=a.height, noise=a.noise, seed=a.seed,
+                      random_cams=a.cams)
     total, first = run_generate(cfg)
     steady = (total - first) / max(a.frames - 1, 1)
     naive = run_naive(cfg, 2)
