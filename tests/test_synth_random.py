@@ -19,6 +19,7 @@ from spark_cli.rig.groundtruth import GroundTruth
 from spark_cli.rig.reader import RigReader
 from spark_cli.synth import generate
 from spark_cli.synth import random_scene as R
+from spark_cli.synth.textures import PLAIN
 
 
 def _cfg(**kw) -> SynthConfig:
@@ -79,6 +80,7 @@ def test_forced_choices_and_camera_count(tmp_path):
         q = sc.params
         assert (q["layout"], q["shape"], q["texture"], q["cams"], len(sc.poses)) == (layout, "L", "plain", 6, 6)
         assert 1 <= len(q["people"]) <= 2 and q["block_m"] is not None
+        assert all(w[4] >= PLAIN for w in sc.walkers)  # plain rooms: plain clothes
     assert R.build(_cfg(seed=7, random_people="none")).walkers == []
     assert R.build(_cfg(seed=7, random_symmetric="yes")).params["furniture"] == []
     # The CLI: --cams overrides the drawn count; --no-rig-poses leaves the extrinsics out of rig.yaml only.

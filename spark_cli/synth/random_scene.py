@@ -5,7 +5,7 @@ What the seed draws (each can be forced by a `synth.random_*` key, `any` = drawn
     size       floor 3.5-6.5 x 3-5.5 m, 2.4-3.2 m high
     symmetric  a bare box (no furniture), square half of the time: registrations related by the room's
                symmetries explain the depth equally well (drawn for 20% of seeds under `any`)
-    texture    plain (every static surface smooth and low-contrast) | mixed (plain walls, floor and ceiling,
+    texture    plain (every surface smooth and low-contrast, the walkers' clothes too) | mixed (plain walls, floor and ceiling,
                textured furniture) | textured (the layered spots of textures.py everywhere)
     furniture  0-7 items: tables with chairs and things on them, side tables, box stacks, shelves and cabinets
                against walls (none in a symmetric room)
@@ -185,7 +185,7 @@ def _draw(rng, shape, texture, layout, people, symmetric, n_cams) -> tuple[Rando
             return None, "no walking path clear of the cameras"
         paths.append(seg)
         walkers.append((tuple(map(float, seg[0])), tuple(map(float, seg[1])), float(rng.uniform(0.5, 1.0)), float(rng.uniform()),
-                        _DYNAMIC_ID + 300 * k))
+                        (PLAIN if texture == "plain" else 0) + _DYNAMIC_ID + 300 * k))  # plain rooms: plain clothes too
     furniture = [] if sym == "yes" else _furnish(rng, room, furn_ids, cam_xy, paths, parts)
     static = concat(parts)
     why, overlap = _check_cameras(static, poses)
