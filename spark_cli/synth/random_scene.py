@@ -219,15 +219,15 @@ def _shell(room: _Room, ids: _Ids) -> list[Mesh]:
     return parts
 
 
-def _perimeter(P: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Points at arc lengths s along the closed polygon P, and the inward normal there (P counter-clockwise)."""
+def _perimeter(P: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(M,2) points at arc lengths s along the closed polygon P."""
     edges = np.roll(P, -1, 0) - P
     lens = np.linalg.norm(edges, axis=1)
     cum = np.concatenate([[0], np.cumsum(lens)])
     s = np.mod(s, cum[-1])
     k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(P) - 1)
     d = edges[k] / lens[k, None]
-    return P[k] + d * (s - cum[k])[:, None], np.stack([-d[:, 1], d[:, 0]], 1)
+    return P[k] + d * (s - cum[k])[:, None]
 
 
 def _cameras(rng, room: _Room, layout: str, n: int) -> np.ndarray:
@@ -240,7 +240,7 @@ def _cameras(rng, room: _Room, layout: str, n: int) -> np.ndarray:
         span = total if layout == "ring" else rng.uniform(0.3, 0.55) * total
         step = span / n if layout == "ring" else span / max(n - 1, 1)
         s = rng.uniform(0, total) + step * (np.arange(n) + rng.uniform(-0.08, 0.08, n))
-        xy, _ = _perimeter(P, s)
+        xy = _perimeter(P, s)
         z = rng.uniform(1.2, 2.0, n)
     elif layout == "facing":
         axis = int(rng.integers(2))  # cameras on the two walls normal to this axis
@@ -269,7 +269,7 @@ def _cameras(rng, room: _Room, layout: str, n: int) -> np.ndarray:
                 g = int(np.argmax(gaps))
                 s.append(ss[g] + gaps[g] / 2)
             s = np.sort(np.mod(s, total))
-        xy, _ = _perimeter(P, np.asarray(s) + rng.uniform(-0.05, 0.05, n))
+        xy = _perimeter(P, np.asarray(s) + rng.uniform(-0.05, 0.05, n))
         z = room.Z - rng.uniform(0.3, 0.45, n)
     poses = np.zeros((n, 4, 4))
     for i in range(n):

@@ -90,11 +90,28 @@ def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int, footprint: torch.Ten
     brightness. Sharp edges at five scales give SIFT many distinctive blobs and corners from 1.5 to 5 m.
     """
     tex = tex.to(torch.float32)
-    # A random lattice offset per object: every object shows a different part of the noise field.
+    plain = obj >= PLAIN
+    if not bool(plain.any()):
+        return _spots(tex, obj, seed, footprint)
+    col = torch.empty((len(tex), 3), dtype=torch.float32)  # each point's noise is its own: paint the two kinds apart
+    if not bool(plain.all()):
+        keep = ~plain
+        col[keep] = _spots(tex[keep], obj[keep], seed, None if footprint is None else footprint[keep])
+    offs, c1, _ = _object_params(obj[plain], seed)
+    col[plain] = _plain(tex[plain], offs, c1, seed).clamp(0, 1)
+    return col
+
+
+def _object_params(obj: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per point: its object's lattice offset (every object shows a different part of the noise field) and two colors."""
     uniq, inv = torch.unique(obj, return_inverse=True)
     offs = torch.stack([_hash(uniq, torch.full_like(uniq, k), torch.full_like(uniq, 7), torch.full_like(uniq, seed)) for k in range(3)], -1)
-    offs = (offs * GRID)[inv]
     c1, c2 = (c[inv] for c in _base_colors(uniq, seed))
+    return (offs * GRID)[inv], c1, c2
+
+
+def _spots(tex: torch.Tensor, obj: torch.Tensor, seed: int, footprint: torch.Tensor | None) -> torch.Tensor:
+    offs, c1, c2 = _object_params(obj, seed)
     m = value_noise(tex * 2.0 + offs, seed, len(OCTAVES))[:, None]
     col = (c1 * m + c2 * (1 - m)) * 0.6
     for k, freq in enumerate(OCTAVES):
@@ -106,9 +123,6 @@ def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int, footprint: torch.Ten
         else:
             alpha = (2.0 * (0.5 / freq) / footprint - 1.0).clamp(0, 1)[:, None]  # half a cycle: 0.5 px -> 0, 1 px -> 1
             col = torch.where(spot, col + alpha * (paint - col), col)
-    plain = obj >= PLAIN
-    if bool(plain.any()):
-        col = torch.where(plain[:, None], _plain(tex, offs, c1, seed), col)
     return col.clamp(0, 1)
 
 
