@@ -182,3 +182,16 @@ def test_walkers_move_only_where_the_masks_say(tmp_path):
             assert n_walkers >= 1 and moved_total > 200
         else:
             assert n_walkers == 0 and moved_total == 0
+
+
+def test_config_keys_are_checked(tmp_path):
+    from spark_cli.config import load_config
+
+    f = tmp_path / "c.yaml"
+    for bad in ("random_texture: wood", "random_cams: 100", "random_people: 3", "rig_poses: maybe"):
+        f.write_text(f"synth:\n  {bad}\n")
+        with pytest.raises(SparkError, match="c.yaml"):
+            load_config(f)
+    f.write_text("synth:\n  scene: random\n  random_layout: corners\n  rig_poses: false\n")
+    cfg = load_config(f).synth
+    assert (cfg.scene, cfg.random_layout, cfg.rig_poses) == ("random", "corners", False)
