@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,11 +131,17 @@ def run_seed(family: str, seed: int, args) -> dict:
         if p is None:
             row["error"] = f"calibrate: timeout after {args.timeout:g} s"
             return row
+        ids = [c["id"] for c in yaml.safe_load((rig / "rig.yaml").read_text())["cameras"]]
+        if p.returncode == 2 and "only the reference camera could be calibrated" in p.stderr:
+            # calibrate refused to write anything: every other camera reported failed (an outcome, not an error)
+            ex = {"cameras": [ids[0]], "T_world_cam": {ids[0]: np.eye(4).tolist()},
+                  "report": {"reference": ids[0], "failed": {c: _last_line(p) for c in ids[1:]}}}
+            row.update(classify(ex, GroundTruth(rig).poses(ids)[0], ids), time_s=None, notes=["calibrate exited: " + _last_line(p)])
+            return row
         if p.returncode != 0 or not out.is_file():
             row["error"] = "calibrate: " + _last_line(p)
             return row
         ex = json.loads(out.read_text())
-        ids = [c["id"] for c in __import__("yaml").safe_load((rig / "rig.yaml").read_text())["cameras"]]
         row.update(classify(ex, GroundTruth(rig).poses(ids)[0], ids))
         t = ex.get("report", {}).get("timing", {})
         row["time_s"] = t.get("total_s")
