@@ -171,7 +171,7 @@ def summarize(rows: list[dict]) -> dict:
         done = [r for r in rs if not r.get("error")]
         times = [r["time_s"] for r in done if r.get("time_s") is not None]
         out[fam] = {
-            "seeds": len(rs), "errors": len(rs) - len(done),
+            "seeds": len(rs), "errors": len(rs) - len(done), "timeouts": sum("timeout" in (r.get("error") or "") for r in rs),
             "success": sum(r["success"] for r in done), "success_pct": round(100 * sum(r["success"] for r in done) / max(len(rs), 1), 1),
             "seeds_silently_wrong": sum(r["n_wrong"] > 0 for r in done), "cams_silently_wrong": sum(r["n_wrong"] for r in done),
             "cams_reported_failed": sum(r["n_failed"] for r in done), "cams_off": sum(r["n_off"] for r in done),
@@ -181,25 +181,29 @@ def summarize(rows: list[dict]) -> dict:
     return out
 
 
+def _secs(v) -> str:
+    return "-" if v is None else f"{v:.1f}"  # synth: '-' = the rig was rendered by an earlier (interrupted) run
+
+
 def markdown(rows: list[dict], summary: dict, command: str) -> str:
-    lines = [f"`{command}`", "", "| family | seeds | success | seeds silently wrong | cams silently wrong | cams reported failed | cams off | errors | median s | max s | > 15 s |",
+    lines = [f"`{command}`", "", "| family | seeds | success | seeds silently wrong | cams silently wrong | cams reported failed | cams off | errors (timeouts) | median s | max s | > 15 s |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for fam, s in summary.items():
         lines.append(f"| {fam} | {s['seeds']} | {s['success']} ({s['success_pct']:g}%) | {s['seeds_silently_wrong']} | {s['cams_silently_wrong']} | "
-                     f"{s['cams_reported_failed']} | {s['cams_off']} | {s['errors']} | {s['time_median_s']} | {s['time_max_s']} | {s['seeds_over_15s']} |")
+                     f"{s['cams_reported_failed']} | {s['cams_off']} | {s['errors']} ({s['timeouts']}) | {s['time_median_s']} | {s['time_max_s']} | {s['seeds_over_15s']} |")
     lines += ["", "| family | seed | scene | outcome | ok/off/failed/wrong | max err deg / mm | calibrate s | synth s | detail |", "|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["family"], r["seed"])):
         sc = r.get("scene", {})
         desc = f"{sc.get('shape', '?')} {sc.get('layout', '?')} {sc.get('texture', '?')}{' sym' if sc.get('symmetric') else ''} p{sc.get('people', '?')} f{sc.get('furniture', '?')}"
         if r.get("error"):
-            lines.append(f"| {r['family']} | {r['seed']} | {desc} | error | | | | {r.get('synth_s', 0) or 0:.1f} | {r['error'][:120]} |")
+            lines.append(f"| {r['family']} | {r['seed']} | {desc} | error | | | | {_secs(r.get('synth_s'))} | {r['error'][:120]} |")
             continue
         wrong = [f"{c} {v['rot_deg']:.1f}deg/{v['trans_mm']:.0f}mm" for c, v in r["cameras"].items() if v["outcome"] == "wrong"]
         failed = [c for c, v in r["cameras"].items() if v["outcome"] == "failed"]
         detail = "; ".join(([f"wrong: {', '.join(wrong)}"] if wrong else []) + ([f"failed: {', '.join(failed)}"] if failed else []))
         me = f"{r['max_rot_deg']:.3f} / {r['max_trans_mm']:.1f}" if r["max_rot_deg"] is not None else "-"
         lines.append(f"| {r['family']} | {r['seed']} | {desc} | {_outcome(r)} | {r['n_ok']}/{r['n_off']}/{r['n_failed']}/{r['n_wrong']} | {me} | "
-                     f"{r['time_s'] if r.get('time_s') is None else format(r['time_s'], '.1f')} | {r.get('synth_s') or 0:.1f} | {detail} |")
+                     f"{_secs(r.get('time_s'))} | {_secs(r.get('synth_s'))} | {detail} |")
     return "\n".join(lines) + "\n"
 
 
