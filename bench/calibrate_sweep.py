@@ -221,7 +221,9 @@ def plot(rows: list[dict], path: Path) -> None:
         x = np.arange(len(rs))
         t = [r.get("time_s") or r.get("wall_s") or 0 for r in rs]
         ax.bar(x, t, color=[colors[_outcome(r)] for r in rs])
-        ax.axhline(15, color="grey", ls="--", lw=1)
+        ax.axhline(15, color="grey", ls="--", lw=1)  # the <= 15 s target
+        if max(t, default=0) > 150:
+            ax.set_yscale("log")
         ax.set_xticks(x, [str(r["seed"]) for r in rs], fontsize=7)
         ax.set_ylabel("calibrate s")
         ax.set_title(fam, fontsize=10)
