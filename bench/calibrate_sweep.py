@@ -14,8 +14,9 @@ camera's frame, so poses are compared relative to the reference camera with gt/p
 and a seed succeeds when every camera is ok. Families (every other choice is drawn from the seed):
   textured      textured walls and furniture, walkers or not
   plain-people  plain (smooth, low-contrast) surfaces everywhere, 1-2 people walking
-Per-seed rows are cached in OUT/rows/<family>-seed<S>.json (a rerun skips done seeds, whatever the calibrate code: give each code version its own OUT; --retry-errors redoes
-error rows); OUT/sweep.json, sweep.md (table) and sweep.png (time and outcome per seed) are rewritten at the end.
+Per-seed rows are cached in OUT/rows/<family>-seed<S>.json (a rerun skips done seeds, whatever the calibrate
+code: give each code version its own OUT; --retry-errors redoes error rows); OUT/sweep.json, sweep.md (table)
+and sweep.png (time and outcome per seed) are rewritten at the end.
 Times: calibrate's own total (report timing, the <= 15 s target), the subprocess wall time (+ ~3 s of imports),
 and synth's wall time. This machine is shared: timings are noisy.
 """

@@ -395,7 +395,8 @@ def _check_cameras(static: Mesh, poses: np.ndarray) -> tuple[str | None, np.ndar
             return f"camera {i} {clear[i]:.2f} m from a surface", overlap
         if valid[i].mean() < MIN_VALID or (z[i][z[i] > 0] < NEAR_M).mean() > MAX_NEAR or np.median(zi) < MIN_MEDIAN_M:
             near = (z[i][z[i] > 0] < NEAR_M).mean()
-            return f"camera {i} sees too little of the room (valid {valid[i].mean():.0%}, {near:.0%} nearer than {NEAR_M} m, median {np.median(zi) if len(zi) else 0:.2f} m)", overlap
+            med = np.median(zi) if len(zi) else 0.0
+            return f"camera {i} sees too little of the room (valid {valid[i].mean():.0%}, {near:.0%} nearer than {NEAR_M} m, median {med:.2f} m)", overlap
     A = np.minimum(overlap, overlap.T) >= OVERLAP_MIN
     seen, todo = {0}, [0]
     while todo:
