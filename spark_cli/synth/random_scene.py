@@ -23,7 +23,9 @@ attempt of the same seed's generator, so the result stays deterministic). What w
 from __future__ import annotations
 
 import functools
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -34,6 +36,7 @@ from spark_cli.errors import SparkError
 from spark_cli.geometry import se3
 from spark_cli.synth.layout import kinect_intrinsics
 from spark_cli.synth.mesh import Mesh, box, concat, empty
+from spark_cli.synth.render import make_rays
 from spark_cli.synth.scenes import _DYNAMIC_ID, WALL, _at, _box_stack, _chair, _Ids, _shelf, _table, _tabletop_things, walker
 from spark_cli.synth.textures import PLAIN
 
@@ -377,8 +380,6 @@ def _furnish(rng, room: _Room, ids: _Ids, cam_xy: np.ndarray, paths: list, parts
 
 def _check_cameras(static: Mesh, poses: np.ndarray) -> tuple[str | None, np.ndarray]:
     """Why the cameras are unusable (None if fine), and the (N,N) overlap matrix of a coarse noise-free render."""
-    from spark_cli.synth.render import make_rays  # render imports open3d's raycaster; kept local like generate's
-
     n = len(poses)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(static.vertices.astype(np.float32)), o3d.core.Tensor(static.triangles.astype(np.uint32)))
@@ -443,9 +444,6 @@ def _overlap(z: np.ndarray, valid: np.ndarray, poses: np.ndarray, K: np.ndarray)
 
 def describe(rig) -> str:
     """One line of what a random rig's gt/scene.json says was drawn."""
-    import json
-    from pathlib import Path
-
     p = json.loads((Path(rig) / "gt" / "scene.json").read_text())
     room = "x".join(f"{v:g}" for v in p["room_m"])
     return (f"{p['shape']} room {room} m{' (symmetric, bare)' if p['symmetric'] else ''}, {p['texture']} texture, "
