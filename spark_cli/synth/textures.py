@@ -4,7 +4,9 @@ Every camera that sees a surface point computes the same color for it, so keypoi
 A smooth sinusoid gives too few SIFT matches between views 45 deg apart, and so does smooth fractal noise (~100
 inliers here); what works is layered sharp-edged spots at five scales (2-33 cm): 300-860 RANSAC inliers per
 neighbour pair of an 8-camera VGA ring (tests/test_synth_texture.py).
-Shading is Lambertian from the face normal with a fixed light direction: view-independent, like the albedo.
+Objects with ids >= PLAIN get a plain albedo instead (smooth, low-contrast: painted walls; the random scene's
+low-texture rooms, synth/random_scene.py). Shading is Lambertian from the face normal with a fixed light
+direction: view-independent, like the albedo.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ OCTAVES = (3.0, 6.0, 12.0, 24.0, 48.0)  # spot-layer frequencies, cycles per met
 SPOT_THRESHOLD = 0.55  # a layer covers where its noise exceeds this (~40% of the surface)
 SPOT_LEVELS = (0.08, 1.0, 0.3, 0.85, 0.05)  # brightness of each layer's spots (dark/bright alternate)
 _MASK32 = 0xFFFFFFFF
+PLAIN = 1 << 20  # object ids from here on are plain-painted (the other scenes' ids stay far below)
+PLAIN_FREQS = (0.7, 2.0)  # cycles per metre of the plain albedo's two smooth shading layers
+PLAIN_CONTRAST = (0.08, 0.04)  # their brightness amplitude (+-): a few grey levels, no edges
 
 
 def _hash(ix: torch.Tensor, iy: torch.Tensor, iz: torch.Tensor, salt: torch.Tensor) -> torch.Tensor:
@@ -85,11 +90,28 @@ def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int, footprint: torch.Ten
     brightness. Sharp edges at five scales give SIFT many distinctive blobs and corners from 1.5 to 5 m.
     """
     tex = tex.to(torch.float32)
-    # A random lattice offset per object: every object shows a different part of the noise field.
+    plain = obj >= PLAIN
+    if not bool(plain.any()):
+        return _spots(tex, obj, seed, footprint)
+    col = torch.empty((len(tex), 3), dtype=torch.float32)  # each point's noise is its own: paint the two kinds apart
+    if not bool(plain.all()):
+        keep = ~plain
+        col[keep] = _spots(tex[keep], obj[keep], seed, None if footprint is None else footprint[keep])
+    offs, c1, _ = _object_params(obj[plain], seed)
+    col[plain] = _plain(tex[plain], offs, c1, seed).clamp(0, 1)
+    return col
+
+
+def _object_params(obj: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per point: its object's lattice offset (every object shows a different part of the noise field) and two colors."""
     uniq, inv = torch.unique(obj, return_inverse=True)
     offs = torch.stack([_hash(uniq, torch.full_like(uniq, k), torch.full_like(uniq, 7), torch.full_like(uniq, seed)) for k in range(3)], -1)
-    offs = (offs * GRID)[inv]
     c1, c2 = (c[inv] for c in _base_colors(uniq, seed))
+    return (offs * GRID)[inv], c1, c2
+
+
+def _spots(tex: torch.Tensor, obj: torch.Tensor, seed: int, footprint: torch.Tensor | None) -> torch.Tensor:
+    offs, c1, c2 = _object_params(obj, seed)
     m = value_noise(tex * 2.0 + offs, seed, len(OCTAVES))[:, None]
     col = (c1 * m + c2 * (1 - m)) * 0.6
     for k, freq in enumerate(OCTAVES):
@@ -102,6 +124,15 @@ def albedo(tex: torch.Tensor, obj: torch.Tensor, seed: int, footprint: torch.Ten
             alpha = (2.0 * (0.5 / freq) / footprint - 1.0).clamp(0, 1)[:, None]  # half a cycle: 0.5 px -> 0, 1 px -> 1
             col = torch.where(spot, col + alpha * (paint - col), col)
     return col.clamp(0, 1)
+
+
+def _plain(tex: torch.Tensor, offs: torch.Tensor, c1: torch.Tensor, seed: int) -> torch.Tensor:
+    """Paint: the object's color pulled towards light grey, modulated by +-12% of smooth noise (no sharp edges)."""
+    base = 0.45 * c1 + 0.45
+    shade = torch.ones_like(tex[:, :1])
+    for k, (freq, amp) in enumerate(zip(PLAIN_FREQS, PLAIN_CONTRAST)):
+        shade = shade + amp * (2 * value_noise(tex * freq + offs, seed, len(OCTAVES) + 1 + k)[:, None] - 1)
+    return base * shade
 
 
 def shade(normals: torch.Tensor) -> torch.Tensor:
