@@ -11,7 +11,7 @@ from fusion_synth import F, H, W, camera, frame_of, gt_distance, plane_depth, sy
 from spark_cli.baselines import METHODS
 from spark_cli.config import FuseConfig
 from spark_cli.errors import SparkError
-from spark_cli.fusion.fuseflow import FuseFlow
+from spark_cli.fusion.fuseflow import KEY_Q, FuseFlow
 from spark_cli.geometry import se3
 from spark_cli.rig.format import CameraSpec, Intrinsics
 from spark_cli.rig.groundtruth import GroundTruth
@@ -266,7 +266,10 @@ def test_compiled_kernels_match_eager():
     except Exception as e:  # no C++ toolchain: torch.compile cannot build CPU kernels here
         pytest.skip(f"torch.compile unavailable: {type(e).__name__}")
     assert len(a) == len(b) and np.array_equal(a.views, b.views)
-    assert np.abs(a.points - b.points).max() < 1e-5 and np.abs(a.confidence - b.confidence).max() < 1e-5
+    # C is quantized to 1 / KEY_Q in the ownership key: an ulp of C (vectorized vs scalar rounding) can move a
+    # point's confidence by one step, never more
+    assert np.abs(a.points - b.points).max() < 1e-5 and np.abs(a.confidence - b.confidence).max() <= 1.0 / KEY_Q + 1e-6
+    assert np.mean(a.confidence != b.confidence) < 1e-3
     # Frames with no point and with a single one (sizes torch.compile would specialize on) still fuse.
     fuser = FuseFlow(FuseConfig(compile="on"), cams, "cpu")
     empty = np.zeros((H, W), np.float32)

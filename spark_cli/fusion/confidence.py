@@ -45,10 +45,20 @@ def margin(cfg: FuseConfig) -> int:
     return max(3, cfg.filter_radius + 1)
 
 
-def box(x: torch.Tensor, r: int) -> torch.Tensor:
+def box(x: torch.Tensor, r: int, separable: bool = False) -> torch.Tensor:
     """(2r+1)^2 box sums of the windows lying inside x: (..., H, W) -> (..., H-2r, W-2r). Plain shifted slices (no
-    padding and no masks), so that torch.compile turns every use into contiguous vector loads of one fused loop."""
+    padding and no masks). Compiled: every term a load of one fused loop (a separable row pass would be written
+    to memory and read back: memory traffic, not arithmetic, bounds these kernels), unless `separable` (x is an
+    expression worth computing 2r+1 rather than (2r+1)^2 times); eager: separable."""
     H, W = x.shape[-2] - 2 * r, x.shape[-1] - 2 * r
+    if torch.compiler.is_compiling() and not separable:  # the separable sums' order: the same float result as eager
+        out = None
+        for a in range(2 * r + 1):
+            h = x[..., a : a + H, 0:W]
+            for b in range(1, 2 * r + 1):
+                h = h + x[..., a : a + H, b : b + W]
+            out = h if out is None else out + h
+        return out
     h = x[..., :, 0:W]
     for a in range(1, 2 * r + 1):
         h = h + x[..., :, a : a + W]
@@ -112,13 +122,15 @@ def estimate_padded(Dp: torch.Tensor, bdist: torch.Tensor, fx: torch.Tensor, fy:
     return estimate_from_sums(Dp, *window_sums(Dp, *box_sums(Dp), bdist, cfg), bdist, fx, fy, cfg)
 
 
-def explained(n, S, E, full: float, r: int, bd, centre, cfg: FuseConfig):
+def explained(n, S, E, full: float, r: int, bd, centre, cfg: FuseConfig, rn=None):
     """Is the window of radius r (valid count n, depth sum S, squared-deviation sum E; full = its weight when all
     valid) around each pixel explained by the sensor model: 1.0 / 0.0 (float: inductor stores bool tensors ~20x
     slower), its mean and scatter^2. Scatter^2 = mean squared deviation * 9/8 (a pixel's deviation from a 3x3 mean
-    that includes it has variance 8/9 sigma^2). bd: distance to the image border, centre: the pixel's depth."""
-    mean = S / n.clamp(min=1.0)
-    var = E / n.clamp(min=1.0) * (9.0 / 8.0)
+    that includes it has variance 8/9 sigma^2). bd: distance to the image border, centre: the pixel's depth; rn:
+    1 / max(n, 1) where the caller has it (one division per window: divisions dominate these kernels)."""
+    rn = 1.0 / n.clamp(min=1.0) if rn is None else rn
+    mean = S * rn
+    var = E * rn * (9.0 / 8.0)
     ok = (n > cfg.filter_fill * full - 0.5) & (bd >= r) & (var <= cfg.filter_kappa**2 * sigma_z(mean, cfg) ** 2) & (centre > 0)
     return torch.where(ok, 1.0, 0.0), mean, var
 
@@ -132,27 +144,30 @@ def window_sums(Dp: torch.Tensor, n3: torch.Tensor, S3: torch.Tensor, bdist: tor
     """From box_sums: n3, S3 and the squared deviations E3 of each pixel from its own 3x3 mean (0 on any plane),
     summed over 3x3, on the grid with margin B-2; and on a 1-pixel margin whether each 3x3 window is explained by
     the sensor model (explained). Kernels of their own when compiled (box_sums, then this), so that every window
-    reads the sums instead of recomputing them."""
+    reads the sums instead of recomputing them (n3 and S3 are views of box_sums' outputs, not copies)."""
     B = margin(cfg)
-    e = (crop(Dp, 1) - S3 / n3.clamp(min=1.0)) * crop((Dp > 0).to(Dp.dtype), 1)
-    n3, S3, E3 = crop(n3, 1), crop(S3, 1), box(e * e, 1)
-    ok1, _, _ = explained(*(crop(x, B - 3) for x in (n3, S3, E3)), 9.0, 1, bdist, crop(Dp, B - 1), cfg)
+    rn = 1.0 / n3.clamp(min=1.0)
+    e = (crop(Dp, 1) - S3 * rn) * crop((Dp > 0).to(Dp.dtype), 1)
+    n3, S3, rn3, E3 = crop(n3, 1), crop(S3, 1), crop(rn, 1), box(e * e, 1, separable=True)
+    ok1, _, _ = explained(*(crop(x, B - 3) for x in (n3, S3, E3)), 9.0, 1, bdist, crop(Dp, B - 1), cfg, crop(rn3, B - 3))
     return n3, S3, E3, ok1
 
 
 def estimate_from_sums(Dp, n3, S3, E3, ok1, bdist, fx, fy, cfg: FuseConfig):
-    """estimate_padded from the window_sums of Dp."""
+    """estimate_padded from the window_sums of Dp. Written for few divisions and square roots (they dominate the
+    compiled kernel): means from reciprocal counts, the standard error carried squared (one root at the end), and
+    G's division by the depth folded into Eq. 10's one division (confidence_from_stats)."""
     B = margin(cfg)
-    mean3 = S3 / n3.clamp(min=1.0)
+    rn3 = 1.0 / n3.clamp(min=1.0)
+    mean3 = S3 * rn3
     D = crop(Dp, B)
     valid = D > 0
-    # Eq. 10 as before for the readings no window explains: G, slope and the 3x3 scatter s.
+    # Eq. 10 as before for the readings no window explains: G (= g / D), slope and the 3x3 scatter s.
     mc = crop(mean3, B - 3)
     gx = (mc[:, 1:-1, 2:] - mc[:, 1:-1, :-2]) * 0.5
     gy = (mc[:, 2:, 1:-1] - mc[:, :-2, 1:-1]) * 0.5
-    G = torch.sqrt((gx * fx) ** 2 + (gy * fy) ** 2) / D.clamp(min=1e-6)
+    g = torch.sqrt((gx * fx) ** 2 + (gy * fy) ** 2)
     slope = torch.sqrt(gx * gx + gy * gy)
-    s = torch.sqrt(crop(E3, B - 2) * (1.0 / 9.0))
     hole = crop(n3, B - 2) < 8.5  # no depth here or at a 3x3 neighbour
     # The explained 3x3 windows beside each pixel that contain it (ok1 is on a 1-pixel margin).
     n1, S1 = crop(n3, B - 3), crop(S3, B - 3)
@@ -163,7 +178,8 @@ def estimate_from_sums(Dp, n3, S3, E3, ok1, bdist, fx, fy, cfg: FuseConfig):
     # or slanted surface; measured: docs/fusion.md), the mean over those windows, all on the pixel's own side
     # (error ~ sigma_z / 3).
     sz = sigma_z(D, cfg)
-    far = sz * (2.0 / 3.0) > D / fx
+    sz2 = sz * sz
+    far = sz * fx * (2.0 / 3.0) > D  # sigma_z * 2/3 > z / f
     side = beside & far
     depth = torch.where(side, box(ok1 * S1, 1) / nb.clamp(min=1.0), D)
     # No explained window at all (a thin rod, a fence slat, a pixel between an edge and a hole): a reading is still
@@ -174,29 +190,33 @@ def estimate_from_sums(Dp, n3, S3, E3, ok1, bdist, fx, fy, cfg: FuseConfig):
     # ... their estimate: the reading, or (where the noise is larger than a footprint, as above) its mean with the
     # neighbours that agree (error ~ sigma_z / sqrt(1 + agreeing)).
     sup_mean = support & far
-    depth = torch.where(sup_mean, (D + s_agree) / (1.0 + n_agree), depth)
-    se = torch.where(side, sz * (1.0 / 3.0), torch.where(beside | support, sz, s))  # scatter of the emitted depth, metres
-    se = torch.where(sup_mean, sz / torch.sqrt(1.0 + n_agree), se)
+    ra = 1.0 / (1.0 + n_agree)
+    depth = torch.where(sup_mean, (D + s_agree) * ra, depth)
+    # se2: the squared standard error of the emitted depth, metres^2
+    se2 = torch.where(side, sz2 * (1.0 / 9.0), torch.where(beside | support, sz2, crop(E3, B - 2) * (1.0 / 9.0)))
+    se2 = torch.where(sup_mean, sz2 * ra, se2)
     beside = beside | support
     rad = torch.zeros_like(D)
     bd = crop(bdist, 1)
     for r in range(1, cfg.filter_radius + 1):
         if r == 1:
-            ok, n, ne = crop(ok1, 1), crop(n1, 1), 1.0
-            mean, var = crop(mean3, B - 2), crop(E3, B - 2) / n.clamp(min=1.0) * (9.0 / 8.0)
+            ok, rn, ine = crop(ok1, 1), crop(rn3, B - 2), 1.0
+            mean, var = crop(mean3, B - 2), crop(E3, B - 2) * rn * (9.0 / 8.0)
         else:  # windows of radius r = s + 1 from the 3x3 sums at spacing s
             n, S, E = (grid9(x, r - 1, 0, B - 2) for x in (n3, S3, E3))
-            ok, mean, var = explained(n, S, E, 81.0, r, bd, D, cfg)
-            ne = n_eff(r - 1) / 81.0
+            rn = 1.0 / n.clamp(min=1.0)
+            ok, mean, var = explained(n, S, E, 81.0, r, bd, D, cfg, rn)
+            ine = 81.0 / n_eff(r - 1)
         use = ok > 0.5
         depth = torch.where(use, mean, depth)
-        se = torch.where(use, torch.sqrt(var / (n * ne).clamp(min=1.0)), se)
+        se2 = torch.where(use, var * rn * ine, se2)  # scatter^2 / n_eff (n_eff >= 1 wherever a window is used)
         rad = torch.where(use, float(r), rad)
-    sigma = (se - cfg.sigma_allow).clamp(min=0.0) / cfg.sigma_unit
+    se = torch.sqrt(se2)
+    sigma = (se - cfg.sigma_allow).clamp(min=0.0) * (1.0 / cfg.sigma_unit)
     # G (the depth change per pixel) of a reading beside an edge is the step's, measured across it by the 3x3 mean:
     # the explicit tests above decided on those readings, so they are weighed by sigma_local alone (G = 0).
-    G = torch.where(beside & (rad < 0.5), 0.0, G)
-    C = confidence_from_stats(G, sigma, (hole & ~beside) | ~valid, cfg)
+    g = torch.where(beside & (rad < 0.5), 0.0, g)
+    C = confidence_from_stats(g, sigma, (hole & ~beside) | ~valid, cfg, D.clamp(min=1e-6))
     return depth, C, slope, se, rad
 
 
@@ -222,9 +242,12 @@ def supported(P1: torch.Tensor, tol: torch.Tensor):
     return (agree > 1.5) & (between < 0.5), agree, total
 
 
-def confidence_from_stats(G: torch.Tensor, sigma: torch.Tensor, bad: torch.Tensor, cfg: FuseConfig) -> torch.Tensor:
-    """Eq. 10 normalized to [0, 1]; 0 where `bad`."""
-    c = (cfg.alpha / (1.0 + cfg.beta * G) + cfg.gamma / (1.0 + cfg.delta * sigma)) / (cfg.alpha + cfg.gamma)
+def confidence_from_stats(G: torch.Tensor, sigma: torch.Tensor, bad: torch.Tensor, cfg: FuseConfig, z=1.0) -> torch.Tensor:
+    """Eq. 10 normalized to [0, 1] for the gradient G / z (z: a tensor or 1); 0 where `bad`. One division:
+    (alpha z (1 + delta sigma) + gamma (z + beta G)) / ((z + beta G) (1 + delta sigma) (alpha + gamma))."""
+    a = z + cfg.beta * G
+    b = 1.0 + cfg.delta * sigma
+    c = (cfg.alpha * z * b + cfg.gamma * a) / (a * b * (cfg.alpha + cfg.gamma))
     return torch.where(bad, 0.0, c)
 
 

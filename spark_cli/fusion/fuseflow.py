@@ -35,8 +35,8 @@ from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.confidence import border_distance, box_sums, estimate_from_sums, gate, margin, pad_depth, window_sums
 from spark_cli.fusion.device import resolve_device, synchronize, tune_malloc
-from spark_cli.fusion.overlap import all_pairs, neighbor_pairs, overlap_matrix, pair_covisibility, pair_tiles
-from spark_cli.fusion.visibility import classify, pack_tolerance, project_pixels, tile_index, tolerance, unpack_tolerance
+from spark_cli.fusion.overlap import all_pairs, neighbor_pairs, overlap_matrix, pair_covisibility, pair_tiles, pair_transforms, seen_by
+from spark_cli.fusion.visibility import classify, pack_tolerance, pair_project, project_pixels, tile_index, tolerance, unpack_tolerance
 from spark_cli.rig.format import CameraSpec
 
 KEY_Q = 2**14  # confidence quantization of the ownership key
@@ -113,16 +113,16 @@ class FuseFlow:
         # Distance of every pixel of the padded grid (and a 1-pixel margin) to its camera's image border.
         self.bdist = border_distance(self.sizes, self.Hp, self.Wp)
         self.border = margin(cfg)
-        # Unit-depth rays through the tile centres (the overlap graph's samples), (N,3,tiles).
+        # The tile centres' pixels (u, v) (the overlap graph's samples), (2, tiles).
         self.centre = (t // 2) * t + t // 2
         vc = (torch.arange(self.ty, device=dev, dtype=torch.float32) * t + t // 2).repeat_interleave(self.tx)
         uc = (torch.arange(self.tx, device=dev, dtype=torch.float32) * t + t // 2).repeat(self.ty)
-        self.rays_s = self.Kinv @ torch.stack([uc, vc, torch.ones_like(uc)])
+        self.uv_s = torch.stack([uc, vc])
         # Which tiles a pair associates: 2x2 samples per tile, at a quarter of the tile from its corners (tile-local
-        # pixel index, unit-depth rays (N,3,tiles)).
+        # pixel index, pixels (2, tiles, 4)).
         q = [t // 4, t - 1 - t // 4]
         self.quarter_loc = torch.tensor([dv * t + du for dv in q for du in q], device=dev)
-        self.quarter_rays = torch.stack([self.Kinv @ torch.stack([uc - t // 2 + du, vc - t // 2 + dv, torch.ones_like(uc)]) for dv in q for du in q], 2)
+        self.quarter_uv = torch.stack([torch.stack([uc - t // 2 + du, vc - t // 2 + dv]) for dv in q for du in q], 2)
         # The overlap estimate's samples: every s-th tile row and column, ~100 or more per camera (VGA: s = 3).
         tid = torch.arange(self.tiles, device=dev)
         s = max(1, int(math.sqrt(self.tiles / 100)))
@@ -134,7 +134,10 @@ class FuseFlow:
         self.tile_org = org.repeat(N, 1)
         f = intr.repeat_interleave(self.tiles, 0)  # (N*tiles, 4) fx fy cx cy
         u0, v0 = self.tile_org[:, 0], self.tile_org[:, 1]
-        self.tile_ray = torch.stack([(u0 - f[:, 2]) / f[:, 0], (v0 - f[:, 3]) / f[:, 1], 1 / f[:, 0], 1 / f[:, 1]], 1)
+        # Per camera and tile: the camera-frame ray (x/z, y/z, 1) through the tile's first pixel, (N, tiles, 3), and
+        # the steps of a pixel column and row, 1/fx and 1/fy (N, 1, 1) (finish's geometry, rotated per frame).
+        self.tile_ray = torch.stack([(u0 - f[:, 2]) / f[:, 0], (v0 - f[:, 3]) / f[:, 1], torch.ones_like(u0)], 1).view(N, self.tiles, 3)
+        self.inv_f = (1 / intr[:, :2]).view(N, 1, 2)
         lt = torch.arange(self.TT, device=dev)
         self.luv = torch.stack([lt % t, lt // t]).to(torch.float32)
         self.cam_code = (KEY_CAM - 1 - torch.arange(N, device=dev, dtype=torch.float32)).view(N, 1, 1)
@@ -146,9 +149,9 @@ class FuseFlow:
 
     def _kernels(self, compiled: bool) -> None:
         """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once per process)."""
-        kernels = (box_sums, window_sums, prepare, tabulate, accumulate, owners, finish)
+        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, accumulate, owners, finish)
         k = [compiled_kernel(k) for k in kernels] if compiled else kernels
-        self._box, self._sums, self._prepare, self._tabulate, self._accumulate, self._owners, self._finish = k
+        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._accumulate, self._owners, self._finish = k
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N, Hp+2B, Wp+2B) float32 (pad_depth, B = margin(cfg)) and colour (N, Hp, Wp) int32 (r + 256 g + 65536 b) on the
@@ -203,8 +206,8 @@ class FuseFlow:
             if torch.get_num_threads() != prev:
                 torch.set_num_threads(prev)
 
-    def _associate_pairs(self, tab, Tw, pairs, covis) -> tuple[torch.Tensor, torch.Tensor, int]:
-        """acc (N*tiles + 1, ACC, TT): the association sums of every source pixel (the last row is scratch),
+    def _associate_pairs(self, tab, pt, pairs, covis) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """pt: the pairs' pair_transforms. acc (N*tiles + 1, ACC, TT): the association sums of every source pixel (the last row is scratch),
         touched (N*tiles,) 1.0 where a tile was associated (acc of the others is left uninitialized), and the
         number of associated (pair, tile) rows. A tile's first row is copied into acc, later ones are added: no
         memset of the whole buffer, no read of zeros."""
@@ -219,7 +222,7 @@ class FuseFlow:
         src_tile = pairs[pidx, 0] * tiles + tloc
         rows = len(pidx)
         # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row).
-        par = torch.cat([pair_transforms(Tw, self.K, self.Kinv, pairs), self.sizes[pairs[:, 1]]], 1)[pidx]
+        par = torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx]
         par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
         offset = (pairs[:, 1] * (tiles * TT))[pidx]
         touched[src_tile] = 1.0
@@ -246,15 +249,16 @@ class FuseFlow:
         clock("confidence")
         # 3. Neighbour graph and co-visible tiles.
         depth_s = tab[0].view(N, tiles, TT)[:, :, self.centre]
-        graph = (self.K, Tw, tab, self.sizes, t, self.tx)
+        graph = (tab, self.sizes, t, self.tx)
         c = self.coarse
-        agree_c, _ = pair_covisibility(depth_s[:, c], self.rays_s[:, :, c], *graph, self.all_pairs)
+        agree_c, _ = pair_covisibility(depth_s[:, c], self.uv_s[:, c], pair_transforms(Tw, self.K, self.Kinv, self.all_pairs), *graph, self.all_pairs, self._seen)
         pairs = neighbor_pairs(overlap_matrix(agree_c, self.all_pairs, depth_s[:, c]), cfg.neighbors, cfg.min_overlap)
-        a, f = pair_covisibility(depth_s, self.rays_s, *graph, pairs)
-        covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, tab[0].view(N, tiles, TT)[:, :, self.quarter_loc], self.quarter_rays, *graph)
+        pt = pair_transforms(Tw, self.K, self.Kinv, pairs)
+        a, f = pair_covisibility(depth_s, self.uv_s, pt, *graph, pairs, self._seen)
+        covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, pt, tab[0].view(N, tiles, TT)[:, :, self.quarter_loc], self.quarter_uv, *graph, self._seen)
         clock("tiles+graph")
         # 4. Association of the co-visible tiles of every pair (Eq. 11-12, 15), accumulated per source pixel.
-        acc, touched, rows = self._associate_pairs(tab, Tw, pairs, covis)
+        acc, touched, rows = self._associate_pairs(tab, pt, pairs, covis)
         clock("association")
         # 5. Owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
         acc = acc[: N * tiles]  # without the scratch row
@@ -266,9 +270,9 @@ class FuseFlow:
         elif self.compiled:
             fin = finish  # 0 or 1 points: sizes torch.compile would specialize on
         # Every tile's first pixel ray o = R [x0 y0 1], the steps a = R e_x / fx, b = R e_y / fy and t in the world.
-        R, tr = Tw[:, :3, :3].repeat_interleave(tiles, 0), Tw[:, :3, 3].repeat_interleave(tiles, 0)
-        ray = torch.stack([self.tile_ray[:, 0], self.tile_ray[:, 1], torch.ones_like(self.tile_ray[:, 0])], 1)
-        geo = torch.cat([(R @ ray[:, :, None])[:, :, 0], R[:, :, 0] * self.tile_ray[:, 2:3], R[:, :, 1] * self.tile_ray[:, 3:4], tr], 1)
+        R = Tw[:, :3, :3]
+        steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
+        geo = torch.cat([self.tile_ray @ R.transpose(1, 2), steps.expand(N, tiles, 6), Tw[:, None, :3, 3].expand(N, tiles, 3)], 2).view(N * tiles, 12)
         p, col, conf, views = fin(sel, tab, acc, touched, geo, t.bit_length() - 1)
         clock("fusion+output")
         views_np = views.clamp_(max=255).to(torch.uint8).cpu().numpy()
@@ -305,7 +309,8 @@ _COMPILED: dict = {}
 
 def compiled_kernel(fn):
     """torch.compile(fn), once per process: every FuseFlow (e.g. one per rig in `spark eval`) shares the traced
-    kernels instead of tracing them again. Shapes are static except finish's point count (marked in _fuse)."""
+    kernels instead of tracing them again. Shapes are static except finish's point count (marked in _fuse) and
+    seen_by's pairs and samples."""
     key = (fn.__name__, id(torch.compile))  # a replaced torch.compile (tests) gets its own entry
     if key not in _COMPILED:
         import torch._inductor.config as inductor_config
@@ -313,7 +318,8 @@ def compiled_kernel(fn):
         # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False
-        _COMPILED[key] = torch.compile(fn) if fn is finish else torch.compile(fn, dynamic=False)
+        # finish (point count) and seen_by (pairs and samples) take sizes that change every frame.
+        _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is finish else torch.compile(fn, dynamic=False)
     return _COMPILED[key]
 
 
@@ -337,18 +343,6 @@ class _StageClock:
         now = time.perf_counter()
         self.times[name] = now - self.t
         self.t = now
-
-
-def pair_transforms(Tw: torch.Tensor, K: torch.Tensor, Kinv: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
-    """(P, 24) per directed pair [i, j]: A (9, row-major) and b (3) with K_j [R|t]_j<-i (d K_i^-1 [u v 1]) =
-    d A [u v 1] + b, i.e. source pixel (u, v) at depth d -> pixel-homogeneous coordinates in j; c (3) = j's
-    centre and B (9, row-major) = R_j K_j^-1 in the world frame: j's pixel (u, v) at depth d is d B [u v 1] + c."""
-    Ri, ti = Tw[pairs[:, 0], :3, :3], Tw[pairs[:, 0], :3, 3]
-    Rj, tj = Tw[pairs[:, 1], :3, :3], Tw[pairs[:, 1], :3, 3]
-    M = K[pairs[:, 1]] @ Rj.transpose(1, 2)
-    A = M @ Ri @ Kinv[pairs[:, 0]]
-    b = (M @ (ti - tj)[:, :, None])[:, :, 0]
-    return torch.cat([A.reshape(-1, 9), b, tj, (Rj @ Kinv[pairs[:, 1]]).reshape(-1, 9)], 1)
 
 
 def prepare(Dp, n3, S3, E3, ok1, bdist, fx, fy, cam_code, cfg: FuseConfig):
@@ -393,7 +387,7 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     d = tab[0].view(-1, TT)[tiles] * par[:, 28:29]  # (r, TT): contiguous rows
     u = par[:, 26:27] + luv[0]
     v = par[:, 27:28] + luv[1]
-    x, y, z = (d * (par[:, 3 * c : 3 * c + 1] * u + par[:, 3 * c + 1 : 3 * c + 2] * v + par[:, 3 * c + 2 : 3 * c + 3]) + par[:, 9 + c : 10 + c] for c in range(3))
+    x, y, z = pair_project(d, u, v, par)
     uj, vj, ok = project_pixels(x, y, z, par[:, 24:25], par[:, 25:26], d > 0)
     idx = tile_index(uj, vj, ok, t, tiles_x) + offset[:, None]  # target pixels
     dj = tab[0][idx]

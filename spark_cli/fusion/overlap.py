@@ -1,7 +1,7 @@
 """The camera neighbour graph: which cameras see the same surfaces, and where (tiles), for one frame.
 
-Tile centres are back-projected with the camera's extrinsics and tested against other cameras' depth (frustum +
-depth agreement, visibility.classify). O[i, j] is the fraction of i's valid samples that j sees too, estimated
+Tile centres are mapped into other cameras with the pairs' pixel-to-pixel transforms (pair_transforms) and
+tested against their depth (frustum + depth agreement, visibility.classify). O[i, j] is the fraction of i's valid samples that j sees too, estimated
 for every pair from every s-th tile row and column (~100 samples per camera; VGA: s = 3, 1/9 of the tiles):
 the only N^2 part of a frame.
 Each camera keeps its k best partners (O >= min_overlap); the graph is then made symmetric (i-j is an edge if
@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from spark_cli.fusion.visibility import classify, project_pixels, tile_index, unpack_tolerance
+from spark_cli.fusion.visibility import classify, pair_project, project_pixels, tile_index, unpack_tolerance
 
 
 def all_pairs(N: int, device=None) -> torch.Tensor:
@@ -26,46 +26,53 @@ def all_pairs(N: int, device=None) -> torch.Tensor:
     return (~torch.eye(N, dtype=torch.bool, device=device)).nonzero()
 
 
-def pair_covisibility(depth_s, rays_s, K, T, tab, sizes, tile: int, tiles_x: int, pairs: torch.Tensor):
+def pair_transforms(Tw: torch.Tensor, K: torch.Tensor, Kinv: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+    """(P, 24) per directed pair [i, j]: A (9, row-major) and b (3) with K_j [R|t]_j<-i (d K_i^-1 [u v 1]) =
+    d A [u v 1] + b, i.e. source pixel (u, v) at depth d -> pixel-homogeneous coordinates in j (pair_project); c (3)
+    = j's centre and B (9, row-major) = R_j K_j^-1 in the world frame: j's pixel (u, v) at depth d is d B [u v 1] + c."""
+    Ri, ti = Tw[pairs[:, 0], :3, :3], Tw[pairs[:, 0], :3, 3]
+    Rj, tj = Tw[pairs[:, 1], :3, :3], Tw[pairs[:, 1], :3, 3]
+    M = K[pairs[:, 1]] @ Rj.transpose(1, 2)
+    A = M @ Ri @ Kinv[pairs[:, 0]]
+    b = (M @ (ti - tj)[:, :, None])[:, :, 0]
+    return torch.cat([A.reshape(-1, 9), b, tj, (Rj @ Kinv[pairs[:, 1]]).reshape(-1, 9)], 1)
+
+
+def pair_covisibility(depth_s, uv_s, pt, tab, sizes, tile: int, tiles_x: int, pairs: torch.Tensor, seen=None):
     """Per-sample co-visibility of directed camera pairs [i, j] (P,2): do i's samples agree with j's depth, or
     does j see free space through them.
 
-    depth_s (N,S) gated depth at the samples, rays_s (N,3,S) their camera rays (z = 1), K (N,3,3), T (N,4,4)
-    T_world_cam, tab (>=2, N * pixels per camera): the planar tile-major tables of gated depth and packed tolerance (pack_tolerance),
-    sizes (N,2) [width, height]. Returns agree, free (P, S) bool.
+    depth_s (N,S) gated depth at the samples, uv_s (2,S) their pixel (u, v) (the same in every camera), pt (P, >=12)
+    the pairs' pair_transforms, tab (>=2, N * pixels per camera): the planar tile-major tables of gated depth and
+    packed tolerance (pack_tolerance), sizes (N,2) [width, height]; seen: seen_by or its compiled kernel. Returns
+    agree, free (P, S) bool.
     """
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    Pw = R @ (rays_s * depth_s[:, None]) + t[:, :, None]  # (N,3,S) world
-    i = pairs[:, 0]
-    return seen_by(Pw[i], depth_s[i] > 0, pairs[:, 1], K, T, tab, sizes, tile, tiles_x)
+    if not len(pairs):
+        empty = torch.zeros((0, depth_s.shape[1]), dtype=torch.bool, device=depth_s.device)
+        return empty, empty
+    return (seen or seen_by)(depth_s[pairs[:, 0]], uv_s[0], uv_s[1], pt, pairs[:, 1], tab, sizes, tile, tiles_x)
 
 
-def seen_by(Pw, valid, j, K, T, tab, sizes, tile: int, tiles_x: int):
-    """agree, free (E,S) of world points Pw (E,3,S) (valid (E,S)) in cameras j (E,) (the other arguments as in
-    pair_covisibility)."""
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    X = (K @ R.transpose(1, 2))[j] @ (Pw - t[j][:, :, None])  # X_j = K_j R_j^T (p - t_j)
-    z = X[:, 2]
-    u, v, ok = project_pixels(X[:, 0], X[:, 1], z, sizes[j, 0:1], sizes[j, 1:2], valid)
-    idx = tile_index(u, v, ok, tile, tiles_x) + j[:, None] * (tab.shape[1] // len(T))
+def seen_by(d, u, v, pt, j, tab, sizes, tile: int, tiles_x: int):
+    """agree, free (E,S) of source pixels (u, v) (broadcastable to d) at depths d (E,S) (0 = none) in cameras j (E,),
+    through the pair transforms pt (E, >=12) (elementwise: no batched 3x3 products of tiny matrices)."""
+    x, y, z = pair_project(d, u, v, pt)
+    u, v, ok = project_pixels(x, y, z, sizes[j, 0:1], sizes[j, 1:2], d > 0)
+    idx = tile_index(u, v, ok, tile, tiles_x) + j[:, None] * (tab.shape[1] // len(sizes))
     _, agree, free = classify(z, tab[0][idx], unpack_tolerance(tab[1][idx])[0], ok)
     return agree, free
 
 
-def pair_tiles(covis, pairs, depth_q, rays_q, K, T, tab, sizes, tile: int, tiles_x: int) -> torch.Tensor:
+def pair_tiles(covis, pairs, pt, depth_q, uv_q, tab, sizes, tile: int, tiles_x: int, seen=None) -> torch.Tensor:
     """(P, tiles) bool: the tiles of i to associate with j. covis (P, ty, tx): the tile-centre samples that agree
     with j or see free space in j. A tile next to such a tile (the overlap's border, where the centre may miss it)
-    is also associated if one of its 4 further samples (depth_q (N, tiles, 4), rays_q (N, 3, 4, tiles)) is."""
+    is also associated if one of its 4 further samples (depth_q (N, tiles, 4), pixels uv_q (2, tiles, 4)) is."""
     P, ty, tx = covis.shape
     ring = (F.max_pool2d(covis.view(P, 1, ty, tx).to(torch.float32), 3, 1, 1)[:, 0] > 0) & ~covis
     covis = covis.reshape(P, ty * tx).clone()
     e, tl = ring.reshape(P, ty * tx).nonzero(as_tuple=True)
     if len(e):
-        i = pairs[e, 0]
-        d = depth_q[i, tl]  # (E, 4)
-        R, t = T[:, :3, :3], T[:, :3, 3]
-        Pw = R[i] @ (rays_q[i, :, :, tl] * d[:, None]) + t[i][:, :, None]  # (E,3,4) world
-        a, f = seen_by(Pw, d > 0, pairs[e, 1], K, T, tab, sizes, tile, tiles_x)
+        a, f = (seen or seen_by)(depth_q[pairs[e, 0], tl], uv_q[0, tl], uv_q[1, tl], pt[e], pairs[e, 1], tab, sizes, tile, tiles_x)
         covis[e, tl] = (a | f).any(1)
     return covis
 
