@@ -239,14 +239,18 @@ class FuseFlow:
         first = torch.ones(rows, dtype=torch.bool, device=dev)
         first[1:] = src_tile[order[1:]] != src_tile[order[:-1]]
         chunk = max(1, self.cfg.chunk_tiles)
+        tail = max(1, chunk // 8)  # the rest after full chunks goes in chunks of this size: less padding
         for part, add in ((order[first], False), (order[~first], True)):
             st, pr, off = src_tile[part], par[part], offset[part]
-            if self.compiled and len(part) % chunk:  # one static shape for the compiled kernel: empty padding rows
-                pad = chunk - len(part) % chunk  # ... that write into the scratch row
+            full = len(part) - len(part) % chunk
+            if self.compiled and len(part) % tail:  # two static shapes for the compiled kernel: empty padding rows
+                pad = tail - len(part) % tail  # ... that write into the scratch row
                 st = torch.cat([st, st.new_full((pad,), N * tiles)])
                 pr, off = (torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) for x in (pr, off))
-            for s0 in range(0, len(st), chunk):  # bounded memory; not a loop over points
-                c = slice(s0, s0 + chunk)
+            starts = [(s0, chunk) for s0 in range(0, full if self.compiled else len(st), chunk)]
+            starts += [(s0, tail) for s0 in range(full, len(st), tail)] if self.compiled else []
+            for s0, n in starts:  # bounded memory; not a loop over points
+                c = slice(s0, s0 + n)
                 self._accumulate(acc, add, tab, st[c], pr[c], off[c], self.luv, t, self.tx)
         return acc, touched, rows
 
