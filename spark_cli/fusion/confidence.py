@@ -185,8 +185,9 @@ def estimate_from_sums(Dp, n3, S3, E3, ok1, bdist, fx, fy, cfg: FuseConfig):
     # No explained window at all (a thin rod, a fence slat, a pixel between an edge and a hole): a reading is still
     # a surface when >= 2 of its 8 neighbours agree with it within filter_kappa * sqrt(2) sigma_z and it does not lie
     # between two neighbours on opposite sides (the mark of a mixed pixel at an edge).
-    support, n_agree, s_agree = supported(crop(Dp, B - 1), sz * (cfg.filter_kappa * 1.4142135))
-    support = support & valid & ~beside
+    cand = valid & ~beside
+    support, n_agree, s_agree = supported(crop(Dp, B - 1), sz * (cfg.filter_kappa * 1.4142135), cand)
+    support = support & cand
     # ... their estimate: the reading, or (where the noise is larger than a footprint, as above) its mean with the
     # neighbours that agree (error ~ sigma_z / sqrt(1 + agreeing)).
     sup_mean = support & far
@@ -220,19 +221,36 @@ def estimate_from_sums(Dp, n3, S3, E3, ok1, bdist, fx, fy, cfg: FuseConfig):
     return depth, C, slope, se, rad
 
 
-def supported(P1: torch.Tensor, tol: torch.Tensor):
+def supported(P1: torch.Tensor, tol: torch.Tensor, only: torch.Tensor | None = None):
     """Readings of a surface without an explained window: (N,H,W) bool where >= 2 of the 8 neighbours agree with
     the centre within tol and along none of the 4 axes through the centre do its two neighbours lie on opposite
     sides of it by more than tol; the number of agreeing neighbours and the sum of their depths. P1: depth with a
-    1-pixel margin."""
+    1-pixel margin. only (N,H,W) bool: the pixels whose answer is used (the others get False, 0, 0): eager, the
+    test then runs on those pixels' gathered neighbours instead of some 100 full-size operations (the same numbers:
+    the same float operations per pixel); compiled, the dense loop is fused and cheaper than gathering."""
     H, W = P1.shape[-2] - 2, P1.shape[-1] - 2
-    c = P1[..., 1 : 1 + H, 1 : 1 + W]
+    axes = ((0, 1), (1, 0), (1, 1), (1, -1))  # the 4 axes, each with its two opposite neighbours
+    if only is None or torch.compiler.is_compiling():
+        nb = lambda dy, dx: P1[..., 1 + dy : 1 + dy + H, 1 + dx : 1 + dx + W]  # noqa: E731
+        return _support(nb(0, 0), [(nb(dy, dx), nb(-dy, -dx)) for dy, dx in axes], tol)
+    flat = only.reshape(-1).nonzero().squeeze(1)
+    n, rem = flat // (H * W), flat % (H * W)
+    base = n * ((H + 2) * (W + 2)) + (rem // W + 1) * (W + 2) + rem % W + 1  # the pixel in P1 (contiguous)
+    P = P1.contiguous().view(-1)
+    nb = lambda dy, dx: P[base + (dy * (W + 2) + dx)]  # noqa: E731
+    res = _support(nb(0, 0), [(nb(dy, dx), nb(-dy, -dx)) for dy, dx in axes], tol.reshape(-1)[flat])
+    out = [torch.zeros(only.shape, dtype=r.dtype, device=r.device) for r in res]
+    for o, r in zip(out, res):
+        o.view(-1)[flat] = r
+    return tuple(out)
+
+
+def _support(c, pairs, tol):
+    """supported() from the centre depths c and, per axis, its two opposite neighbours (a, b)."""
     agree = torch.zeros_like(c)
     total = torch.zeros_like(c)
     between = torch.zeros_like(c)
-    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):  # the 4 axes, each with its two opposite neighbours
-        a = P1[..., 1 + dy : 1 + dy + H, 1 + dx : 1 + dx + W]
-        b = P1[..., 1 - dy : 1 - dy + H, 1 - dx : 1 - dx + W]
+    for a, b in pairs:
         da, db = a - c, b - c
         ka = torch.where((a > 0) & (da.abs() <= tol), 1.0, 0.0)
         kb = torch.where((b > 0) & (db.abs() <= tol), 1.0, 0.0)
