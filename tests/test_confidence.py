@@ -147,3 +147,23 @@ def test_sensor_noise_model_grows_quadratically():
     s = sigma_z(z, CFG).numpy()
     assert np.allclose(s, 0.0012 + 0.0019 * (z.numpy() - 0.4) ** 2)
     assert np.all(np.diff(s) > 0)
+
+
+def test_supported_on_candidates_matches_dense():
+    """Eager supported() on gathered candidate pixels gives exactly the dense answer there (seeds 0-3: noisy
+    depth with holes and steps)."""
+    from spark_cli.fusion.confidence import supported
+
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        d = rng.uniform(1.0, 3.0, (2, 42, 50)).astype(np.float32)
+        d[rng.random(d.shape) < 0.2] = 0.0
+        d[:, :, 25:] += 0.5  # a step
+        P1 = torch.from_numpy(d)
+        tol = torch.full((2, 40, 48), 0.3)
+        only = torch.from_numpy(rng.random((2, 40, 48)) < 0.4)
+        dense = supported(P1, tol)
+        sparse = supported(P1, tol, only)
+        assert sparse[0].sum() > 0 and not sparse[0][~only].any()
+        for a, b in zip(dense, sparse):
+            assert torch.equal(a[only], b[only])
