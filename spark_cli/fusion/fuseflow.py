@@ -150,9 +150,9 @@ class FuseFlow:
 
     def _kernels(self, compiled: bool) -> None:
         """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once per process)."""
-        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, accumulate, owners, finish)
+        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, accumulate, finish, compact)
         k = [compiled_kernel(k) for k in kernels] if compiled else kernels
-        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._accumulate, self._owners, self._finish = k
+        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._accumulate, self._finish, self._compact = k
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N, Hp+2B, Wp+2B) float32 (pad_depth, B = margin(cfg)) and colour (N, Hp, Wp) int32 (r + 256 g + 65536 b) on the
@@ -275,18 +275,18 @@ class FuseFlow:
         clock("association")
         # 5. Owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
         acc = acc[: N * tiles]  # without the scratch row
-        own = self._owners(tab, acc, touched, cfg.free_space == "drop")
-        sel = flat_nonzero(own.reshape(-1) > 0)
-        fin = self._finish
-        if self.compiled and len(sel) > 1:
-            torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count, the rest static
-        elif self.compiled:
-            fin = finish  # 0 or 1 points: sizes torch.compile would specialize on
         # Every tile's first pixel ray o = R [x0 y0 1], the steps a = R e_x / fx, b = R e_y / fy and t in the world.
         R = Tw[:, :3, :3]
         steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
         geo = torch.cat([self.tile_ray @ R.transpose(1, 2), steps.expand(N, tiles, 6), Tw[:, None, :3, 3].expand(N, tiles, 3)], 2).view(N * tiles, 12)
-        p, col, conf, views = fin(sel, tab, acc, touched, geo, t.bit_length() - 1)
+        dense = self._finish(tab, acc, touched, geo, self.luv, cfg.free_space == "drop")
+        sel = flat_nonzero(dense[8] > 0)
+        comp = self._compact
+        if self.compiled and len(sel) > 1:
+            torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
+        elif self.compiled:
+            comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
+        p, col, conf, views = comp(sel, dense)
         clock("fusion+output")
         views_np = views.cpu().numpy()
         self.last_stats = {
@@ -322,7 +322,7 @@ _COMPILED: dict = {}
 
 def compiled_kernel(fn):
     """torch.compile(fn), once per process: every FuseFlow (e.g. one per rig in `spark eval`) shares the traced
-    kernels instead of tracing them again. Shapes are static except finish's point count (marked in _fuse) and
+    kernels instead of tracing them again. Shapes are static except compact's point count (marked in _fuse) and
     seen_by's pairs and samples."""
     key = (fn.__name__, id(torch.compile))  # a replaced torch.compile (tests) gets its own entry
     if key not in _COMPILED:
@@ -331,8 +331,8 @@ def compiled_kernel(fn):
         # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False
-        # finish (point count) and seen_by (pairs and samples) take sizes that change every frame.
-        _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is finish else torch.compile(fn, dynamic=False)
+        # compact (point count) and seen_by (pairs and samples) take sizes that change every frame.
+        _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is compact else torch.compile(fn, dynamic=False)
     return _COMPILED[key]
 
 
@@ -442,36 +442,39 @@ def decode_counts(counts: torch.Tensor):
     return rest - free * FREE, free, higher
 
 
-def owners(tab, acc, touched, drop_free: bool):
-    """(N*tiles, TT) 1.0 / 0.0: the gated pixels that emit a point - no agreeing view has a higher key, and
-    (drop_free) no more neighbours see free space through it than agree with it. Float, not bool: inductor's
-    CPU code stores bool tensors ~20x slower than float ones. touched (tiles,): 0 = acc holds no data there."""
-    agree, free, higher = decode_counts(torch.where(touched[:, None] > 0, acc[:, 0], 0.0))
-    own = (tab[0].view(acc.shape[0], -1) > 0) & (higher < 0.5)
-    return torch.where(own & (free <= agree) if drop_free else own, 1.0, 0.0)
-
-
-def finish(sel, tab, acc, touched, geo, shift: int):
-    """Fused attributes of the owner pixels `sel` (flat tile-major pixel indices, tiles of 2^shift pixels square),
-    Eq. 15-16, in the world frame: P = (w_i p + sum_j w_j P_j) / (w_i + sum_j w_j) with w = C V times the depth's
-    inverse variance (unpack_tolerance); colour likewise with the weights C V; confidence = (C_i + sum_j C_j) /
-    (1 + agreeing views), the mean C of the views that measured the point. geo (tiles, 12): per tile the world
-    ray of its first pixel (z = 1), the ray's steps per pixel column and row, and the camera centre.
-    Returns points (M,3), colours (M,3) uint8, confidence (M,), views (M,) uint8 = 1 + agreeing views (at most 255).
+def finish(tab, acc, touched, geo, luv, drop_free: bool):
+    """Owners and their fused attributes, Eq. 15-16, in the world frame, for every pixel of the tile-major tables
+    (a dense loop: contiguous loads of acc's rows and the tables, the tile's geometry one value per row; gathering
+    them per owner cost ~30 % more). Returns (9, N*tiles*TT): x, y, z, r, g, b (rounded), confidence, views, owner
+    (1.0 / 0.0); only the owners' entries mean anything (compact picks them).
+    Owners: gated pixels that no agreeing view with a higher key claims, and (drop_free) that no more neighbours
+    see free space through than agree with. P = (w_i p + sum_j w_j P_j) / (w_i + sum_j w_j) with w = C V times the
+    depth's inverse variance (unpack_tolerance); colour likewise with the weights C V; confidence = (C_i + sum_j
+    C_j) / (1 + agreeing views), the mean C of the views that measured the point; views = 1 + agreeing views.
+    acc (tiles, ACC, TT), touched (tiles,): 0 = acc holds no data there; geo (tiles, 12): per tile the world ray of
+    its first pixel (z = 1), the ray's steps per pixel column and row, and the camera centre; luv (2, TT).
     """
-    tile, loc = sel >> (2 * shift), sel & ((1 << 2 * shift) - 1)  # shifts: vectorized, unlike int64 division
-    hit = touched[tile] > 0
-    a = [torch.where(hit, acc[tile, c, loc], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
-    ci = torch.floor(tab[2][sel] * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
-    wi = ci * unpack_tolerance(tab[1][sel])[1]
+    R, TT = acc.shape[0], acc.shape[2]
+    hit = touched[:, None] > 0
+    a = [torch.where(hit, acc[:, c, :], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
+    z, packed_tol, key, packed_rgb = (tab[k].view(R, TT) for k in range(4))
+    agree, free, higher = decode_counts(a[0])
+    own = (z > 0) & (higher < 0.5)
+    own = torch.where(own & (free <= agree) if drop_free else own, 1.0, 0.0)
+    ci = torch.floor(key * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
+    wi = ci * unpack_tolerance(packed_tol)[1]
     wsum = wi + a[2]
-    z = tab[0][sel]
-    lu, lv = (loc & ((1 << shift) - 1)).to(torch.float32), (loc >> shift).to(torch.float32)
-    p = [(geo[tile, c] + lu * geo[tile, 3 + c] + lv * geo[tile, 6 + c]) * z + geo[tile, 9 + c] for c in range(3)]
     k = wi / wsum
-    rgb = unpack_rgb(tab[3][sel])
+    p = [((geo[:, c : c + 1] + luv[0] * geo[:, 3 + c : 4 + c] + luv[1] * geo[:, 6 + c : 7 + c]) * z + geo[:, 9 + c : 10 + c]) * k + a[3 + c] / wsum for c in range(3)]
+    rgb = unpack_rgb(packed_rgb)
     csum = ci + a[1]
-    col = torch.stack([torch.floor((rgb[c] * ci + a[6 + c]) / csum + 0.5).clamp(0.0, 255.0) for c in range(3)], 1)
-    views = 1 + decode_counts(a[0])[0]
-    # uint8 out of the kernel: no separate conversion passes over the points
-    return torch.stack([p[c] * k + a[3 + c] / wsum for c in range(3)], 1), col.to(torch.uint8), csum / views, views.clamp(max=255.0).to(torch.uint8)
+    col = [torch.floor((rgb[c] * ci + a[6 + c]) / csum + 0.5).clamp(0.0, 255.0) for c in range(3)]
+    views = 1 + agree
+    return torch.stack(p + col + [csum / views, views, own]).view(9, -1)
+
+
+def compact(sel, dense):
+    """The owners `sel` (flat pixel indices) of finish's planes: points (M,3), colours (M,3) uint8, confidence (M,),
+    views (M,) uint8 (at most 255); uint8 out of the kernel: no separate conversion passes."""
+    q = [dense[c][sel] for c in range(8)]
+    return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
