@@ -4,6 +4,7 @@ frame by frame interleaved, so that the load of a shared machine hits both alike
     git worktree add /tmp/base fb0f994
     PYTHONPATH=. .venv/bin/python bench/fuse_vs_base.py --base /tmp/base                 # compiled and eager
     PYTHONPATH=. .venv/bin/python bench/fuse_vs_base.py --base /tmp/base --modes off --passes 5
+    PYTHONPATH=. .venv/bin/python bench/fuse_vs_base.py --base /tmp/base --tree /tmp/other    # two other trees
 
 One persistent worker process per tree and mode (its own `spark_cli` on sys.path, torch on 1 thread, fuse.threads
 1, CPU); after warm-up (compilation), the parent asks the workers in turn (A B A B ...) to fuse the same frame of the
@@ -58,6 +59,7 @@ def stats(x: list[float]) -> dict:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--base", type=Path, required=False, help="tree of the base version (a checkout with spark_cli/)")
+    ap.add_argument("--tree", type=Path, default=REPO, help="tree timed as 'this' (default: the tree of this script)")
     ap.add_argument("--modes", default="on,off", help="fuse.compile modes to compare (on: compiled kernels, off: eager)")
     ap.add_argument("--frames", type=int, default=4)
     ap.add_argument("--passes", type=int, default=5, help="interleaved passes over the frames")
@@ -73,7 +75,7 @@ def main(argv=None) -> dict:
     from fusion_quality import ensure_rig
 
     rig = ensure_rig(args.root.resolve(), "dynamic", 0, 640, 480, 8, max(args.frames, 4))
-    trees = {"base": args.base.resolve(), "this": REPO}
+    trees = {"base": args.base.resolve(), "this": args.tree.resolve()}
     load0 = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}; rig {rig}", flush=True)
     out = {"load_start": load0, "rig": str(rig), "modes": {}}
