@@ -279,14 +279,19 @@ class FuseFlow:
         R = Tw[:, :3, :3]
         steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
         geo = torch.cat([self.tile_ray @ R.transpose(1, 2), steps.expand(N, tiles, 6), Tw[:, None, :3, 3].expand(N, tiles, 3)], 2).view(N * tiles, 12)
-        dense = self._finish(tab, acc, touched, geo, self.luv, cfg.free_space == "drop")
-        sel = flat_nonzero(dense[8] > 0)
-        comp = self._compact
-        if self.compiled and len(sel) > 1:
-            torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
-        elif self.compiled:
-            comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
-        p, col, conf, views = comp(sel, dense)
+        if self.compiled:  # one dense kernel, then the owners' rows
+            dense = self._finish(tab, acc, touched, geo, self.luv, cfg.free_space == "drop")
+            sel = flat_nonzero(dense[8] > 0)
+            comp = self._compact
+            if len(sel) > 1:
+                torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
+            else:
+                comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
+            p, col, conf, views = comp(sel, dense)
+        else:  # eager: owners from the counts, attributes at the owners only
+            counts = torch.where(touched[:, None] > 0, acc[:, 0], 0.0)
+            sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
+            p, col, conf, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
         clock("fusion+output")
         views_np = views.cpu().numpy()
         self.last_stats = {
@@ -443,34 +448,58 @@ def decode_counts(counts: torch.Tensor):
 
 
 def finish(tab, acc, touched, geo, luv, drop_free: bool):
-    """Owners and their fused attributes, Eq. 15-16, in the world frame, for every pixel of the tile-major tables
-    (a dense loop: contiguous loads of acc's rows and the tables, the tile's geometry one value per row; gathering
-    them per owner cost ~30 % more). Returns (9, N*tiles*TT): x, y, z, r, g, b (rounded), confidence, views, owner
-    (1.0 / 0.0); only the owners' entries mean anything (compact picks them).
-    Owners: gated pixels that no agreeing view with a higher key claims, and (drop_free) that no more neighbours
-    see free space through than agree with. P = (w_i p + sum_j w_j P_j) / (w_i + sum_j w_j) with w = C V times the
-    depth's inverse variance (unpack_tolerance); colour likewise with the weights C V; confidence = (C_i + sum_j
-    C_j) / (1 + agreeing views), the mean C of the views that measured the point; views = 1 + agreeing views.
-    acc (tiles, ACC, TT), touched (tiles,): 0 = acc holds no data there; geo (tiles, 12): per tile the world ray of
-    its first pixel (z = 1), the ray's steps per pixel column and row, and the camera centre; luv (2, TT).
-    """
+    """Owners and their fused attributes (attributes) for every pixel of the tile-major tables, compiled: a dense
+    loop reads acc's rows and the tables contiguously and the tile's geometry once per row (gathering them per owner
+    cost ~30 % more). Returns (9, N*tiles*TT): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the
+    owners' entries mean anything (compact picks them). acc (tiles, ACC, TT), touched (tiles,): 0 = acc holds no
+    data there; geo (tiles, 12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel
+    column and row, and the camera centre; luv (2, TT) pixel offsets inside a tile."""
     R, TT = acc.shape[0], acc.shape[2]
     hit = touched[:, None] > 0
     a = [torch.where(hit, acc[:, c, :], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
-    z, packed_tol, key, packed_rgb = (tab[k].view(R, TT) for k in range(4))
-    agree, free, higher = decode_counts(a[0])
+    t = [tab[k].view(R, TT) for k in range(4)]
+    own = owner(a[0], t[0], drop_free)
+    return torch.stack(attributes(a, t, [geo[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]).view(9, -1)
+
+
+def finish_at(sel, tab, acc, touched, geo, shift: int):
+    """finish's attributes at the owner pixels `sel` only (flat tile-major indices, tiles of 2^shift pixels square),
+    as compact returns them: eager, where a dense pass would cost an operation per pixel of every table."""
+    tile, loc = sel >> (2 * shift), sel & ((1 << 2 * shift) - 1)  # shifts: vectorized, unlike int64 division
+    hit = touched[tile] > 0
+    a = [torch.where(hit, acc[tile, c, loc], 0.0) for c in range(ACC)]
+    lu, lv = (loc & ((1 << shift) - 1)).to(torch.float32), (loc >> shift).to(torch.float32)
+    q = attributes(a, [tab[k][sel] for k in range(4)], [geo[tile, c] for c in range(12)], lu, lv)
+    return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
+
+
+def owner(counts, z, drop_free: bool):
+    """1.0 / 0.0: gated pixels (z > 0) that no agreeing view with a higher key claims and (drop_free) that no more
+    neighbours see free space through than agree with (counts: acc's packed counts, 0 where untouched). Float, not
+    bool: inductor's CPU code stores bool tensors ~20x slower than float."""
+    agree, free, higher = decode_counts(counts)
     own = (z > 0) & (higher < 0.5)
-    own = torch.where(own & (free <= agree) if drop_free else own, 1.0, 0.0)
-    ci = torch.floor(key * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
-    wi = ci * unpack_tolerance(packed_tol)[1]
+    return torch.where(own & (free <= agree) if drop_free else own, 1.0, 0.0)
+
+
+def attributes(a, t, g, lu, lv):
+    """Fused attributes, Eq. 15-16, in the world frame, from the accumulated channels a (ACC), the tables' values t
+    (4: depth, packed tolerance, key, packed colour), the geometry g (12, finish's geo) and the pixel offsets lu, lv
+    in the tile (all broadcastable): P = (w_i p + sum_j w_j P_j) / (w_i + sum_j w_j) with w = C V times the depth's
+    inverse variance (unpack_tolerance); colour likewise with the weights C V (rounded); confidence = (C_i + sum_j
+    C_j) / (1 + agreeing views), the mean C of the views that measured the point; views = 1 + agreeing views.
+    Returns [x, y, z, r, g, b, confidence, views]."""
+    z = t[0]
+    ci = torch.floor(t[2] * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
+    wi = ci * unpack_tolerance(t[1])[1]
     wsum = wi + a[2]
     k = wi / wsum
-    p = [((geo[:, c : c + 1] + luv[0] * geo[:, 3 + c : 4 + c] + luv[1] * geo[:, 6 + c : 7 + c]) * z + geo[:, 9 + c : 10 + c]) * k + a[3 + c] / wsum for c in range(3)]
-    rgb = unpack_rgb(packed_rgb)
+    p = [((g[c] + lu * g[3 + c] + lv * g[6 + c]) * z + g[9 + c]) * k + a[3 + c] / wsum for c in range(3)]
+    rgb = unpack_rgb(t[3])
     csum = ci + a[1]
     col = [torch.floor((rgb[c] * ci + a[6 + c]) / csum + 0.5).clamp(0.0, 255.0) for c in range(3)]
-    views = 1 + agree
-    return torch.stack(p + col + [csum / views, views, own]).view(9, -1)
+    views = 1 + decode_counts(a[0])[0]
+    return p + col + [csum / views, views]
 
 
 def compact(sel, dense):
