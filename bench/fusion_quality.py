@@ -16,7 +16,8 @@ points per number of agreeing views, and outlier rates (> 2 cm) next to the raw 
 Speed (--speed-base DIR): FUSE-Flow of this tree and of the tree DIR (e.g. a `git worktree` of the base commit)
 timed in alternating child processes on the same frames (8 cams VGA dynamic, seed 0, 4 frames), compiled, one
 thread, best of --rounds x --repeats passes each; prints wall-clock and the main thread's CPU time (which a shared
-machine disturbs less: with one torch thread all of fusion runs on it) and the ratios.
+machine disturbs less: with one torch thread all of fusion runs on it) and the ratios. bench/fuse_vs_base.py
+interleaves the two trees frame by frame (persistent workers) and is what docs/fusion.md quotes.
 
 Methods: spark (the current config; --set fuse.KEY=VALUE ... overrides), raw (every valid pixel), raw<=Z (raw merge
 of the pixels nearer than Z m: the depth cut a user of the raw merge would pick), tsdf (Open3D TSDF, 1 cm voxels,
