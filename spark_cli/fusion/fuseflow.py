@@ -29,14 +29,15 @@ import warnings
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from spark_cli.config import FuseConfig
 from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.confidence import border_distance, box_sums, estimate_from_sums, gate, margin, pad_depth, window_sums
 from spark_cli.fusion.device import resolve_device, synchronize, tune_malloc
-from spark_cli.fusion.overlap import all_pairs, neighbor_pairs, overlap_matrix, pair_covisibility, pair_tiles
-from spark_cli.fusion.visibility import classify, pack_tolerance, project_pixels, tile_index, tolerance, unpack_tolerance
+from spark_cli.fusion.overlap import all_pairs, neighbor_pairs, overlap_matrix, pair_covisibility, pair_tiles, pair_transforms, seen_by
+from spark_cli.fusion.visibility import classify, pack_tolerance, pair_project, project_pixels, tile_index, tolerance, unpack_tolerance
 from spark_cli.rig.format import CameraSpec
 
 KEY_Q = 2**14  # confidence quantization of the ownership key
@@ -113,16 +114,16 @@ class FuseFlow:
         # Distance of every pixel of the padded grid (and a 1-pixel margin) to its camera's image border.
         self.bdist = border_distance(self.sizes, self.Hp, self.Wp)
         self.border = margin(cfg)
-        # Unit-depth rays through the tile centres (the overlap graph's samples), (N,3,tiles).
+        # The tile centres' pixels (u, v) (the overlap graph's samples), (2, tiles).
         self.centre = (t // 2) * t + t // 2
         vc = (torch.arange(self.ty, device=dev, dtype=torch.float32) * t + t // 2).repeat_interleave(self.tx)
         uc = (torch.arange(self.tx, device=dev, dtype=torch.float32) * t + t // 2).repeat(self.ty)
-        self.rays_s = self.Kinv @ torch.stack([uc, vc, torch.ones_like(uc)])
+        self.uv_s = torch.stack([uc, vc])
         # Which tiles a pair associates: 2x2 samples per tile, at a quarter of the tile from its corners (tile-local
-        # pixel index, unit-depth rays (N,3,tiles)).
+        # pixel index, pixels (2, tiles, 4)).
         q = [t // 4, t - 1 - t // 4]
         self.quarter_loc = torch.tensor([dv * t + du for dv in q for du in q], device=dev)
-        self.quarter_rays = torch.stack([self.Kinv @ torch.stack([uc - t // 2 + du, vc - t // 2 + dv, torch.ones_like(uc)]) for dv in q for du in q], 2)
+        self.quarter_uv = torch.stack([torch.stack([uc - t // 2 + du, vc - t // 2 + dv]) for dv in q for du in q], 2)
         # The overlap estimate's samples: every s-th tile row and column, ~100 or more per camera (VGA: s = 3).
         tid = torch.arange(self.tiles, device=dev)
         s = max(1, int(math.sqrt(self.tiles / 100)))
@@ -134,7 +135,10 @@ class FuseFlow:
         self.tile_org = org.repeat(N, 1)
         f = intr.repeat_interleave(self.tiles, 0)  # (N*tiles, 4) fx fy cx cy
         u0, v0 = self.tile_org[:, 0], self.tile_org[:, 1]
-        self.tile_ray = torch.stack([(u0 - f[:, 2]) / f[:, 0], (v0 - f[:, 3]) / f[:, 1], 1 / f[:, 0], 1 / f[:, 1]], 1)
+        # Per camera and tile: the camera-frame ray (x/z, y/z, 1) through the tile's first pixel, (N, tiles, 3), and
+        # the steps of a pixel column and row, 1/fx and 1/fy (N, 1, 1) (finish's geometry, rotated per frame).
+        self.tile_ray = torch.stack([(u0 - f[:, 2]) / f[:, 0], (v0 - f[:, 3]) / f[:, 1], torch.ones_like(u0)], 1).view(N, self.tiles, 3)
+        self.inv_f = (1 / intr[:, :2]).view(N, 1, 2)
         lt = torch.arange(self.TT, device=dev)
         self.luv = torch.stack([lt % t, lt // t]).to(torch.float32)
         self.cam_code = (KEY_CAM - 1 - torch.arange(N, device=dev, dtype=torch.float32)).view(N, 1, 1)
@@ -146,9 +150,9 @@ class FuseFlow:
 
     def _kernels(self, compiled: bool) -> None:
         """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once per process)."""
-        kernels = (box_sums, window_sums, prepare, tabulate, accumulate, owners, finish)
+        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, accumulate, finish, compact)
         k = [compiled_kernel(k) for k in kernels] if compiled else kernels
-        self._box, self._sums, self._prepare, self._tabulate, self._accumulate, self._owners, self._finish = k
+        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._accumulate, self._finish, self._compact = k
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N, Hp+2B, Wp+2B) float32 (pad_depth, B = margin(cfg)) and colour (N, Hp, Wp) int32 (r + 256 g + 65536 b) on the
@@ -165,8 +169,16 @@ class FuseFlow:
             for i, d in enumerate(frame.depth):  # per camera, not per pixel
                 h, w = d.shape
                 Dp[i, B : h + B, B : w + B] = torch.from_numpy(d.astype(np.float32, copy=False)).to(dev)
-        # Colour as RGB0 bytes read as one int32 per pixel: r + 256 g + 65536 b on a little-endian host, packed
-        # by a byte copy instead of per-pixel arithmetic on interleaved bytes (a scalar loop when compiled).
+        # Colour as one int32 per pixel, r + 256 g + 65536 b. Little-endian host, same-size uint8 images: the RGB
+        # bytes read as int32 at a 3-byte stride, masked to 24 bits (one pass, 4x faster than a strided byte copy
+        # into RGB0; the extra byte keeps the last read inside the buffer).
+        col = frame.color
+        if sys.byteorder == "little" and col is not None and all(c is not None and c.shape == (H, W, 3) and c.dtype == np.uint8 for c in col) and self.same_size:
+            buf = np.empty(N * H * W * 3 + 1, np.uint8)
+            np.stack(col, out=buf[:-1].reshape(N, H, W, 3))
+            packed = torch.from_numpy(np.ndarray((N * H * W,), "<i4", buffer=buf, strides=(3,)) & 0xFFFFFF).view(N, H, W)
+            return Dp, F.pad(packed, (0, Wp - W, 0, Hp - H)).to(dev) if (Hp, Wp) != (H, W) else packed.to(dev)
+        # Otherwise RGB0 bytes read as one int32 per pixel (a byte copy, not per-pixel arithmetic on interleaved bytes).
         rgb0 = torch.zeros((N, Hp, Wp, 4), dtype=torch.uint8, device=dev)
         if frame.color is not None and all(c is not None for c in frame.color):
             for i, c in enumerate(frame.color):  # per camera, not per pixel
@@ -203,8 +215,8 @@ class FuseFlow:
             if torch.get_num_threads() != prev:
                 torch.set_num_threads(prev)
 
-    def _associate_pairs(self, tab, Tw, pairs, covis) -> tuple[torch.Tensor, torch.Tensor, int]:
-        """acc (N*tiles + 1, ACC, TT): the association sums of every source pixel (the last row is scratch),
+    def _associate_pairs(self, tab, pt, pairs, covis) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """pt: the pairs' pair_transforms. acc (N*tiles + 1, ACC, TT): the association sums of every source pixel (the last row is scratch),
         touched (N*tiles,) 1.0 where a tile was associated (acc of the others is left uninitialized), and the
         number of associated (pair, tile) rows. A tile's first row is copied into acc, later ones are added: no
         memset of the whole buffer, no read of zeros."""
@@ -219,7 +231,7 @@ class FuseFlow:
         src_tile = pairs[pidx, 0] * tiles + tloc
         rows = len(pidx)
         # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row).
-        par = torch.cat([pair_transforms(Tw, self.K, self.Kinv, pairs), self.sizes[pairs[:, 1]]], 1)[pidx]
+        par = torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx]
         par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
         offset = (pairs[:, 1] * (tiles * TT))[pidx]
         touched[src_tile] = 1.0
@@ -227,14 +239,18 @@ class FuseFlow:
         first = torch.ones(rows, dtype=torch.bool, device=dev)
         first[1:] = src_tile[order[1:]] != src_tile[order[:-1]]
         chunk = max(1, self.cfg.chunk_tiles)
+        tail = max(1, chunk // 8)  # the rest after full chunks goes in chunks of this size: less padding
         for part, add in ((order[first], False), (order[~first], True)):
             st, pr, off = src_tile[part], par[part], offset[part]
-            if self.compiled and len(part) % chunk:  # one static shape for the compiled kernel: empty padding rows
-                pad = chunk - len(part) % chunk  # ... that write into the scratch row
+            full = len(part) - len(part) % chunk
+            if self.compiled and len(part) % tail:  # two static shapes for the compiled kernel: empty padding rows
+                pad = tail - len(part) % tail  # ... that write into the scratch row
                 st = torch.cat([st, st.new_full((pad,), N * tiles)])
                 pr, off = (torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) for x in (pr, off))
-            for s0 in range(0, len(st), chunk):  # bounded memory; not a loop over points
-                c = slice(s0, s0 + chunk)
+            starts = [(s0, chunk) for s0 in range(0, full if self.compiled else len(st), chunk)]
+            starts += [(s0, tail) for s0 in range(full, len(st), tail)] if self.compiled else []
+            for s0, n in starts:  # bounded memory; not a loop over points
+                c = slice(s0, s0 + n)
                 self._accumulate(acc, add, tab, st[c], pr[c], off[c], self.luv, t, self.tx)
         return acc, touched, rows
 
@@ -246,32 +262,38 @@ class FuseFlow:
         clock("confidence")
         # 3. Neighbour graph and co-visible tiles.
         depth_s = tab[0].view(N, tiles, TT)[:, :, self.centre]
-        graph = (self.K, Tw, tab, self.sizes, t, self.tx)
+        graph = (tab, self.sizes, t, self.tx)
         c = self.coarse
-        agree_c, _ = pair_covisibility(depth_s[:, c], self.rays_s[:, :, c], *graph, self.all_pairs)
+        agree_c, _ = pair_covisibility(depth_s[:, c], self.uv_s[:, c], pair_transforms(Tw, self.K, self.Kinv, self.all_pairs), *graph, self.all_pairs, self._seen)
         pairs = neighbor_pairs(overlap_matrix(agree_c, self.all_pairs, depth_s[:, c]), cfg.neighbors, cfg.min_overlap)
-        a, f = pair_covisibility(depth_s, self.rays_s, *graph, pairs)
-        covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, tab[0].view(N, tiles, TT)[:, :, self.quarter_loc], self.quarter_rays, *graph)
+        pt = pair_transforms(Tw, self.K, self.Kinv, pairs)
+        a, f = pair_covisibility(depth_s, self.uv_s, pt, *graph, pairs, self._seen)
+        covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, pt, tab[0].view(N, tiles, TT)[:, :, self.quarter_loc], self.quarter_uv, *graph, self._seen)
         clock("tiles+graph")
         # 4. Association of the co-visible tiles of every pair (Eq. 11-12, 15), accumulated per source pixel.
-        acc, touched, rows = self._associate_pairs(tab, Tw, pairs, covis)
+        acc, touched, rows = self._associate_pairs(tab, pt, pairs, covis)
         clock("association")
         # 5. Owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
         acc = acc[: N * tiles]  # without the scratch row
-        own = self._owners(tab, acc, touched, cfg.free_space == "drop")
-        sel = flat_nonzero(own.reshape(-1) > 0)
-        fin = self._finish
-        if self.compiled and len(sel) > 1:
-            torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count, the rest static
-        elif self.compiled:
-            fin = finish  # 0 or 1 points: sizes torch.compile would specialize on
         # Every tile's first pixel ray o = R [x0 y0 1], the steps a = R e_x / fx, b = R e_y / fy and t in the world.
-        R, tr = Tw[:, :3, :3].repeat_interleave(tiles, 0), Tw[:, :3, 3].repeat_interleave(tiles, 0)
-        ray = torch.stack([self.tile_ray[:, 0], self.tile_ray[:, 1], torch.ones_like(self.tile_ray[:, 0])], 1)
-        geo = torch.cat([(R @ ray[:, :, None])[:, :, 0], R[:, :, 0] * self.tile_ray[:, 2:3], R[:, :, 1] * self.tile_ray[:, 3:4], tr], 1)
-        p, col, conf, views = fin(sel, tab, acc, touched, geo, t.bit_length() - 1)
+        R = Tw[:, :3, :3]
+        steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
+        geo = torch.cat([self.tile_ray @ R.transpose(1, 2), steps.expand(N, tiles, 6), Tw[:, None, :3, 3].expand(N, tiles, 3)], 2).view(N * tiles, 12)
+        if self.compiled:  # one dense kernel, then the owners' rows
+            dense = self._finish(tab, acc, touched, geo, self.luv, cfg.free_space == "drop")
+            sel = flat_nonzero(dense[8] > 0)
+            comp = self._compact
+            if len(sel) > 1:
+                torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
+            else:
+                comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
+            p, col, conf, views = comp(sel, dense)
+        else:  # eager: owners from the counts, attributes at the owners only
+            counts = torch.where(touched[:, None] > 0, acc[:, 0], 0.0)
+            sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
+            p, col, conf, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
         clock("fusion+output")
-        views_np = views.clamp_(max=255).to(torch.uint8).cpu().numpy()
+        views_np = views.cpu().numpy()
         self.last_stats = {
             "pairs": int(len(pairs)) // 2,
             "tiles_associated": int(rows),
@@ -281,7 +303,7 @@ class FuseFlow:
         }
         cloud = FusedCloud(
             p.cpu().numpy().astype(np.float32, copy=False),
-            col.to(torch.uint8).cpu().numpy(),
+            col.cpu().numpy(),
             conf.cpu().numpy().astype(np.float32, copy=False),
             views_np,
         )
@@ -305,7 +327,8 @@ _COMPILED: dict = {}
 
 def compiled_kernel(fn):
     """torch.compile(fn), once per process: every FuseFlow (e.g. one per rig in `spark eval`) shares the traced
-    kernels instead of tracing them again. Shapes are static except finish's point count (marked in _fuse)."""
+    kernels instead of tracing them again. Shapes are static except compact's point count (marked in _fuse) and
+    seen_by's pairs and samples."""
     key = (fn.__name__, id(torch.compile))  # a replaced torch.compile (tests) gets its own entry
     if key not in _COMPILED:
         import torch._inductor.config as inductor_config
@@ -313,7 +336,8 @@ def compiled_kernel(fn):
         # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False
-        _COMPILED[key] = torch.compile(fn) if fn is finish else torch.compile(fn, dynamic=False)
+        # compact (point count) and seen_by (pairs and samples) take sizes that change every frame.
+        _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is compact else torch.compile(fn, dynamic=False)
     return _COMPILED[key]
 
 
@@ -337,18 +361,6 @@ class _StageClock:
         now = time.perf_counter()
         self.times[name] = now - self.t
         self.t = now
-
-
-def pair_transforms(Tw: torch.Tensor, K: torch.Tensor, Kinv: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
-    """(P, 24) per directed pair [i, j]: A (9, row-major) and b (3) with K_j [R|t]_j<-i (d K_i^-1 [u v 1]) =
-    d A [u v 1] + b, i.e. source pixel (u, v) at depth d -> pixel-homogeneous coordinates in j; c (3) = j's
-    centre and B (9, row-major) = R_j K_j^-1 in the world frame: j's pixel (u, v) at depth d is d B [u v 1] + c."""
-    Ri, ti = Tw[pairs[:, 0], :3, :3], Tw[pairs[:, 0], :3, 3]
-    Rj, tj = Tw[pairs[:, 1], :3, :3], Tw[pairs[:, 1], :3, 3]
-    M = K[pairs[:, 1]] @ Rj.transpose(1, 2)
-    A = M @ Ri @ Kinv[pairs[:, 0]]
-    b = (M @ (ti - tj)[:, :, None])[:, :, 0]
-    return torch.cat([A.reshape(-1, 9), b, tj, (Rj @ Kinv[pairs[:, 1]]).reshape(-1, 9)], 1)
 
 
 def prepare(Dp, n3, S3, E3, ok1, bdist, fx, fy, cam_code, cfg: FuseConfig):
@@ -393,7 +405,7 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     d = tab[0].view(-1, TT)[tiles] * par[:, 28:29]  # (r, TT): contiguous rows
     u = par[:, 26:27] + luv[0]
     v = par[:, 27:28] + luv[1]
-    x, y, z = (d * (par[:, 3 * c : 3 * c + 1] * u + par[:, 3 * c + 1 : 3 * c + 2] * v + par[:, 3 * c + 2 : 3 * c + 3]) + par[:, 9 + c : 10 + c] for c in range(3))
+    x, y, z = pair_project(d, u, v, par)
     uj, vj, ok = project_pixels(x, y, z, par[:, 24:25], par[:, 25:26], d > 0)
     idx = tile_index(uj, vj, ok, t, tiles_x) + offset[:, None]  # target pixels
     dj = tab[0][idx]
@@ -435,35 +447,63 @@ def decode_counts(counts: torch.Tensor):
     return rest - free * FREE, free, higher
 
 
-def owners(tab, acc, touched, drop_free: bool):
-    """(N*tiles, TT) 1.0 / 0.0: the gated pixels that emit a point - no agreeing view has a higher key, and
-    (drop_free) no more neighbours see free space through it than agree with it. Float, not bool: inductor's
-    CPU code stores bool tensors ~20x slower than float ones. touched (tiles,): 0 = acc holds no data there."""
-    agree, free, higher = decode_counts(torch.where(touched[:, None] > 0, acc[:, 0], 0.0))
-    own = (tab[0].view(acc.shape[0], -1) > 0) & (higher < 0.5)
+def finish(tab, acc, touched, geo, luv, drop_free: bool):
+    """Owners and their fused attributes (attributes) for every pixel of the tile-major tables, compiled: a dense
+    loop reads acc's rows and the tables contiguously and the tile's geometry once per row (gathering them per owner
+    cost ~30 % more). Returns (9, N*tiles*TT): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the
+    owners' entries mean anything (compact picks them). acc (tiles, ACC, TT), touched (tiles,): 0 = acc holds no
+    data there; geo (tiles, 12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel
+    column and row, and the camera centre; luv (2, TT) pixel offsets inside a tile."""
+    R, TT = acc.shape[0], acc.shape[2]
+    hit = touched[:, None] > 0
+    a = [torch.where(hit, acc[:, c, :], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
+    t = [tab[k].view(R, TT) for k in range(4)]
+    own = owner(a[0], t[0], drop_free)
+    return torch.stack(attributes(a, t, [geo[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]).view(9, -1)
+
+
+def finish_at(sel, tab, acc, touched, geo, shift: int):
+    """finish's attributes at the owner pixels `sel` only (flat tile-major indices, tiles of 2^shift pixels square),
+    as compact returns them: eager, where a dense pass would cost an operation per pixel of every table."""
+    tile, loc = sel >> (2 * shift), sel & ((1 << 2 * shift) - 1)  # shifts: vectorized, unlike int64 division
+    hit = touched[tile] > 0
+    a = [torch.where(hit, acc[tile, c, loc], 0.0) for c in range(ACC)]
+    lu, lv = (loc & ((1 << shift) - 1)).to(torch.float32), (loc >> shift).to(torch.float32)
+    q = attributes(a, [tab[k][sel] for k in range(4)], [geo[tile, c] for c in range(12)], lu, lv)
+    return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
+
+
+def owner(counts, z, drop_free: bool):
+    """1.0 / 0.0: gated pixels (z > 0) that no agreeing view with a higher key claims and (drop_free) that no more
+    neighbours see free space through than agree with (counts: acc's packed counts, 0 where untouched). Float, not
+    bool: inductor's CPU code stores bool tensors ~20x slower than float."""
+    agree, free, higher = decode_counts(counts)
+    own = (z > 0) & (higher < 0.5)
     return torch.where(own & (free <= agree) if drop_free else own, 1.0, 0.0)
 
 
-def finish(sel, tab, acc, touched, geo, shift: int):
-    """Fused attributes of the owner pixels `sel` (flat tile-major pixel indices, tiles of 2^shift pixels square),
-    Eq. 15-16, in the world frame: P = (w_i p + sum_j w_j P_j) / (w_i + sum_j w_j) with w = C V times the depth's
-    inverse variance (unpack_tolerance); colour likewise with the weights C V; confidence = (C_i + sum_j C_j) /
-    (1 + agreeing views), the mean C of the views that measured the point. geo (tiles, 12): per tile the world
-    ray of its first pixel (z = 1), the ray's steps per pixel column and row, and the camera centre.
-    Returns points (M,3), colours (M,3) float (rounded), confidence (M,), views (M,) = 1 + agreeing views.
-    """
-    tile, loc = sel >> (2 * shift), sel & ((1 << 2 * shift) - 1)  # shifts: vectorized, unlike int64 division
-    hit = touched[tile] > 0
-    a = [torch.where(hit, acc[tile, c, loc], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
-    ci = torch.floor(tab[2][sel] * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
-    wi = ci * unpack_tolerance(tab[1][sel])[1]
+def attributes(a, t, g, lu, lv):
+    """Fused attributes, Eq. 15-16, in the world frame, from the accumulated channels a (ACC), the tables' values t
+    (4: depth, packed tolerance, key, packed colour), the geometry g (12, finish's geo) and the pixel offsets lu, lv
+    in the tile (all broadcastable): P = (w_i p + sum_j w_j P_j) / (w_i + sum_j w_j) with w = C V times the depth's
+    inverse variance (unpack_tolerance); colour likewise with the weights C V (rounded); confidence = (C_i + sum_j
+    C_j) / (1 + agreeing views), the mean C of the views that measured the point; views = 1 + agreeing views.
+    Returns [x, y, z, r, g, b, confidence, views]."""
+    z = t[0]
+    ci = torch.floor(t[2] * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
+    wi = ci * unpack_tolerance(t[1])[1]
     wsum = wi + a[2]
-    z = tab[0][sel]
-    lu, lv = (loc & ((1 << shift) - 1)).to(torch.float32), (loc >> shift).to(torch.float32)
-    p = [(geo[tile, c] + lu * geo[tile, 3 + c] + lv * geo[tile, 6 + c]) * z + geo[tile, 9 + c] for c in range(3)]
     k = wi / wsum
-    rgb = unpack_rgb(tab[3][sel])
+    p = [((g[c] + lu * g[3 + c] + lv * g[6 + c]) * z + g[9 + c]) * k + a[3 + c] / wsum for c in range(3)]
+    rgb = unpack_rgb(t[3])
     csum = ci + a[1]
-    col = torch.stack([torch.floor((rgb[c] * ci + a[6 + c]) / csum + 0.5).clamp(0.0, 255.0) for c in range(3)], 1)
+    col = [torch.floor((rgb[c] * ci + a[6 + c]) / csum + 0.5).clamp(0.0, 255.0) for c in range(3)]
     views = 1 + decode_counts(a[0])[0]
-    return torch.stack([p[c] * k + a[3 + c] / wsum for c in range(3)], 1), col, csum / views, views
+    return p + col + [csum / views, views]
+
+
+def compact(sel, dense):
+    """The owners `sel` (flat pixel indices) of finish's planes: points (M,3), colours (M,3) uint8, confidence (M,),
+    views (M,) uint8 (at most 255); uint8 out of the kernel: no separate conversion passes."""
+    q = [dense[c][sel] for c in range(8)]
+    return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
