@@ -62,14 +62,24 @@ calib:
   ransac_iterations: 2000
   ransac_seeds: 100
   min_inliers: 12
-  geo_voxel: 0.05
-  geo_min_fitness: 0.1
-  geo_ransac_iterations: 20000
-  geo_hypotheses: 3
-  geo_ambiguity: 0.8
+  geo_voxel: 0.08
+  geo_ransac_iterations: 2000
+  geo_hypotheses: 4
   photo_min_ncc: 0.2
   max_reinit_deg: 30.0
   reinit_gain: 0.1
+  verify_width: 160
+  verify_sigmas: 3.0
+  verify_tol: 0.015
+  verify_max_front: 0.03
+  verify_min_agree: 0.3
+  verify_min_normals: 0.6
+  verify_min_points: 300
+  verify_front_weight: 3.0
+  verify_margin: 0.05
+  verify_distinct_deg: 5.0
+  verify_distinct_t: 0.1
+  min_off_plane: 0.05
   prior_sigma_rot_deg: 1.0
   prior_sigma_t: 0.02
   sigma_px: 3.0

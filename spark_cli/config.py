@@ -101,16 +101,27 @@ class CalibConfig:
     ransac_iterations: int = 2000  # hypotheses per camera pair
     ransac_seeds: int = 100  # hypotheses drawn from this many most rigidly-compatible matches (0 = all)
     min_inliers: int = 12  # pooled RANSAC inliers for a camera pair to count as overlapping
-    # geometric prior (depth only, Open3D FPFH + RANSAC + ICP)
-    geo_voxel: float = 0.05  # metres, downsampling for FPFH (ICP refines to voxel/2, the dense term beyond)
-    geo_min_fitness: float = 0.1  # ICP fitness (overlap fraction) for a pair to count
-    geo_ransac_iterations: int = 20000  # Open3D RANSAC hypotheses per pair
-    geo_hypotheses: int = 3  # RANSAC restarts (seeds) per pair: distinct solutions are compared (symmetric rooms)
-    geo_ambiguity: float = 0.8  # a distinct solution with this fraction of the best's support makes the pair ambiguous
+    # depth-only proposals (FPFH + batched RANSAC + ICP, calib/priors.py register_pair; ICP polish of every candidate)
+    geo_voxel: float = 0.08  # metres, downsampling for FPFH and ICP (ICP ends at voxel/2, the dense term beyond; 5 cm: 4x slower)
+    geo_ransac_iterations: int = 2000  # 3-point hypotheses per pair (one batch in torch)
+    geo_hypotheses: int = 4  # distinct ICP-refined solutions per pair handed to the verification (symmetric rooms)
     # cross-view checks against symmetric / wrong registrations
     photo_min_ncc: float = 0.2  # gray-value NCC of overlapping depth points a pose must reach (color registered; 0 = off)
     max_reinit_deg: float = 30.0  # degrees: a re-initialization / fallback this far from the tracked or rig.yaml pose is rejected
     reinit_gain: float = 0.1  # online: a re-initialization must raise the camera's depth agreement by this much over tracking
+    # verification of every placement (calib/verify.py; docs/calibration.md "Verification")
+    verify_width: int = 160  # pixels: depth maps are scored on a grid about this wide (every pixel of it, not a sample)
+    verify_sigmas: float = 3.0  # agreement tolerance in depth sigmas (sensor model depth_sigma0/2 of both ends)
+    verify_tol: float = 0.015  # metres: tolerance floor (candidates are ICP-polished to ~1 cm before scoring)
+    verify_max_front: float = 0.03  # share of landed points allowed in front of a partner's surface (free space)
+    verify_min_agree: float = 0.3  # share of landed points that must agree with the partners' depth
+    verify_min_normals: float = 0.6  # share of agreeing points whose normals agree (cos > 0.8)
+    verify_min_points: int = 300  # landed points (both directions, all partners) needed to verify at all
+    verify_front_weight: float = 3.0  # score = agree - weight * front
+    verify_margin: float = 0.05  # the best candidate must beat the best distinct runner-up by this much of score
+    verify_distinct_deg: float = 5.0  # candidates farther apart than this (or verify_distinct_t) are distinct
+    verify_distinct_t: float = 0.1  # metres
+    min_off_plane: float = 0.05  # depth-only placement needs this share of the camera's points off its 6 largest planes (4 cm)
     # prior uncertainty floors: L_net never trusts the prior more than this
     prior_sigma_rot_deg: float = 1.0  # degrees
     prior_sigma_t: float = 0.02  # metres
@@ -324,14 +335,17 @@ RULES: dict[str, Rule] = {
     "calib.feature": Rule(choices=("sift", "orb")), "calib.solver": Rule(choices=("lm", "scipy")),
     "calib.device": Rule(choices=("cpu", "cuda", "auto")),
     "calib.frames": POS, "calib.max_features": POS, "calib.ratio": Rule(positive=True, hi=1.0), "calib.ransac_threshold": POS,
-    "calib.ransac_iterations": POS, "calib.min_inliers": Rule(lo=3), "calib.geo_voxel": POS, "calib.geo_min_fitness": UNIT,
-    "calib.geo_ransac_iterations": POS, "calib.geo_hypotheses": POS, "calib.geo_ambiguity": UNIT,
+    "calib.ransac_iterations": POS, "calib.min_inliers": Rule(lo=3), "calib.geo_voxel": POS,
+    "calib.geo_ransac_iterations": POS, "calib.geo_hypotheses": POS,
     "calib.photo_min_ncc": Rule(lo=-1.0, hi=1.0, signed=True), "calib.max_reinit_deg": Rule(hi=180.0),
     "calib.prior_sigma_rot_deg": POS, "calib.prior_sigma_t": POS, "calib.sigma_px": POS, "calib.dense_samples": POS,
     "calib.dense_frames": POS, "calib.dense_dist_start": POS, "calib.dense_dist_end": POS, "calib.outer_iters": POS,
     "calib.rig_outer_iters": POS, "calib.rig_dense_samples": POS, "calib.depth_sigma0": POS, "calib.robust_k": POS,
     "calib.max_nfev": POS, "calib.min_valid_depth": UNIT, "calib.max_sigma_rot_deg": POS, "calib.max_sigma_t": POS,
     "calib.online_samples": POS, "calib.online_iters": POS, "calib.online_dist": POS, "calib.temp_window": POS,
+    "calib.verify_width": POS, "calib.verify_sigmas": POS, "calib.verify_tol": POS, "calib.verify_max_front": UNIT,
+    "calib.verify_min_agree": UNIT, "calib.verify_min_normals": UNIT, "calib.verify_min_points": POS, "calib.verify_front_weight": Rule(lo=0.0),
+    "calib.verify_margin": UNIT, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
     "calib.bump_inlier": POS, "calib.bump_drop": UNIT, "calib.bump_share": UNIT,
     "eval.assoc_radius": POS, "eval.temp_radius": POS, "eval.outlier_dist": POS, "eval.completeness_dist": POS,
     "eval.visible_tol": POS, "eval.gt_samples": POS, "eval.baseline_voxel": POS, "eval.sweep_frames": POS,

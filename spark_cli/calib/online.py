@@ -18,8 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from spark_cli.calib import dense
-from spark_cli.calib.posegraph import Edge
-from spark_cli.calib.priors import feature_edges, feature_matches, geometric_edges
+from spark_cli.calib.priors import feature_edges, feature_matches
 from spark_cli.calib.refine import ordered_pairs, prior_sqrt_infos
 from spark_cli.calib.solver import Problem, information, solve
 from spark_cli.config import CalibConfig
@@ -97,45 +96,35 @@ class OnlineCalibrator:
         return moved
 
     def reinit(self, k: int, frame: Frame, views: dense.DepthViews) -> str:
-        """Fresh prior for camera k from this frame against its (not moved) partners, accepted only when it explains
-        the depth clearly better than tracking (reinit_gain), passes the photometric check, and is not a jump of
-        more than max_reinit_deg from the tracked pose (a bump is small; a big jump is a symmetric match)."""
-        from spark_cli.calib.photometric import camera_scores, step_for
+        """Fresh placement of camera k on this frame against its (not moved) partners, by the same proposal +
+        verification code as the first calibration (calib/place.py): candidates are the tracked pose (ICP-polished),
+        keypoint edges and, if those do not pass, depth-only registrations to its two most familiar partners.
+        A candidate is taken only when it passes and beats every distinct alternative by the margin."""
+        from spark_cli.calib.place import Placer
+        from spark_cli.calib.verify import Candidate
 
         cfg = self.cfg
         partners = [p for p in self.active if p != k and p not in self.settling]
-        cams = [k] + partners
-        edges: list[Edge] = []
+        if not partners:
+            return "no unmoved partner to re-initialize against; tracking from the previous pose"
+        placer = Placer([frame.depth], frame.K, cfg)
+        edges: list = []
         if self.use_features:
             frame = self.with_color(frame)
-            pairs = [(k, p) for p in partners]  # only the moved camera's pairs are matched (as before: k first)
-            edges, _ = feature_edges(feature_matches([frame], cams, cfg, pairs), cfg)
-        if not edges:
-            edges = geometric_edges(frame, cams, [(min(k, p), max(k, p)) for p in partners], cfg, photo=self.use_features)
-        if not edges:
-            return "re-initialization found no unambiguous match; tracking from the previous pose"
-        e = max(edges, key=lambda e: e.weight)
-        cand = self.T.copy()
-        cand[k] = self.T[e.i] @ e.T_ij if e.j == k else self.T[e.j] @ se3.inverse(e.T_ij)
-        other = self.ids[e.i if e.j == k else e.j]
-        jump = se3.pose_error(cand[k], self.T[k])[0]
-        if jump > cfg.max_reinit_deg:
-            return (f"re-initialization from {e.source} matches with {other} rejected: {jump:.0f} deg from the tracked pose "
-                    f"(> {cfg.max_reinit_deg:g}, a symmetric match); tracking from the previous pose")
-        s_new, s_old = self.camera_score(k, views, cand), self.camera_score(k, views, self.T)
-        if s_new < s_old + cfg.reinit_gain:
-            return (f"re-initialization from {e.source} matches with {other} not clearly better than tracking "
-                    f"(agreement {s_new:.2f} vs {s_old:.2f}); tracking from the previous pose")
-        if self.use_features and cfg.photo_min_ncc > 0:
-            nccs = [s.ncc for s in camera_scores(frame, cand, k, partners, step=step_for(frame)).values() if np.isfinite(s.ncc)]
-            if nccs and max(nccs) < cfg.photo_min_ncc:
-                return (f"re-initialization from {e.source} matches with {other} rejected: colors disagree (NCC {max(nccs):.2f}); "
-                        "tracking from the previous pose")
-        self.T[k] = cand[k]
-        self.prior[k] = self.T[k]
-        self.prior_covs[k] = e.cov
+            edges, _ = feature_edges(feature_matches([frame], [k] + partners, cfg, [(k, p) for p in partners]), cfg)
+        fixed = [Candidate(self.T[k].copy(), "tracking")]
+        d = placer.decide(k, self.T, partners, fixed, edges, False)
+        if not d.accepted:
+            near = sorted(partners, key=lambda p: -self.pair_base.get((min(k, p), max(k, p)), 0.0))[:2]
+            d = placer.decide(k, self.T, partners, fixed, edges, near)
+        if not d.accepted:
+            return f"re-initialization not verified ({d.reason}); tracking from the previous pose"
+        jump = se3.pose_error(d.T, self.T[k])
+        self.T[k] = d.T
+        self.prior[k] = d.T
+        self.prior_covs[k] = np.zeros((6, 6))
         self.L_prior = prior_sqrt_infos(self.prior_covs, len(self.T), cfg)
-        return f"re-initialized from {e.source} matches with {other} ({int(e.weight)} inliers; agreement {s_new:.2f} vs {s_old:.2f} tracking)"
+        return f"re-initialized from {d.summary()}; {jump[0]:.2f} deg / {100 * jump[1]:.1f} cm from the tracked pose"
 
     def step(self, frame: Frame) -> np.ndarray:
         cfg = self.cfg

@@ -21,7 +21,7 @@ import numpy as np
 from spark_cli.calib import dense
 from spark_cli.calib.features import PairMatches, concat, detect, match_pair, subset
 from spark_cli.calib.posegraph import Edge, spanning_tree
-from spark_cli.calib.rigidfit import fit_covariance, ransac_rigid
+from spark_cli.calib.rigidfit import ransac_rigid
 from spark_cli.config import CalibConfig
 from spark_cli.errors import SparkError
 from spark_cli.geometry import se3
@@ -39,6 +39,8 @@ class Prior:
     edges: list[Edge] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     reasons: dict = field(default_factory=dict)  # camera index -> why it was not placed
+    decisions: dict = field(default_factory=dict)  # camera index -> verify.Decision (which candidate won, by how much)
+    guess: dict = field(default_factory=dict)  # camera index -> best-guess pose of a camera not placed
 
 
 def _pairs(n: int, cams: list[int]) -> list[tuple[int, int]]:
@@ -74,90 +76,132 @@ def feature_edges(matches: list[PairMatches], cfg: CalibConfig) -> tuple[list[Ed
     return edges, inl
 
 
-def _o3d_cloud(depth: np.ndarray, K: np.ndarray, voxel: float):
+@dataclass
+class Cloud:
+    """A camera's depth as an Open3D cloud (camera frame, voxelized, normals towards the camera); FPFH on demand."""
+
+    pc: object
+    pts: np.ndarray  # (M,3)
+    voxel: float
+    _fpfh: np.ndarray | None = None
+
+    @property
+    def fpfh(self) -> np.ndarray:  # (M,33), only the depth-only registration needs it
+        if self._fpfh is None:
+            import open3d as o3d
+
+            f = o3d.pipelines.registration.compute_fpfh_feature(self.pc, o3d.geometry.KDTreeSearchParamHybrid(radius=self.voxel * 5, max_nn=100))
+            self._fpfh = np.asarray(f.data).T.copy()
+        return self._fpfh
+
+
+def cloud(depth: np.ndarray, K: np.ndarray, voxel: float, width: int = 320) -> Cloud:
+    """From every s-th pixel (s: about `width` px wide): the voxel grid keeps ~1 point per voxel anyway."""
     import open3d as o3d
 
-    v, u = np.nonzero(depth > 0)
-    z = depth[v, u].astype(np.float64)
-    pts = unproject_points(u, v, z, K)
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pc = pc.voxel_down_sample(voxel)
+    s = max(1, depth.shape[1] // width)
+    d = depth[::s, ::s]
+    v, u = np.nonzero(d > 0)
+    pts = unproject_points(u * s, v * s, d[v, u].astype(np.float64), K)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel)
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 2.5, max_nn=30))
     pc.orient_normals_towards_camera_location(np.zeros(3))
-    fpfh = o3d.pipelines.registration.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 5, max_nn=100))
-    return pc, fpfh
+    return Cloud(pc, np.asarray(pc.points).copy(), voxel)
+
+
+def register_pair(ci: Cloud, cj: Cloud, cfg: CalibConfig, seed: int = 0) -> list[np.ndarray]:
+    """Depth-only registration of camera j onto camera i: up to geo_hypotheses *distinct* T_ij (T_i^-1 T_j), best
+    supported first, each ICP-refined. Several are returned on purpose: a room also lines up under 90/180-degree
+    turns, and which hypothesis is right is decided by the verification (calib/verify.py), not by the support.
+
+    RANSAC is batched in torch: geo_ransac_iterations 3-point hypotheses over mutual FPFH nearest neighbours,
+    checked for rigid edge lengths, fitted (Kabsch) and counted against every correspondence at once."""
+    import torch
+    from scipy.spatial import cKDTree
+
+    if len(ci.pts) < 50 or len(cj.pts) < 50:
+        return []
+    _, a = cKDTree(ci.fpfh).query(cj.fpfh)  # j -> i
+    _, b = cKDTree(cj.fpfh).query(ci.fpfh)  # i -> j
+    mutual = b[a] == np.arange(len(a))
+    J = np.flatnonzero(mutual)
+    I = a[J]
+    if len(J) < 10:
+        return []
+    P, Q = torch.as_tensor(cj.pts[J], dtype=torch.float32), torch.as_tensor(ci.pts[I], dtype=torch.float32)
+    g = torch.Generator().manual_seed(cfg.seed + seed)
+    H = cfg.geo_ransac_iterations
+    s = torch.randint(0, len(J), (H, 3), generator=g)
+    p, q = P[s], Q[s]  # (H,3,3)
+    dp = (p[:, [0, 1, 2]] - p[:, [1, 2, 0]]).norm(dim=-1)
+    dq = (q[:, [0, 1, 2]] - q[:, [1, 2, 0]]).norm(dim=-1)
+    ok = ((dp - dq).abs() < 0.1 * torch.maximum(dp, dq)).all(1) & (dp > 2 * cfg.geo_voxel).all(1)
+    p, q = p[ok], q[ok]
+    if len(p) == 0:
+        return []
+    pm, qm = p.mean(1, keepdim=True), q.mean(1, keepdim=True)
+    U, _, Vt = torch.linalg.svd((p - pm).transpose(1, 2) @ (q - qm))
+    d = torch.sign(torch.linalg.det(Vt.transpose(1, 2) @ U.transpose(1, 2)))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1))
+    R = Vt.transpose(1, 2) @ D @ U.transpose(1, 2)
+    t = qm[:, 0] - (R @ pm[:, 0, :, None])[..., 0]
+    thr = 1.5 * cfg.geo_voxel
+    inl = torch.zeros(len(R), dtype=torch.long)
+    for c0 in range(0, len(R), 512):  # memory stays flat: (512, correspondences, 3) at a time
+        Rc, tc = R[c0 : c0 + 512], t[c0 : c0 + 512]
+        inl[c0 : c0 + 512] = ((P[None] @ Rc.transpose(1, 2) + tc[:, None] - Q[None]).norm(dim=-1) < thr).sum(1)
+    order = torch.argsort(inl, descending=True).tolist()
+    raw: list[np.ndarray] = []  # the best-supported distinct hypotheses (twice as many: ICP merges some)
+    for h in order:
+        if inl[h] < cfg.min_inliers:
+            break
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R[h].double().numpy(), t[h].double().numpy()
+        # Distinct by rotation: translations sliding along a wall would otherwise fill the list with one solution.
+        if all(_distinct(T, o, deg=20.0, dist=np.inf) for o in raw):
+            raw.append(T)
+        if len(raw) >= 2 * cfg.geo_hypotheses:
+            break
+    out: list[np.ndarray] = []
+    for T in raw:
+        T = icp(cj, ci, T, cfg)
+        if all(_distinct(T, o) for o in out):
+            out.append(T)
+    return out[: cfg.geo_hypotheses]
+
+
+def icp(src: Cloud, dst, T0: np.ndarray, cfg: CalibConfig, first_gate: float | None = None) -> np.ndarray:
+    """Point-to-plane ICP of `src` onto `dst` (a Cloud or an Open3D cloud with normals) from T0, gates 3, 1, 0.5
+    voxel: polishes a candidate to ~1 cm before it is verified (the joint solver refines beyond)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    tgt = dst.pc if isinstance(dst, Cloud) else dst
+    T = np.asarray(T0, dtype=np.float64)
+    gates = ((3.0, 15), (1.0, 15), (0.5, 10))
+    if first_gate:
+        gates = ((first_gate / cfg.geo_voxel, 15),) + gates
+    for gate, it in gates:
+        T = reg.registration_icp(src.pc, tgt, gate * cfg.geo_voxel, T, reg.TransformationEstimationPointToPlane(),
+                                 reg.ICPConvergenceCriteria(1e-4, 1e-4, it)).transformation
+    return np.asarray(T).copy()
+
+
+def merged(clouds: dict, T: np.ndarray, cams: list[int]):
+    """One Open3D cloud (with normals) of cameras `cams` at poses T (common frame): the target of `icp`."""
+    import open3d as o3d
+
+    out = o3d.geometry.PointCloud()
+    for k in cams:
+        c = o3d.geometry.PointCloud(clouds[k].pc)
+        c.transform(T[k])
+        out += c
+    return out
 
 
 def _distinct(A: np.ndarray, B: np.ndarray, deg: float = 5.0, dist: float = 0.1) -> bool:
     rot, tr = se3.pose_error(A, B)
     return rot > deg or tr > dist
-
-
-def geometric_edges(frame: Frame, cams: list[int], pairs: list[tuple[int, int]], cfg: CalibConfig, photo: bool = False,
-                    rejected: dict | None = None) -> list[Edge]:
-    """Depth-only pairwise registration (FPFH + RANSAC, then point-to-plane ICP), Open3D.
-
-    A rectangular room also lines up under 90/180-degree turns (walls, floor), with small residuals and
-    thousands of correspondences, so one RANSAC answer is not trusted: `geo_hypotheses` restarts are refined
-    and compared. With `photo` (color registered to depth) a solution must also pass the photometric check
-    (calib/photometric.py); a pair where a clearly different solution is supported almost as well is
-    ambiguous and gives no edge. `rejected` collects {(i, j): reason} for the pairs left out.
-    """
-    import open3d as o3d
-
-    from spark_cli.calib.photometric import pair_ncc, step_for
-
-    reg = o3d.pipelines.registration
-    clouds = {c: _o3d_cloud(frame.depth[c], frame.cameras[c].intrinsics.K, cfg.geo_voxel) for c in cams}
-    edges = []
-    for i, j in pairs:
-        (pi, fi), (pj, fj) = clouds[i], clouds[j]
-        if len(pi.points) < 50 or len(pj.points) < 50:
-            continue
-        d = cfg.geo_voxel * 1.5
-        hyps = []  # (T_ij, support, icp result)
-        for h in range(max(1, cfg.geo_hypotheses)):
-            o3d.utility.random.seed(cfg.seed + h)
-            ran = reg.registration_ransac_based_on_feature_matching(
-                pj, pi, fj, fi, True, d, reg.TransformationEstimationPointToPoint(False), 3,
-                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
-                reg.RANSACConvergenceCriteria(cfg.geo_ransac_iterations, 0.999))
-            icp = reg.registration_icp(pj, pi, cfg.geo_voxel, ran.transformation, reg.TransformationEstimationPointToPlane(),
-                                       reg.ICPConvergenceCriteria(max_iteration=50))
-            icp = reg.registration_icp(pj, pi, cfg.geo_voxel * 0.5, icp.transformation, reg.TransformationEstimationPointToPlane(),
-                                       reg.ICPConvergenceCriteria(max_iteration=30))
-            if icp.fitness < cfg.geo_min_fitness or len(icp.correspondence_set) < cfg.min_inliers:
-                continue
-            T = np.asarray(icp.transformation).copy()
-            if all(_distinct(T, o[0]) for o in hyps):
-                hyps.append((T, float(len(icp.correspondence_set)), icp))
-        if not hyps:
-            continue
-        ncc = {}
-        if photo and cfg.photo_min_ncc > 0:
-            for h, (T, _, _) in enumerate(hyps):
-                ncc[h] = pair_ncc(frame, T, i, j, step=step_for(frame)).ncc
-            ok = [h for h in range(len(hyps)) if np.isfinite(ncc[h]) and ncc[h] >= cfg.photo_min_ncc]
-            if not ok:
-                if rejected is not None:
-                    rejected[(i, j)] = ("depth-only registration found only solution(s) whose colors disagree "
-                                        f"(NCC {', '.join(f'{ncc[h]:.2f}' for h in range(len(hyps)))} < {cfg.photo_min_ncc}): "
-                                        "a symmetric match of the room, not the true pose")
-                continue
-        else:
-            ok = list(range(len(hyps)))
-        best = max(ok, key=lambda h: hyps[h][1])
-        rivals = [h for h in ok if h != best and hyps[h][1] >= cfg.geo_ambiguity * hyps[best][1]]
-        if rivals:
-            if rejected is not None:
-                rejected[(i, j)] = (f"ambiguous depth-only registration: {len(rivals) + 1} clearly different solutions with similar support "
-                                    f"({', '.join(str(int(hyps[h][1])) for h in [best] + rivals)} correspondences)")
-            continue
-        T, support, icp = hyps[best]
-        corr = np.asarray(icp.correspondence_set)
-        q = np.asarray(pi.points)[corr[:, 1]]
-        edges.append(Edge(i, j, T, support, fit_covariance(q, max(icp.inlier_rmse, 1e-3)), "geometric"))
-    return edges
 
 
 def from_edges(n: int, ref: int, edges: list[Edge], cams: list[int]) -> Prior:

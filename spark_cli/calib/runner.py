@@ -18,6 +18,8 @@ from tqdm import tqdm
 
 from spark_cli.calib import dense
 from spark_cli.calib import priors as P
+from spark_cli.calib import verify
+from spark_cli.calib.place import Placer, place
 from spark_cli.calib.online import OnlineCalibrator
 from spark_cli.calib.refine import refine_static
 from spark_cli.calib.solver import Problem, information
@@ -35,127 +37,167 @@ def _spread(n_total: int, n: int) -> list[int]:
     return sorted(set(np.linspace(0, n_total - 1, max(1, min(n, n_total))).round().astype(int).tolist()))
 
 
-def _choose_prior(kind: str, frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool, prior_file: str | None, notes: list[str]) -> P.Prior:
+def start(frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool, prior_file: str | None, notes: list[str]) -> P.Prior:
+    """The start of a calibration (shared with the live tracker): candidates from the priors of cfg.prior, each
+    camera placed only where the verification accepts one (calib/place.py); the rest carry a reason.
+
+    Candidates per prior: rig -- rig.yaml; file -- the prior file's poses (scaled to metric); features --
+    keypoint edges; geometric -- depth-only registrations; auto -- rig.yaml where it has poses, keypoints with
+    registered color, depth-only registrations for the cameras those did not place. rig / file fall back to
+    keypoints and depth when their pose is rejected (so a wrong rig.yaml entry is reported, and replaced only by
+    a pose the depth verifies)."""
+    kind = cfg.prior
+    if kind not in PRIORS:
+        raise SparkError(f"unknown prior {kind!r} (choose from {', '.join(PRIORS)})")
     n = len(frames[0].cameras)
-    if kind == "rig":
-        pr = P.rig_prior(frames, ref)
-        if registered:
-            return _check_rig_prior(pr, frames, ref, cams, cfg, notes)
-        return pr
-    if kind == "file":
+    has_rig = frames[0].cameras[ref].T_world_cam is not None
+    fixed_src = {"rig": "rig", "file": "file"}.get(kind, "rig" if kind == "auto" and has_rig else None)
+    use_features = registered and kind != "geometric"
+    edges, inl = P.feature_edges(P.feature_matches(frames, cams, cfg), cfg) if use_features else ([], [])
+    fixed: dict[int, list[verify.Candidate]] = {}
+    extra = []
+    if fixed_src == "file":
         if not prior_file:
             raise SparkError("--prior file needs --prior-file FILE (npz/json with 'extrinsic')")
-        # RANSAC-inlier keypoint matches (lifted by metric depth) give the scale and feed L_geo.
-        inl = P.feature_edges(P.feature_matches(frames, cams, cfg), cfg)[1] if registered else None
-        pr = P.file_prior(prior_file, frames, ref, cams, cfg, inl)
-        pr.matches = inl or []
-        return pr
-    if kind == "geometric":
-        pr = _geometric(frames[0], n, ref, cams, [], ordered_pairs_unique(cams), cfg, registered)
-        notes.append("prior: geometric (depth-only FPFH + RANSAC + ICP)")
-        return pr
-    if kind == "features" or (kind == "auto" and registered):
-        matches = P.feature_matches(frames, cams, cfg)
-        edges, inl = P.feature_edges(matches, cfg)
-        pr = P.from_edges(n, ref, edges, cams)
-        pr.matches = inl
-        if kind == "auto":
-            loose = [k for k in cams if pr.poses[k] is None]
-            if loose:
-                # Matching too weak for some cameras: add depth-only edges for pairs involving them.
-                pr2 = _geometric(frames[0], n, ref, cams, edges, [(i, j) for i, j in ordered_pairs_unique(cams) if i in loose or j in loose],
-                                 cfg, registered)
-                pr2.matches = inl
-                notes.append(f"prior: auto -> features; geometric fallback for {len(loose)} camera(s) whose keypoint matches were too weak")
-                return _rig_fallback(pr2, frames, ref, loose, cfg, notes)
-            notes.append("prior: auto -> features (keypoints lifted by registered depth)")
-        else:
-            notes.append("prior: features")
-        return pr
-    if kind == "auto":
-        notes.append("prior: auto -> geometric (color is not registered to depth)")
-        return _geometric(frames[0], n, ref, cams, [], ordered_pairs_unique(cams), cfg, registered)
-    raise SparkError(f"unknown prior {kind!r} (choose from {', '.join(PRIORS)})")
-
-
-def _rig_fallback(pr: P.Prior, frames, ref: int, loose: list[int], cfg: CalibConfig, notes: list[str]) -> P.Prior:
-    """auto, for the cameras the keypoints could not place: where rig.yaml has poses, a depth-only result far
-    from rig.yaml (> max_reinit_deg) does not silently replace it, and a camera nothing placed starts from
-    rig.yaml. Either way the refined pose must still pass the dense and photometric checks."""
-    cams = frames[0].cameras
-    if cams[ref].T_world_cam is None:
-        return pr
-    rig = P.rig_prior(frames, ref)
-    used = []
-    for k in loose:
-        if rig.poses[k] is None:
-            continue
-        if pr.poses[k] is not None:
-            deg = se3.pose_error(pr.poses[k], rig.poses[k])[0]
-            if deg <= cfg.max_reinit_deg:
-                continue
-            notes.append(f"prior: the depth-only pose of {cams[k].id} is {deg:.0f} deg from rig.yaml (> {cfg.max_reinit_deg:g}): rig.yaml kept")
-        pr.poses[k], pr.covs[k], pr.source[k] = rig.poses[k], rig.covs[k], "rig"
-        pr.reasons.pop(k, None)
-        used.append(cams[k].id)
-    if used:
-        notes.append(f"prior: rig.yaml poses for {', '.join(used)} (neither keypoints nor an unambiguous depth-only match placed them)")
-    return pr
-
-
-def _geometric(frame, n: int, ref: int, cams: list[int], edges: list, pairs: list, cfg: CalibConfig, registered: bool) -> P.Prior:
-    """Prior from `edges` plus depth-only edges of `pairs`; a camera left unplaced because its registrations were
-    symmetric / ambiguous gets that as its failure reason (instead of a wrongly placed pose)."""
-    rejected: dict = {}
-    pr = P.from_edges(n, ref, edges + P.geometric_edges(frame, cams, pairs, cfg, photo=registered, rejected=rejected), cams)
+        fp = P.file_prior(prior_file, frames, ref, cams, cfg, inl or None)
+        extra, src_poses = fp.notes, fp.poses
+    elif fixed_src == "rig":
+        src_poses = P.rig_prior(frames, ref).poses
+    else:
+        src_poses = [None] * n
     for k in cams:
-        if pr.poses[k] is None:
-            why = [f"{frame.cameras[j if i == k else i].id}: {r}" for (i, j), r in rejected.items() if k in (i, j)]
-            if why:
-                pr.reasons[k] = "no unambiguous registration to a placed camera (" + "; ".join(why) + ")"
+        if k != ref and src_poses[k] is not None:
+            fixed[k] = [verify.Candidate(src_poses[k], fixed_src)]
+    depth = {"features": "never", "geometric": "always"}.get(kind, "fallback")
+    placer = Placer([f.depth for f in frames], frames[0].K, cfg)
+    pl = place(placer, ref, cams, cfg, fixed, edges, depth)
+    ids = [c.id for c in frames[0].cameras]
+    src = [None] * n
+    src[ref] = "reference"
+    for k in pl.placed:
+        if k != ref:
+            src[k] = _source_name(pl.decisions[k].source)
+    won = {}
+    for k in pl.placed:
+        if k != ref:
+            won.setdefault(src[k], []).append(ids[k])
+    notes.append(f"prior: {kind}; placed by verified candidates: " + ", ".join(f"{s} ({', '.join(c)})" for s, c in won.items())
+                 + f"; {pl.depth_pairs} depth-only pair registration(s)")
+    if fixed_src:
+        lost = [k for k in fixed if k in pl.decisions and pl.decisions[k].source != fixed_src]
+        for k in lost:
+            why = next((c.score.reason or c.score.short() for c in pl.decisions[k].candidates if c.source == fixed_src), "")
+            what = f"placed from {src[k]} instead" if k in pl.placed else "not placed"
+            notes.append(f"prior: the {fixed_src} pose of {ids[k]} was rejected by the verification ({why}): {what}")
+        used = [ids[k] for k in fixed if k in pl.placed and src[k] == fixed_src]
+        if used:
+            notes.append(f"prior: {fixed_src} poses for {', '.join(used)} (verified against the depth, then refined)")
+    poses = [pl.T[k].copy() if (k in pl.placed) else None for k in range(n)]
+    covs = [np.zeros((6, 6)) if p is not None else None for p in poses]
+    pr = P.Prior(poses, covs, src, matches=inl, edges=edges, notes=extra, reasons=dict(pl.reasons))
+    pr.decisions, pr.guess = pl.decisions, pl.guess
     return pr
 
 
-def _agreement(frame, poses: list, cams: list[int], cfg: CalibConfig) -> float:
-    """Mean two-way depth agreement (within 3 cm) over camera pairs placed by `poses`."""
-    placed = [k for k in cams if poses[k] is not None]
-    T = np.tile(np.eye(4), (len(poses), 1, 1))
-    for k in placed:
-        T[k] = poses[k]
-    views = dense.prepare(frame.depth, frame.K, 500, np.random.default_rng(cfg.seed), device=dense.resolve_device(cfg.device))
-    c = dense.consistency(views, T, [(i, j) for i in placed for j in placed if i != j], 0.03)
-    return float(np.nanmean(c)) if np.isfinite(c).any() else 0.0
-
-
-def _check_rig_prior(pr: P.Prior, frames, ref: int, cams: list[int], cfg: CalibConfig, notes: list[str]) -> P.Prior:
-    """An outdated rig.yaml is the pain this command exists for: check it against the depth and, where the
-    keypoint prior (from nothing) explains the data clearly better, start from that instead (and say so)."""
-    fe = P.feature_edges(P.feature_matches(frames, cams, cfg), cfg)
-    feat = P.from_edges(len(pr.poses), ref, fe[0], cams)
-    a_rig = _agreement(frames[0], pr.poses, cams, cfg)
-    # A keypoint pose far from rig.yaml (> max_reinit_deg) is not taken over silently: rig.yaml stays for it.
-    far = [k for k in range(len(pr.poses)) if feat.poses[k] is not None and pr.poses[k] is not None
-           and se3.pose_error(feat.poses[k], pr.poses[k])[0] > cfg.max_reinit_deg]
-    for k in far:
-        deg = se3.pose_error(feat.poses[k], pr.poses[k])[0]
-        feat.poses[k] = None
-        notes.append(f"prior: keypoint pose of {frames[0].cameras[k].id} is {deg:.0f} deg from rig.yaml (> {cfg.max_reinit_deg:g}): kept rig.yaml for it")
-    mixed = [feat.poses[k] if feat.poses[k] is not None else pr.poses[k] for k in range(len(pr.poses))]
-    a_feat = _agreement(frames[0], mixed, cams, cfg)
-    if a_feat > a_rig + 0.05:
-        notes.append(f"prior: rig.yaml poses disagree with the depth (agreement {a_rig:.2f}, keypoint prior {a_feat:.2f}): "
-                     "started from the keypoint prior, rig.yaml only where it could not place a camera")
-        src = ["features" if feat.poses[k] is not None else pr.source[k] for k in range(len(pr.poses))]
-        src[ref] = "reference"
-        covs = [feat.covs[k] if feat.poses[k] is not None else pr.covs[k] for k in range(len(pr.poses))]
-        return P.Prior(mixed, covs, src, matches=fe[1], edges=fe[0], reasons=pr.reasons)
-    notes.append(f"prior: rig.yaml (depth agreement {a_rig:.2f}; keypoint prior {a_feat:.2f})")
-    pr.matches = fe[1]
-    return pr
+def _source_name(s: str) -> str:
+    return "geometric" if s.startswith("depth:") else s
 
 
 def ordered_pairs_unique(cams: list[int]) -> list[tuple[int, int]]:
     return [(i, j) for a, i in enumerate(cams) for j in cams[a + 1 :]]
+
+
+@dataclasses.dataclass
+class Start:
+    """What a calibration starts its online filter (or its report) from; poses in the reference frame."""
+
+    T: np.ndarray  # (N,4,4) refined poses (identity where failed)
+    active: list[int]  # calibrated cameras
+    failed: dict[int, str]  # camera -> reason
+    guess: dict[int, np.ndarray]  # failed camera -> best-guess pose (where one exists)
+    prior: P.Prior
+    prior_poses: np.ndarray
+    stats: dict
+    assoc: object
+    notes: list[str]
+    timing: dict
+    checks: dict  # camera -> final verify.Score at the refined pose
+
+
+def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: str | None = None, variant: str = "full",
+            online: bool = False, start_poses: np.ndarray | None = None, start_source: str = "", root=None) -> Start:
+    """Depth check, verified placement (`start`, or the given `start_poses` -- verified the same way), the joint
+    refinement and a final verification of every refined pose (a camera it rejects is failed, with its pose kept
+    as the best guess). Shared by `calibrate` and the live tracker."""
+    n = len(frames[0].cameras)
+    ids = [c.id for c in frames[0].cameras]
+    timing = {}
+    failed: dict[int, str] = {}
+    for k in range(n):
+        frac = np.mean([float((f.depth[k] > 0).mean()) for f in frames])
+        if frac < cfg.min_valid_depth:
+            failed[k] = f"no valid depth ({100 * frac:.1f}% of pixels, need {100 * cfg.min_valid_depth:.0f}%)"
+    if ref in failed:
+        raise SparkError(f"reference camera {ids[ref]} has no valid depth: choose another with --ref (calib.ref)", root)
+    cams = [k for k in range(n) if k not in failed]
+    notes: list[str] = []
+    t0 = time.perf_counter()
+    if start_poses is None:
+        prior = start(frames, ref, cams, cfg, registered, prior_file, notes)
+    else:  # poses from a file (live --extrinsics): candidates like rig.yaml's, verified, no fallback
+        rel = se3.inverse(start_poses[ref])[None] @ start_poses
+        placer = Placer([f.depth for f in frames], frames[0].K, cfg)
+        pl = place(placer, ref, cams, cfg, {k: [verify.Candidate(rel[k], "file")] for k in cams if k != ref}, [], "never")
+        poses = [pl.T[k].copy() if k in pl.placed else None for k in range(n)]
+        prior = P.Prior(poses, [None if p is None else np.zeros((6, 6)) for p in poses],
+                        ["reference" if k == ref else ("file" if poses[k] is not None else None) for k in range(n)], reasons=pl.reasons)
+        prior.decisions, prior.guess = pl.decisions, pl.guess
+        notes.append(f"start: poses from {start_source}, verified, refined at the final gate ({100 * cfg.dense_dist_end:g} cm)")
+    notes.extend(prior.notes)
+    timing["prior_s"] = time.perf_counter() - t0
+    guess = dict(prior.guess)
+    for k in cams:
+        if prior.poses[k] is None:
+            failed[k] = prior.reasons.get(k, "the prior could not place it")
+    active = [k for k in cams if k not in failed]
+    T = np.tile(np.eye(4), (n, 1, 1))
+    for k in active:
+        T[k] = prior.poses[k]
+    prior_poses = T.copy()
+
+    t0 = time.perf_counter()
+    dense_frames = frames[: max(1, cfg.dense_frames)] if online else [frames[i] for i in _spread(len(frames), cfg.dense_frames)]
+    if start_poses is not None:  # a calibrated start: only the last gate
+        rcfg = dataclasses.replace(cfg, outer_iters=1)
+    elif any(prior.source[k] in ("rig", "file") for k in active):
+        # rig.yaml poses are several degrees / centimetres off: more, slower-shrinking gate rounds and more samples
+        # (4-camera ring: 0.28-0.47 deg with 5 rounds / 1500 samples; 0.02-0.07 deg with 20 / 2000 over 3 seeds).
+        rcfg = dataclasses.replace(cfg, outer_iters=cfg.rig_outer_iters, dense_samples=cfg.rig_dense_samples)
+    else:
+        rcfg = cfg
+    T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, rcfg, variant,
+                                         photo=registered)
+    for k in bad:
+        guess[k] = T[k].copy()
+    failed.update(bad)
+    active = [k for k in active if k not in failed]
+    timing["refine_s"] = time.perf_counter() - t0
+    # Final verification of each refined pose against all other calibrated cameras (the refinement may have
+    # pulled a camera somewhere the depth does not support; a group of cameras cannot vouch for a wrong one
+    # unless its own depth agrees).
+    t0 = time.perf_counter()
+    checks = {}
+    if variant != "prior" and len(active) > 1:
+        views = verify.prepare([f.depth for f in frames], frames[0].K, cfg.verify_width)
+        for k in [k for k in active if k != ref]:
+            sc = verify.score(views, T, k, [j for j in active if j != k], cfg)
+            checks[k] = sc
+            if not sc.passed:
+                failed[k] = f"the refined pose fails the final verification: {sc.reason}"
+                guess[k] = T[k].copy()
+        active = [k for k in active if k not in failed]
+    timing["verify_s"] = time.perf_counter() - t0
+    return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks)
 
 
 def calibrate(reader: RigReader, cfg: CalibConfig, online: bool = False, variant: str = "full", progress: bool = True,
@@ -199,41 +241,10 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
     bar.close()
     timing["read_s"] = time.perf_counter() - t_start
 
-    failed: dict[int, str] = {}
-    for k in range(n):
-        frac = np.mean([float((f.depth[k] > 0).mean()) for f in frames])
-        if frac < cfg.min_valid_depth:
-            failed[k] = f"no valid depth ({100 * frac:.1f}% of pixels, need {100 * cfg.min_valid_depth:.0f}%)"
-    if ref in failed:
-        raise SparkError(f"reference camera {ids[ref]} has no valid depth: choose another with --ref", reader.root)
-    cams = [k for k in range(n) if k not in failed]
-
-    notes: list[str] = []
+    st = initial(frames, ref, cfg, rig.color_registered, prior_file, variant, online, root=reader.root)
+    T, active, failed, prior, prior_poses, stats, assoc, notes = st.T, st.active, st.failed, st.prior, st.prior_poses, st.stats, st.assoc, st.notes
     kind = cfg.prior
-    t0 = time.perf_counter()
-    prior = _choose_prior(kind, frames, ref, cams, cfg, rig.color_registered, prior_file, notes)
-    notes.extend(prior.notes)
-    timing["prior_s"] = time.perf_counter() - t0
-    for k in cams:
-        if prior.poses[k] is None:
-            failed[k] = prior.reasons.get(k, "the prior could not place it")
-    active = [k for k in cams if k not in failed]
-    T = np.tile(np.eye(4), (n, 1, 1))
-    for k in active:
-        T[k] = prior.poses[k]
-    prior_poses = T.copy()
-
-    t0 = time.perf_counter()
-    dense_frames = frames[: max(1, cfg.dense_frames)] if online else [frames[i] for i in _spread(len(frames), cfg.dense_frames)]
-    # rig.yaml poses are several degrees / centimetres off: more, slower-shrinking gate rounds and more samples
-    # (4-camera ring: 0.28-0.47 deg with 5 rounds / 1500 samples; 0.02-0.07 deg with 20 / 2000 over 3 seeds).
-    rcfg = dataclasses.replace(cfg, outer_iters=cfg.rig_outer_iters, dense_samples=cfg.rig_dense_samples) \
-        if any(prior.source[k] == "rig" for k in active) else cfg
-    T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, rcfg, variant,
-                                         photo=rig.color_registered)
-    failed.update(bad)
-    active = [k for k in active if k not in failed]
-    timing["refine_s"] = time.perf_counter() - t0
+    timing.update(st.timing)
 
     frames_out, series, events = None, None, []
     if online:
@@ -276,15 +287,7 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
     ser = None if series is None else A[None, None] @ series[:, keep]
     for k, reason in sorted(failed.items()):
         events.append({"frame": None, "camera": ids[k], "event": "failed", "detail": f"camera {ids[k]} not calibrated: {reason}"})
-    cams_rep = {}
-    for k in keep:
-        s = stats.get(k)
-        row = {"prior": prior.source[k] or "", "residual_mm": None, "rms_mm": None, "inliers": 0, "matches": 0,
-               "sigma_rot_deg": 0.0, "sigma_t_mm": 0.0}
-        if s is not None:
-            row.update(residual_mm=s.residual_mm, rms_mm=s.rms_mm, inliers=s.inliers, matches=s.matches,
-                       sigma_rot_deg=0.0 if k == ref else s.sigma_rot_deg, sigma_t_mm=0.0 if k == ref else s.sigma_t_mm)
-        cams_rep[ids[k]] = row
+    cams_rep = {ids[k]: camera_row(st, k, ref) for k in keep}
     report = {
         "reference": ids[ref],
         "world": "rig.yaml world, anchored at the reference camera's rig.yaml pose" if anchor is not None else "reference camera frame (T_ref = I)",
@@ -295,10 +298,42 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         "cameras": cams_rep,
         "events": events,
         "failed": {ids[k]: r for k, r in failed.items()},
+        "placement": placement_report(st, ids),
         "notes": notes,
         "timing": timing,
     }
-    return Extrinsics([ids[k] for k in keep], poses, frames_out, ser, report)
+    guesses = {ids[k]: (r, A @ st.guess[k] if k in st.guess else None) for k, r in failed.items()}
+    return Extrinsics([ids[k] for k in keep], poses, frames_out, ser, report, failed=guesses)
+
+
+def camera_row(st: Start, k: int, ref: int) -> dict:
+    """One report row: the refinement's numbers, which candidate won and by how much, the final verification."""
+    s = st.stats.get(k)
+    d = st.prior.decisions.get(k)
+    c = st.checks.get(k)
+    row = {"prior": st.prior.source[k] or "", "residual_mm": None, "rms_mm": None, "inliers": 0, "matches": 0,
+           "sigma_rot_deg": 0.0, "sigma_t_mm": 0.0, "candidate": "reference" if k == ref else (d.source if d else ""),
+           "candidates": len(d.candidates) if d else 0, "margin": _finite(d.margin) if d else None, "verify": c.score if c else None,
+           "free_space": c.front if c else None}
+    if s is not None:
+        row.update(residual_mm=s.residual_mm, rms_mm=s.rms_mm, inliers=s.inliers, matches=s.matches,
+                   sigma_rot_deg=0.0 if k == ref else s.sigma_rot_deg, sigma_t_mm=0.0 if k == ref else s.sigma_t_mm)
+    return row
+
+
+def _finite(x):
+    return float(x) if x is not None and np.isfinite(x) else None
+
+
+def placement_report(st: Start, ids: list[str]) -> dict:
+    """Per non-reference camera: every candidate scored (source, score, agree, free-space share), the winner, the margin."""
+    out = {}
+    for k, d in st.prior.decisions.items():
+        out[ids[k]] = {"winner": d.source, "accepted": d.accepted, "margin": _finite(d.margin), "reason": d.reason,
+                       "candidates": [{"source": c.source, "score": c.score.score, "agree": c.score.agree, "free_space": c.score.front,
+                                       "normals": c.score.normals, "points": c.score.landed, "passed": c.score.passed}
+                                      for c in d.candidates if c.score is not None]}
+    return out
 
 
 def format_report(ex: Extrinsics) -> str:
@@ -307,11 +342,13 @@ def format_report(ex: Extrinsics) -> str:
     lines = [f"reference {rep['reference']}   world: {rep['world']}   prior: {rep['prior']}   variant: {rep['variant']}"
              + ("   online" if rep.get("online") else "")]
     lines += [f"  {n}" for n in rep.get("notes", [])]
-    lines.append(f"{'camera':<10}{'prior':<12}{'residual mm':>12}{'rms mm':>9}{'inliers':>9}{'matches':>9}{'sigma deg':>11}{'sigma mm':>10}")
-    fmt = lambda v, spec: "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+    lines.append(f"{'camera':<10}{'prior':<12}{'residual mm':>12}{'rms mm':>9}{'inliers':>9}{'matches':>9}{'sigma deg':>11}{'sigma mm':>10}"
+                 f"{'cands':>7}{'margin':>8}{'verify':>8}")
+    fmt = lambda v, spec: ("-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)).rjust(int(spec.split(".")[0]))
     for cid, r in rep["cameras"].items():
         lines.append(f"{cid:<10}{r['prior']:<12}{fmt(r['residual_mm'], '12.2f')}{fmt(r['rms_mm'], '9.2f')}{r['inliers']:>9d}{r['matches']:>9d}"
-                     f"{fmt(r['sigma_rot_deg'], '11.3f')}{fmt(r['sigma_t_mm'], '10.2f')}")
+                     f"{fmt(r['sigma_rot_deg'], '11.3f')}{fmt(r['sigma_t_mm'], '10.2f')}"
+                     f"{r.get('candidates', 0):>7d}{fmt(r.get('margin'), '8.2f')}{fmt(r.get('verify'), '8.2f')}")
     for e in rep.get("events", []):
         lines.append(f"event: {e['detail']}")
     if "reference_check" in rep:

@@ -1,8 +1,11 @@
 """The extrinsics file `spark calibrate` writes and `spark fuse --extrinsics` reads (JSON).
 
-{"convention": ..., "cameras": [ids], "T_world_cam": {id: 4x4},          final poses
+{"convention": ..., "cameras": [ids], "T_world_cam": {id: 4x4},          final poses of the calibrated cameras
  "per_frame": {"frames": [t...], "T_world_cam": {id: [4x4 per frame]}},  optional, online mode
+ "failed": {id: {"reason": str, "T_world_cam": 4x4 or null}},           optional: cameras calibration failed for,
+                                                                        with the best-guess pose (not for fusing)
  "report": {...}}                                                       residuals, events, ...
+Files without "failed" (older ones) load with no failed cameras.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ class Extrinsics:
     frames: list[int] | None = None  # per-frame series, online mode
     series: np.ndarray | None = None  # (F,N,4,4)
     report: dict = field(default_factory=dict)
+    failed: dict = field(default_factory=dict)  # id -> (reason, best-guess (4,4) T_world_cam or None)
 
     def at(self, t: int, cam_ids: list[str] | None = None) -> np.ndarray:
         """Poses (N,4,4) valid at frame t: the latest per-frame estimate at or before t, else the final one."""
@@ -50,6 +54,8 @@ def save_extrinsics(ex: Extrinsics, path: str | Path) -> None:
     doc = {"convention": CONVENTION, "cameras": list(ex.cam_ids), "T_world_cam": {c: _mat(ex.poses[i]) for i, c in enumerate(ex.cam_ids)}}
     if ex.series is not None:
         doc["per_frame"] = {"frames": [int(f) for f in ex.frames], "T_world_cam": {c: [_mat(T) for T in ex.series[:, i]] for i, c in enumerate(ex.cam_ids)}}
+    if ex.failed:
+        doc["failed"] = {c: {"reason": r, "T_world_cam": None if T is None else _mat(T)} for c, (r, T) in ex.failed.items()}
     doc["report"] = ex.report
     with atomic_file(path) as tmp:
         tmp.write_text(json.dumps(doc, indent=1, default=_json_default))
@@ -81,7 +87,22 @@ def load_extrinsics(path: str | Path) -> Extrinsics:
     frames = series = None
     if "per_frame" in doc:
         frames, series = _per_frame(doc["per_frame"], ids, path)
-    return Extrinsics(ids, poses, frames, series, doc.get("report", {}))
+    return Extrinsics(ids, poses, frames, series, doc.get("report", {}), _failed(doc.get("failed", {}), ids, path))
+
+
+def _failed(doc, ids: list[str], path: Path) -> dict:
+    """The failed cameras' reasons and best-guess poses (checked like the others: rigid 4x4 or null)."""
+    if not isinstance(doc, dict):
+        raise SparkError("'failed' must map camera ids to {reason, T_world_cam}", path)
+    out = {}
+    for c, v in doc.items():
+        if c in ids:
+            raise SparkError(f"camera '{c}' is both calibrated and in 'failed'", path)
+        if not isinstance(v, dict) or not isinstance(v.get("reason", ""), str):
+            raise SparkError(f"failed.{c} must be {{reason, T_world_cam}}", path)
+        T = v.get("T_world_cam")
+        out[str(c)] = (v.get("reason", ""), None if T is None else rigid_pose(T, f"failed.{c}.T_world_cam", path))
+    return out
 
 
 def _per_frame(pf, ids: list[str], path: Path) -> tuple[list[int], np.ndarray]:

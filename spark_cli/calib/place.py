@@ -1,0 +1,171 @@
+"""Placing cameras: priors propose candidate poses, the verification (calib/verify.py) decides.
+
+Used for the first calibration (from nothing, rig.yaml or a prior file) and for online re-initialization:
+the same code scores every candidate of a camera against the depth of the cameras placed so far.
+
+Greedy from the reference: each round, every unplaced camera k gathers candidates
+  - fixed poses (rig.yaml / --prior-file / the tracked pose online), polished by ICP against the placed cameras;
+  - keypoint edges to placed cameras (T_p @ T_pk), polished;
+  - depth-only registrations to placed cameras (priors.register_pair: several distinct hypotheses each, so a
+    symmetric room's 180-degree alternative is scored too), computed only when nothing else placed k;
+and verify.choose accepts the best only if it passes and beats the best distinct runner-up by verify_margin.
+A camera that no placed camera overlaps yet waits for the next round; one left over is failed with the reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from spark_cli.calib import priors as P
+from spark_cli.calib import verify
+from spark_cli.calib.posegraph import Edge
+from spark_cli.config import CalibConfig
+from spark_cli.geometry import se3
+
+
+@dataclass
+class Placement:
+    T: np.ndarray  # (N,4,4) poses in the reference frame (identity where not placed)
+    placed: list[int]
+    decisions: dict[int, verify.Decision] = field(default_factory=dict)
+    reasons: dict[int, str] = field(default_factory=dict)  # camera -> why not placed
+    guess: dict[int, np.ndarray] = field(default_factory=dict)  # camera -> best-guess pose when not placed
+    depth_pairs: int = 0  # depth-only pair registrations run
+
+
+class Placer:
+    """Holds what the rounds share: verification views, clouds (built on demand), pair registrations."""
+
+    def __init__(self, depths: list[list[np.ndarray]], K: np.ndarray, cfg: CalibConfig):
+        self.cfg, self.K, self.depth = cfg, K, depths[0]
+        self.views = verify.prepare(depths, K, cfg.verify_width)
+        self._clouds: dict[int, P.Cloud] = {}
+        self._pairs: dict[tuple[int, int], list[np.ndarray]] = {}
+
+    def cloud(self, k: int) -> P.Cloud:
+        if k not in self._clouds:
+            self._clouds[k] = P.cloud(self.depth[k], self.K[k], self.cfg.geo_voxel)
+        return self._clouds[k]
+
+    def registrations(self, p: int, k: int) -> list[np.ndarray]:
+        """T_pk hypotheses (depth only), cached per pair."""
+        if (p, k) not in self._pairs:
+            self._pairs[(p, k)] = P.register_pair(self.cloud(p), self.cloud(k), self.cfg, seed=31 * p + k)
+        return self._pairs[(p, k)]
+
+    def polish(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int]) -> np.ndarray:
+        return P.icp(self.cloud(k), P.merged({p: self.cloud(p) for p in partners}, T, partners), T0, self.cfg)
+
+    def decide(self, k: int, T: np.ndarray, partners: list[int], fixed: list[verify.Candidate], edges: list[Edge],
+               depth: bool | list[int]) -> verify.Decision:
+        """Candidates of camera k against placed `partners` at poses T; depth-only ones (registered to every
+        partner, or to the partners listed in `depth`) when `depth`."""
+        raw = [(c.T, c.source) for c in fixed]
+        for e in edges:
+            if e.j == k and e.i in partners:
+                raw.append((T[e.i] @ e.T_ij, e.source))
+            elif e.i == k and e.j in partners:
+                raw.append((T[e.j] @ se3.inverse(e.T_ij), e.source))
+        cands: list[verify.Candidate] = []
+        seen: list[np.ndarray] = []
+        for T0, src in raw:  # candidates that start (nearly) alike polish alike: once
+            if all(se3.pose_error(T0, o)[0] > 1.0 or se3.pose_error(T0, o)[1] > 0.02 for o in seen):
+                seen.append(T0)
+                cands.append(verify.Candidate(self.polish(k, T0, T, partners), src))
+        if depth:
+            for p in (partners if depth is True else depth):
+                cands += [verify.Candidate(T[p] @ H, f"depth:{p}") for H in self.registrations(p, k)]
+            # A room also lines up under quarter / half turns: those alternatives of the depth-only candidates are
+            # scored too, so a tie is reported instead of whichever the registration happened to find.
+            # Only the two best-scoring candidates are turned (each turn costs an ICP).
+            top = verify.choose(self.views, T, k, partners, cands, self.cfg).candidates[:1]
+            alts = [a for c in top if c.score.passed for a in self.turns(k, c.T, T, partners)]
+            cands += [verify.Candidate(a, "turned") for a in alts if all(verify.distinct(a, c.T, self.cfg) for c in cands)]
+        d = verify.choose(self.views, T, k, partners, cands, self.cfg)
+        if d.accepted and (d.source.startswith("depth:") or d.source == "turned"):
+            share = self.off_planes(k)
+            if share < self.cfg.min_off_plane:
+                d.accepted = False
+                d.reason = (f"ambiguous: its depth is {100 * (1 - share):.0f}% large planes (walls, floor), which line up under "
+                            "other poses as well; a depth-only registration cannot be trusted here: give a rough pose in rig.yaml")
+        return d
+
+    def off_planes(self, k: int) -> float:
+        """Share of camera k's points off its 6 largest planes (2 cm): ~0 for a bare room's walls, floor, ceiling."""
+        import open3d as o3d
+
+        pc = self.cloud(k).pc
+        n0 = len(pc.points)
+        for i in range(6):
+            if len(pc.points) < 0.02 * n0:
+                break
+            _, idx = pc.segment_plane(0.04, 3, 200)
+            pc = pc.select_by_index(idx, invert=True)
+        return len(pc.points) / max(n0, 1)
+
+    def turns(self, k: int, C: np.ndarray, T: np.ndarray, partners: list[int]) -> list[np.ndarray]:
+        """Candidate C of camera k turned by 90/180/270 deg about the vertical (the cameras' mean -y axis) through
+        pivots where a room's symmetry axis may be: the point nearest all optical axes, the placed points' centroid,
+        the camera centres' mean; each ICP-polished from a 0.4 m gate."""
+        import open3d as o3d
+
+        poses = np.stack([T[p] for p in partners] + [C])
+        up = -poses[:, :3, 1].mean(0)
+        up /= np.linalg.norm(up) + 1e-12
+        c, a = poses[:, :3, 3], poses[:, :3, 2]
+        A = sum(np.eye(3) - np.outer(x, x) for x in a)
+        b = sum((np.eye(3) - np.outer(x, x)) @ o for x, o in zip(a, c))
+        src = self.cloud(k)
+        tgt = P.merged({p: self.cloud(p) for p in partners}, T, partners)
+        mid = np.asarray(tgt.get_center())
+        pivots = [c.mean(0), mid]
+        if np.linalg.cond(A) < 1e3:
+            pivots.append(np.linalg.solve(A, b))
+        out = []
+        own = src.pts.mean(0)
+        for deg in (90, 180, 270):
+            R = o3d.geometry.get_rotation_matrix_from_axis_angle(up * np.radians(deg))
+            starts = []
+            for q in pivots[-1:]:
+                S = np.eye(4)
+                S[:3, :3], S[:3, 3] = R, q - R @ q
+                starts.append(S @ C)
+            X = S @ C  # and the turn that puts k's point centroid on the placed points' centroid
+            X[:3, 3] += mid - se3.apply(X, own[None])[0]
+            starts.append(X)
+            out += [P.icp(src, tgt, X0, self.cfg, first_gate=0.4) for X0 in starts]
+        return out
+
+
+def place(placer: Placer, ref: int, cams: list[int], cfg: CalibConfig, fixed: dict[int, list[verify.Candidate]] | None = None,
+          edges: list[Edge] | None = None, depth: str = "fallback") -> Placement:
+    """Place `cams` relative to `ref` (identity). depth: 'always' | 'fallback' (only for cameras the fixed and
+    keypoint candidates did not place) | 'never'."""
+    fixed, edges = fixed or {}, edges or []
+    n = len(placer.depth)
+    out = Placement(np.tile(np.eye(4), (n, 1, 1)), [ref])
+    pending = [k for k in cams if k != ref]
+    use_depth = depth == "always"
+    while pending:
+        new = []
+        for k in pending:
+            d = placer.decide(k, out.T, list(out.placed), fixed.get(k, []), edges, use_depth)
+            out.decisions[k] = d
+            if d.accepted:  # a partner for the cameras after it at once
+                out.T[k] = d.T
+                out.placed.append(k)
+                new.append(k)
+        pending = [k for k in pending if k not in new]
+        if not new:
+            if depth != "fallback" or use_depth:
+                break
+            use_depth = True  # the cheap candidates are exhausted: depth-only registrations for the rest
+    for k in pending:
+        d = out.decisions[k]
+        out.reasons[k] = d.reason
+        if d.T is not None:
+            out.guess[k] = d.T
+    out.depth_pairs = len(placer._pairs)
+    return out
