@@ -104,7 +104,8 @@ class RunStats:
 
 
 class FusePipeline:
-    def __init__(self, rig_root, cfg: SparkConfig, cams=None, frames: slice | None = None, extrinsics_path=None, out_dir=None):
+    def __init__(self, rig_root, cfg: SparkConfig, cams=None, frames: slice | None = None, extrinsics_path=None, out_dir=None,
+                 include_failed: bool = False):
         self.cfg = cfg
         if cfg.fuse.format not in FORMATS:
             raise SparkError(f"fuse.format must be one of {', '.join(FORMATS)}, got {cfg.fuse.format!r}", "--format")
@@ -112,8 +113,12 @@ class FusePipeline:
         self.reader = RigReader(rig_root, cams=cams, frames=frames, threads=cfg.reader.threads)
         ids = self.reader.rig.ids
         self.extrinsics_path = None if extrinsics_path is None else Path(extrinsics_path)
+        self.include_failed = include_failed
+        self.left_out: dict[str, str] = {}  # camera -> why it is not fused (calibration failed)
+        self.included_failed: dict[str, str] = {}  # failed cameras fused anyway (include_failed), at their best guess
         if extrinsics_path is not None:
             ex = load_extrinsics(extrinsics_path)
+            ex, ids = self._failed_cameras(ex, ids, cams)
             try:
                 ex.at(0, ids)
             except SparkError as e:
@@ -129,6 +134,29 @@ class FusePipeline:
         self.governor: ThreadGovernor | None = None  # fuse.threads = 0 on the CPU: the measured-fastest thread count
         self._fused = 0  # frames fused by this pipeline (the first pays for compiling / allocation: not timed for the governor)
         self.expected_frames = len(self.reader)  # what fuse.compile = auto weighs (run() sets the frames to do)
+
+    def _failed_cameras(self, ex, ids: list[str], cams):
+        """Cameras the extrinsics file marks failed: left out (the reader is reopened without them), or with
+        include_failed fused at their best-guess pose (a static pose for every frame). Returns (extrinsics, ids)."""
+        bad = [c for c in ids if c in ex.failed and c not in ex.cam_ids]
+        if not bad:
+            return ex, ids
+        if self.include_failed:
+            missing = [c for c in bad if ex.failed[c][1] is None]
+            if missing:
+                raise SparkError(f"--include-failed: no best-guess pose for {', '.join(missing)} in the extrinsics file", self.extrinsics_path)
+            self.included_failed = {c: ex.failed[c][0] for c in bad}
+            poses = np.concatenate([ex.poses, np.stack([ex.failed[c][1] for c in bad])])
+            series = None if ex.series is None else np.concatenate(
+                [ex.series, np.repeat(np.stack([ex.failed[c][1] for c in bad])[None], len(ex.series), 0)], axis=1)
+            return dataclasses.replace(ex, cam_ids=list(ex.cam_ids) + bad, poses=poses, series=series), ids
+        self.left_out = {c: ex.failed[c][0] for c in bad}
+        keep = [c for c in ids if c not in bad]
+        if not keep:
+            raise SparkError(f"every selected camera failed calibration ({', '.join(bad)}); --include-failed fuses them at their best guess",
+                             self.extrinsics_path)
+        self.reader = RigReader(self.rig_root, cams=keep, frames=self.frames, threads=self.cfg.reader.threads)
+        return ex, self.reader.rig.ids
 
     @property
     def fuser(self) -> FuseFlow:
@@ -275,7 +303,7 @@ class FusePipeline:
     def _run_engine(self, engine, todo: list[int], record) -> None:
         """Chunks of frames as engine tasks; with engine.collect the clouds come back and are written here."""
         cfg = dataclasses.replace(self.cfg, fuse=dataclasses.replace(self.cfg.fuse, threads=1, compile="on" if self.should_compile(self.expected_frames) else "off"))
-        spec = FuseSpec(str(self.rig_root), self.reader.rig.ids, self.frames, None if self.extrinsics_path is None else str(self.extrinsics_path), str(self.out_dir), cfg, engine.collect)
+        spec = FuseSpec(str(self.rig_root), self.reader.rig.ids, self.frames, None if self.extrinsics_path is None else str(self.extrinsics_path), str(self.out_dir), cfg, engine.collect, self.include_failed)
         self.worker_info: dict[str, dict] = {}
         writer = AsyncWriter(max_pending=4)
         try:
@@ -328,6 +356,8 @@ class FusePipeline:
             "per_worker": per_worker,
             "format": self.cfg.fuse.format,
             "extrinsics": self.extrinsics_source,
+            "left_out": dict(self.left_out),  # failed calibration: not fused
+            "included_failed": dict(self.included_failed),  # failed calibration, fused anyway (--include-failed)
             "rig": str(self.reader.root),
             "first_frame": int(self.reader.indices[0]),
             "last_frame": int(self.reader.indices[-1]),
@@ -370,6 +400,7 @@ class FuseSpec:
     out_dir: str
     cfg: SparkConfig
     collect: bool
+    include_failed: bool = False
 
     def key(self) -> str:
         return json.dumps([self.rig, self.cams, repr(self.frames), self.extrinsics, self.out_dir, config_to_dict(self.cfg)], sort_keys=True)
@@ -390,7 +421,8 @@ def fuse_chunk(spec: FuseSpec, positions: list[int]) -> tuple[dict, list]:
         import torch
 
         torch.set_num_threads(1)  # one compute thread per task: tasks, not threads, use the cores
-        pipe = FusePipeline(spec.rig, spec.cfg, cams=spec.cams, frames=spec.frames, extrinsics_path=spec.extrinsics, out_dir=spec.out_dir)
+        pipe = FusePipeline(spec.rig, spec.cfg, cams=spec.cams, frames=spec.frames, extrinsics_path=spec.extrinsics, out_dir=spec.out_dir,
+                            include_failed=spec.include_failed)
         _WORKER_PIPES.clear()  # one run at a time per worker: never hold two rigs' state
         _WORKER_PIPES[spec.key()] = pipe
     me = worker_name()

@@ -73,7 +73,7 @@ class Placer:
         for T0, src in raw:  # candidates that start (nearly) alike polish alike: once
             if all(se3.pose_error(T0, o)[0] > 1.0 or se3.pose_error(T0, o)[1] > 0.02 for o in seen):
                 seen.append(T0)
-                cands.append(verify.Candidate(self.polish(k, T0, T, partners), src))
+                cands.append(verify.Candidate(self.polish(k, T0, T, partners), src, T0=T0))
         if depth:
             for p in (partners if depth is True else depth):
                 cands += [verify.Candidate(T[p] @ H, f"depth:{p}") for H in self.registrations(p, k)]

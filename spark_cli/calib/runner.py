@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from spark_cli.calib import dense
 from spark_cli.calib import priors as P
 from spark_cli.calib import verify
 from spark_cli.calib.place import Placer, place
@@ -84,11 +83,16 @@ def start(frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool,
     notes.append(f"prior: {kind}; placed by verified candidates: " + ", ".join(f"{s} ({', '.join(c)})" for s, c in won.items())
                  + f"; {pl.depth_pairs} depth-only pair registration(s)")
     if fixed_src:
-        lost = [k for k in fixed if k in pl.decisions and pl.decisions[k].source != fixed_src]
+        lost = [k for k in fixed if k in pl.decisions and (not pl.decisions[k].accepted or pl.decisions[k].source != fixed_src)]
         for k in lost:
             why = next((c.score.reason or c.score.short() for c in pl.decisions[k].candidates if c.source == fixed_src), "")
             what = f"placed from {src[k]} instead" if k in pl.placed else "not placed"
             notes.append(f"prior: the {fixed_src} pose of {ids[k]} was rejected by the verification ({why}): {what}")
+        for k in fixed:
+            c = pl.decisions[k].candidates[0] if k in pl.placed and src[k] == fixed_src else None
+            if c is not None and c.T0 is not None and verify.distinct(c.T, c.T0, cfg):
+                deg, dist = se3.pose_error(c.T, c.T0)
+                notes.append(f"prior: the {fixed_src} pose of {ids[k]} was {deg:.1f} deg / {dist:.2f} m off: corrected by ICP to a pose the depth verifies")
         used = [ids[k] for k in fixed if k in pl.placed and src[k] == fixed_src]
         if used:
             notes.append(f"prior: {fixed_src} poses for {', '.join(used)} (verified against the depth, then refined)")

@@ -147,6 +147,7 @@ class Candidate:
     T: np.ndarray  # (4,4) pose in the common frame
     source: str  # which prior proposed it
     score: Score | None = None
+    T0: np.ndarray | None = None  # the proposed pose before the ICP polish (None: T as proposed)
 
 
 @dataclass

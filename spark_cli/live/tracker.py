@@ -4,32 +4,29 @@ LiveLoop needs only: `needs` (how many first frames the start uses), `start(fram
 world poses (N,4,4) of the tracked cameras `ids`, `pop_events()`, and `extrinsics(...)` for OUT/extrinsics.json.
 
 Two starts:
-- from nothing (no --extrinsics): what `spark calibrate --online` does before its per-frame loop (the prior of
-  `calib.prior`, the joint refinement of the first `calib.frames` frames, the failure checks, then the online
-  filter from frame 0), so `spark run` and `spark calibrate --online` give the same poses (tests/test_run.py).
-  It mirrors calib/runner.py's `_calibrate`: when calib/ exposes that start as a function, call it here.
+- from nothing (no --extrinsics): calib.runner.initial, what `spark calibrate --online` does before its per-frame
+  loop (verified placement from the priors of `calib.prior`, the joint refinement of the first `calib.frames`
+  frames, the failure checks and the final verification, then the online filter from frame 0), so `spark run`
+  and `spark calibrate --online` give the same poses (tests/test_run.py).
 - from an extrinsics file (--extrinsics, e.g. a previous `spark calibrate`): its poses at the first frame are the
-  prior; the refinement runs only at the final 2 cm gate, with the same failure checks (a camera the depth
-  contradicts is reported failed, not tracked silently wrong).
+  candidates, verified against the depth like any prior's (calib/verify.py); the refinement runs only at the
+  final 2 cm gate, with the same failure checks (a camera the depth contradicts is reported failed, not tracked
+  silently wrong).
 World frame: as `spark calibrate` (the reference camera's, or rig.yaml's world anchored at the reference camera's
 rig.yaml pose); from a file, the file's world (anchored at the reference camera's pose in the file).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Protocol
 
 import numpy as np
 
 from spark_cli.calib import runner
 from spark_cli.calib.online import OnlineCalibrator
-from spark_cli.calib.priors import Prior
-from spark_cli.calib.refine import refine_static
 from spark_cli.calib.solver import Problem, information
 from spark_cli.config import CalibConfig
 from spark_cli.errors import SparkError
-from spark_cli.geometry import se3
 from spark_cli.io.extrinsics import Extrinsics
 from spark_cli.rig.format import RigSpec
 from spark_cli.rig.reader import Frame
@@ -85,6 +82,7 @@ class GmacTracker:
         self.ids: list[str] = []
         self.anchor = np.eye(4)
         self.report: dict = {}
+        self.failed: dict = {}
         self._seen = 0
 
     @property
@@ -98,55 +96,24 @@ class GmacTracker:
     def _start(self, frames: list[Frame]) -> None:
         cfg, rig, ref = self.cfg, self.rig, self.ref
         ids, n = rig.ids, len(rig.ids)
-        failed: dict[int, str] = {}
-        for k in range(n):
-            frac = np.mean([float((f.depth[k] > 0).mean()) for f in frames])
-            if frac < cfg.min_valid_depth:
-                failed[k] = f"no valid depth ({100 * frac:.1f}% of pixels, need {100 * cfg.min_valid_depth:.0f}%)"
-        if ref in failed:
-            raise SparkError(f"reference camera {ids[ref]} has no valid depth: choose another with calib.ref", rig.root)
-        cams = [k for k in range(n) if k not in failed]
-        notes: list[str] = []
+        st = runner.initial(frames, ref, cfg, rig.color_registered, online=True, start_poses=self.start_poses,
+                            start_source=self.start_source, root=rig.root)
         if self.start_poses is None:
-            prior = runner._choose_prior(cfg.prior, frames, ref, cams, cfg, rig.color_registered, None, notes)
-            notes.extend(prior.notes)
             anchor = rig.cameras[ref].T_world_cam
             self.anchor = np.eye(4) if anchor is None else anchor
             kind = cfg.prior
-        else:  # the file's poses, relative to the reference camera, are the prior
-            A = self.start_poses[ref]
-            rel = [se3.inverse(A) @ T for T in self.start_poses]
-            prior = Prior(rel, [None] * n, ["file"] * n)
-            prior.source[ref] = "reference"
-            self.anchor = A
-            kind = "extrinsics"
-            notes.append(f"start: poses from {self.start_source}, refined at the final gate ({100 * cfg.dense_dist_end:g} cm)")
-        for k in cams:
-            if prior.poses[k] is None:
-                failed[k] = prior.reasons.get(k, "the prior could not place it")
-        active = [k for k in cams if k not in failed]
-        T = np.tile(np.eye(4), (n, 1, 1))
-        for k in active:
-            T[k] = prior.poses[k]
-        prior_poses = T.copy()
-        dense_frames = frames[: max(1, cfg.dense_frames)]
-        if self.start_poses is not None:  # a calibrated start: only the last gate (a wrong pose fails the checks)
-            rcfg = dataclasses.replace(cfg, outer_iters=1)
-        elif any(prior.source[k] == "rig" for k in active):  # as calibrate: rig.yaml poses need slower gate rounds
-            rcfg = dataclasses.replace(cfg, outer_iters=cfg.rig_outer_iters, dense_samples=cfg.rig_dense_samples)
         else:
-            rcfg = cfg
-        T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, rcfg, "full",
-                                             photo=rig.color_registered)
-        failed.update(bad)
-        active = [k for k in active if k not in failed]
+            self.anchor = self.start_poses[ref]
+            kind = "extrinsics"
+        T, active, failed = st.T, st.active, st.failed
         free = [k for k in active if k != ref]
-        H0 = information(Problem(T, free, frames[0].K, None, assoc, lam=1.0, robust_k=cfg.robust_k)) if free else np.zeros((n, 6, 6))
-        self.oc = OnlineCalibrator(T, active, ref, prior_poses, prior.covs, H0, cfg, "full", rig.color_registered, ids)
+        H0 = information(Problem(T, free, frames[0].K, None, st.assoc, lam=1.0, robust_k=cfg.robust_k)) if free else np.zeros((n, 6, 6))
+        self.oc = OnlineCalibrator(T, active, ref, st.prior_poses, st.prior.covs, H0, cfg, "full", rig.color_registered, ids)
         self.keep = [k for k in range(n) if k not in failed]
         self.ids = [ids[k] for k in self.keep]
         for k, reason in sorted(failed.items()):
             self.oc.events.append({"frame": None, "camera": ids[k], "event": "failed", "detail": f"camera {ids[k]} not calibrated: {reason}"})
+        self.failed = {ids[k]: (r, self.anchor @ st.guess[k] if k in st.guess else None) for k, r in failed.items()}
         self.report = {
             "reference": ids[ref],
             "world": (f"{self.start_source}'s world, anchored at the reference camera's pose there" if self.start_poses is not None
@@ -156,10 +123,10 @@ class GmacTracker:
             "variant": "full",
             "online": True,
             "frames_used": [int(f.index) for f in frames],
-            "cameras": {ids[k]: {"prior": prior.source[k] or "", "residual_mm": stats[k].residual_mm if k in stats else None,
-                                 "inliers": stats[k].inliers if k in stats else 0} for k in self.keep},
+            "cameras": {ids[k]: runner.camera_row(st, k, ref) for k in self.keep},
             "failed": {ids[k]: r for k, r in failed.items()},
-            "notes": notes,
+            "placement": runner.placement_report(st, ids),
+            "notes": st.notes,
         }
         if len(self.keep) < 2:
             raise SparkError(f"only the reference camera could be calibrated; failed: {'; '.join(f'{ids[k]}: {r}' for k, r in failed.items())}", rig.root)
@@ -177,4 +144,4 @@ class GmacTracker:
     def extrinsics(self, frames: list[int], series: np.ndarray) -> Extrinsics:
         """The calibrate-format file: per-frame series (F,N,4,4) of the tracked cameras, final poses = last frame."""
         rep = dict(self.report, events=list(self.oc.events) if self.oc is not None else [])
-        return Extrinsics(list(self.ids), series[-1], list(frames), series, rep)
+        return Extrinsics(list(self.ids), series[-1], list(frames), series, rep, failed=dict(self.failed))
