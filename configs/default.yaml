@@ -63,7 +63,7 @@ calib:
   ransac_seeds: 100
   min_inliers: 12
   geo_voxel: 0.08
-  geo_ransac_iterations: 2000
+  geo_ransac_iterations: 10000
   geo_hypotheses: 4
   photo_min_ncc: 0.2
   max_reinit_deg: 30.0

@@ -103,7 +103,7 @@ class CalibConfig:
     min_inliers: int = 12  # pooled RANSAC inliers for a camera pair to count as overlapping
     # depth-only proposals (FPFH + batched RANSAC + ICP, calib/priors.py register_pair; ICP polish of every candidate)
     geo_voxel: float = 0.08  # metres, downsampling for FPFH and ICP (ICP ends at voxel/2, the dense term beyond; 5 cm: 4x slower)
-    geo_ransac_iterations: int = 2000  # 3-point hypotheses per pair (one batch in torch)
+    geo_ransac_iterations: int = 10000  # 3-point hypotheses per pair (one batch in torch; 2000 missed 60-deg pairs of plain rooms)
     geo_hypotheses: int = 4  # distinct ICP-refined solutions per pair handed to the verification (symmetric rooms)
     # cross-view checks against symmetric / wrong registrations
     photo_min_ncc: float = 0.2  # gray-value NCC of overlapping depth points a pose must reach (color registered; 0 = off)

@@ -43,6 +43,7 @@ class Placer:
         self.views = verify.prepare(depths, K, cfg.verify_width)
         self._clouds: dict[int, P.Cloud] = {}
         self._pairs: dict[tuple[int, int], list[np.ndarray]] = {}
+        self._turns: dict = {}
 
     def cloud(self, k: int) -> P.Cloud:
         if k not in self._clouds:
@@ -74,28 +75,37 @@ class Placer:
             if all(se3.pose_error(T0, o)[0] > 1.0 or se3.pose_error(T0, o)[1] > 0.02 for o in seen):
                 seen.append(T0)
                 cands.append(verify.Candidate(self.polish(k, T0, T, partners), src, T0=T0))
-        if depth:
-            for p in (partners if depth is True else depth):
-                cands += [verify.Candidate(T[p] @ H, f"depth:{p}") for H in self.registrations(p, k)]
-            # A room also lines up under quarter / half turns: those alternatives of the depth-only candidates are
-            # scored too, so a tie is reported instead of whichever the registration happened to find.
-            # Only the two best-scoring candidates are turned (each turn costs an ICP).
+        if not depth:
+            return self._check(k, T, partners, cands)
+        # Depth-only registrations one partner at a time, the most recently placed first (a ring's neighbour), until
+        # a candidate is accepted: O(N) pair registrations for a rig instead of all O(N^2) pairs.
+        d = None
+        for p in reversed(partners if depth is True else depth):
+            cands += [verify.Candidate(T[p] @ H, f"depth:{p}") for H in self.registrations(p, k)]
+            # A room also lines up under quarter / half turns: the best candidate's turns are scored too, so a tie
+            # is reported instead of whichever the registration happened to find.
             top = verify.choose(self.views, T, k, partners, cands, self.cfg).candidates[:1]
             alts = [a for c in top if c.score.passed for a in self.turns(k, c.T, T, partners)]
             cands += [verify.Candidate(a, "turned") for a in alts if all(verify.distinct(a, c.T, self.cfg) for c in cands)]
+            d = self._check(k, T, partners, cands)
+            if d.accepted or d.planar:  # planes only: no other partner changes that
+                break
+        return d if d is not None else self._check(k, T, partners, cands)
+
+    def _check(self, k: int, T: np.ndarray, partners: list[int], cands: list[verify.Candidate]) -> verify.Decision:
+        """verify.choose, and the planes guard for a depth-only winner."""
         d = verify.choose(self.views, T, k, partners, cands, self.cfg)
         if d.accepted and (d.source.startswith("depth:") or d.source == "turned"):
             share = self.off_planes(k)
             if share < self.cfg.min_off_plane:
-                d.accepted = False
+                d.accepted, d.planar = False, True
                 d.reason = (f"ambiguous: its depth is {100 * (1 - share):.0f}% large planes (walls, floor), which line up under "
                             "other poses as well; a depth-only registration cannot be trusted here: give a rough pose in rig.yaml")
         return d
 
     def off_planes(self, k: int) -> float:
-        """Share of camera k's points off its 6 largest planes (2 cm): ~0 for a bare room's walls, floor, ceiling."""
-        import open3d as o3d
-
+        """Share of camera k's points off its 6 largest planes (4 cm: Kinect noise at 4 m): ~0 for a bare room's
+        walls, floor and ceiling, 12-45% in furnished synth rooms."""
         pc = self.cloud(k).pc
         n0 = len(pc.points)
         for i in range(6):
@@ -107,10 +117,13 @@ class Placer:
 
     def turns(self, k: int, C: np.ndarray, T: np.ndarray, partners: list[int]) -> list[np.ndarray]:
         """Candidate C of camera k turned by 90/180/270 deg about the vertical (the cameras' mean -y axis) through
-        pivots where a room's symmetry axis may be: the point nearest all optical axes, the placed points' centroid,
-        the camera centres' mean; each ICP-polished from a 0.4 m gate."""
+        where a room's symmetry axis may be (the point nearest all optical axes; the camera centres' mean where
+        those are near parallel); each ICP-polished from a 0.4 m gate."""
         import open3d as o3d
 
+        key = (k, C.round(4).tobytes())
+        if key in self._turns:  # the same candidate in a later round: its turns were polished already
+            return self._turns[key]
         poses = np.stack([T[p] for p in partners] + [C])
         up = -poses[:, :3, 1].mean(0)
         up /= np.linalg.norm(up) + 1e-12
@@ -119,12 +132,10 @@ class Placer:
         b = sum((np.eye(3) - np.outer(x, x)) @ o for x, o in zip(a, c))
         src = self.cloud(k)
         tgt = P.merged({p: self.cloud(p) for p in partners}, T, partners)
-        mid = np.asarray(tgt.get_center())
-        pivots = [c.mean(0), mid]
+        pivots = [c.mean(0)]
         if np.linalg.cond(A) < 1e3:
             pivots.append(np.linalg.solve(A, b))
         out = []
-        own = src.pts.mean(0)
         for deg in (90, 180, 270):
             R = o3d.geometry.get_rotation_matrix_from_axis_angle(up * np.radians(deg))
             starts = []
@@ -132,10 +143,8 @@ class Placer:
                 S = np.eye(4)
                 S[:3, :3], S[:3, 3] = R, q - R @ q
                 starts.append(S @ C)
-            X = S @ C  # and the turn that puts k's point centroid on the placed points' centroid
-            X[:3, 3] += mid - se3.apply(X, own[None])[0]
-            starts.append(X)
             out += [P.icp(src, tgt, X0, self.cfg, first_gate=0.4) for X0 in starts]
+        self._turns[key] = out
         return out
 
 

@@ -146,28 +146,31 @@ def register_pair(ci: Cloud, cj: Cloud, cfg: CalibConfig, seed: int = 0) -> list
     R = Vt.transpose(1, 2) @ D @ U.transpose(1, 2)
     t = qm[:, 0] - (R @ pm[:, 0, :, None])[..., 0]
     thr = 1.5 * cfg.geo_voxel
+    # Hypotheses are ranked on at most 500 correspondences (the ranking, not the count, matters).
+    sub = torch.randperm(len(P), generator=g)[:500]
+    Ps, Qs = P[sub], Q[sub]
     inl = torch.zeros(len(R), dtype=torch.long)
-    for c0 in range(0, len(R), 512):  # memory stays flat: (512, correspondences, 3) at a time
-        Rc, tc = R[c0 : c0 + 512], t[c0 : c0 + 512]
-        inl[c0 : c0 + 512] = ((P[None] @ Rc.transpose(1, 2) + tc[:, None] - Q[None]).norm(dim=-1) < thr).sum(1)
+    for c0 in range(0, len(R), 1024):  # memory stays flat: (1024, correspondences, 3) at a time
+        Rc, tc = R[c0 : c0 + 1024], t[c0 : c0 + 1024]
+        inl[c0 : c0 + 1024] = ((Ps[None] @ Rc.transpose(1, 2) + tc[:, None] - Qs[None]).norm(dim=-1) < thr).sum(1)
     order = torch.argsort(inl, descending=True).tolist()
-    raw: list[np.ndarray] = []  # the best-supported distinct hypotheses (twice as many: ICP merges some)
+    raw: list[np.ndarray] = []  # the best-supported hypotheses of distinct rotation
     for h in order:
-        if inl[h] < cfg.min_inliers:
+        if inl[h] < min(cfg.min_inliers, len(sub) // 20):
             break
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R[h].double().numpy(), t[h].double().numpy()
         # Distinct by rotation: translations sliding along a wall would otherwise fill the list with one solution.
         if all(_distinct(T, o, deg=20.0, dist=np.inf) for o in raw):
             raw.append(T)
-        if len(raw) >= 2 * cfg.geo_hypotheses:
+        if len(raw) >= cfg.geo_hypotheses:
             break
     out: list[np.ndarray] = []
     for T in raw:
         T = icp(cj, ci, T, cfg)
         if all(_distinct(T, o) for o in out):
             out.append(T)
-    return out[: cfg.geo_hypotheses]
+    return out
 
 
 def icp(src: Cloud, dst, T0: np.ndarray, cfg: CalibConfig, first_gate: float | None = None) -> np.ndarray:

@@ -159,6 +159,7 @@ class Decision:
     best: Score | None
     reason: str  # why not accepted (empty when accepted)
     candidates: list = field(default_factory=list)
+    planar: bool = False  # rejected because the camera sees only large planes (place.Placer._check)
 
     def summary(self) -> str:
         if self.best is None:
