@@ -27,6 +27,17 @@ from spark_cli.synth import generate
 SEEDS = (0, 3)
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """As calibrate does: the per-pair tensors are small, intra-op threads cost more than they save."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module", params=SEEDS)
 def rig(request, tmp_path_factory):
     out = tmp_path_factory.mktemp(f"verify{request.param}") / "rig"
