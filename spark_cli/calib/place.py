@@ -74,7 +74,7 @@ class Placer:
         for T0, src in raw:  # candidates that start (nearly) alike polish alike: once
             if all(se3.pose_error(T0, o)[0] > 1.0 or se3.pose_error(T0, o)[1] > 0.02 for o in seen):
                 seen.append(T0)
-                cands.append(verify.Candidate(self.polish(k, T0, T, partners), src, T0=T0))
+                cands.append(self._better(k, T, partners, T0, src))
         if not depth:
             return self._check(k, T, partners, cands)
         # Depth-only registrations one partner at a time, the most recently placed first (a ring's neighbour), until
@@ -91,6 +91,14 @@ class Placer:
             if d.accepted or d.planar:  # planes only: no other partner changes that
                 break
         return d if d is not None else self._check(k, T, partners, cands)
+
+    def _better(self, k: int, T: np.ndarray, partners: list[int], T0: np.ndarray, src: str) -> verify.Candidate:
+        """The proposed pose if the verification passes it as it is (a right pose stays exact: the coarse ICP would
+        move it by ~0.2 deg / 2 cm), else its ICP polish."""
+        W = T.copy()
+        W[k] = T0
+        raw = verify.Candidate(T0, src, verify.score(self.views, W, k, partners, self.cfg), T0=T0)
+        return raw if raw.score.passed else verify.Candidate(self.polish(k, T0, T, partners), src, T0=T0)
 
     def _check(self, k: int, T: np.ndarray, partners: list[int], cands: list[verify.Candidate]) -> verify.Decision:
         """verify.choose, and the planes guard for a depth-only winner."""
