@@ -66,7 +66,7 @@ def check_right_or_reported(ex, root):
 
 def test_sparse_ring_from_nothing_is_right_or_reported(ring4, tmp_path):
     """No rig.yaml poses: keypoints fail at 90 deg, the depth-only fallback finds the room's look-alikes (the old
-    code returned cam01-03 90/180/90 deg wrong with 2-3 mm residuals). Now they are rejected and reported."""
+    code returned cam01-03 90/180/90 deg wrong with 2-3 mm residuals). The verification rejects them: reported."""
     bare = tmp_path / "rig"
     shutil.copytree(ring4, bare)
     spec = load_rig(bare)
@@ -75,14 +75,14 @@ def test_sparse_ring_from_nothing_is_right_or_reported(ring4, tmp_path):
     save_rig(spec, bare)
     ex = calibrate(RigReader(bare, frames=slice(0, BUMP_FRAME)), cfg4(prior="auto"), progress=False)
     check_right_or_reported(ex, bare)
-    assert any("colors disagree" in why or "ambiguous" in why for why in ex.report["failed"].values()), ex.report["failed"]
+    assert all("verification" in why or "ambiguous" in why or "no prior proposed" in why for why in ex.report["failed"].values()), ex.report["failed"]
 
 
 def test_sparse_ring_auto_with_outdated_rig_yaml(ring4):
-    """With rig.yaml (5 deg / 10 cm off) the cameras nothing else placed start from it, refined and verified."""
+    """With rig.yaml (5 deg / 10 cm off) the rig.yaml candidates are polished, verified and refined."""
     ex = calibrate(RigReader(ring4, frames=slice(0, BUMP_FRAME)), cfg4(prior="auto"), progress=False)
     check_right_or_reported(ex, ring4)
-    assert len(ex.cam_ids) == 4 and any("rig.yaml poses for" in n for n in ex.report["notes"])
+    assert len(ex.cam_ids) == 4 and any("prior: rig poses for" in n for n in ex.report["notes"]), ex.report["notes"]
 
 
 def test_sparse_ring_rig_prior_online_bump(ring4):
