@@ -114,6 +114,9 @@ class Placer:
     def off_planes(self, k: int) -> float:
         """Share of camera k's points off its 6 largest planes (4 cm: Kinect noise at 4 m): ~0 for a bare room's
         walls, floor and ceiling, 12-45% in furnished synth rooms."""
+        import open3d as o3d
+
+        o3d.utility.random.seed(self.cfg.seed)  # segment_plane samples: the same cloud, the same answer
         pc = self.cloud(k).pc
         n0 = len(pc.points)
         for i in range(6):

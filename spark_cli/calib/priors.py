@@ -187,7 +187,9 @@ def icp(src: Cloud, dst, T0: np.ndarray, cfg: CalibConfig, first_gate: float | N
     for gate, it in gates:
         T = reg.registration_icp(src.pc, tgt, gate * cfg.geo_voxel, T, reg.TransformationEstimationPointToPlane(),
                                  reg.ICPConvergenceCriteria(1e-4, 1e-4, it)).transformation
-    return np.asarray(T).copy()
+    # Open3D reduces over threads in any order (last-bit differences between runs): rounded to 1e-9, the same
+    # input gives the same pose (spark run and spark calibrate --online must agree bit for bit).
+    return np.round(np.asarray(T), 9)
 
 
 def merged(clouds: dict, T: np.ndarray, cams: list[int]):
