@@ -69,9 +69,9 @@ calib:
   max_reinit_deg: 30.0
   reinit_gain: 0.1
   verify_width: 160
-  verify_sigmas: 3.0
+  verify_sigmas: 5.0
   verify_tol: 0.015
-  verify_max_front: 0.03
+  verify_max_front: 0.06
   verify_min_agree: 0.3
   verify_min_normals: 0.6
   verify_min_points: 300

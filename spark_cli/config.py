@@ -111,9 +111,9 @@ class CalibConfig:
     reinit_gain: float = 0.1  # online: a re-initialization must raise the camera's depth agreement by this much over tracking
     # verification of every placement (calib/verify.py; docs/calibration.md "Verification")
     verify_width: int = 160  # pixels: depth maps are scored on a grid about this wide (every pixel of it, not a sample)
-    verify_sigmas: float = 3.0  # agreement tolerance in depth sigmas (sensor model depth_sigma0/2 of both ends)
+    verify_sigmas: float = 5.0  # agreement tolerance in depth sigmas of both ends (3: right poses on real Kinect data, 7-Scenes, failed)
     verify_tol: float = 0.015  # metres: tolerance floor (candidates are ICP-polished to ~1 cm before scoring)
-    verify_max_front: float = 0.03  # share of landed points allowed in front of a partner's surface (free space)
+    verify_max_front: float = 0.06  # share of landed points allowed in front of a partner's surface (real Kinect: 3-5% at right poses)
     verify_min_agree: float = 0.3  # share of landed points that must agree with the partners' depth
     verify_min_normals: float = 0.6  # share of agreeing points whose normals agree (cos > 0.8)
     verify_min_points: int = 300  # landed points (both directions, all partners) needed to verify at all
