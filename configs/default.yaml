@@ -73,7 +73,7 @@ calib:
   verify_tol: 0.015
   verify_max_front: 0.06
   verify_min_agree: 0.3
-  verify_min_normals: 0.6
+  verify_min_normals: 0.3
   verify_min_points: 300
   verify_front_weight: 3.0
   verify_margin: 0.05

@@ -115,7 +115,7 @@ class CalibConfig:
     verify_tol: float = 0.015  # metres: tolerance floor (candidates are ICP-polished to ~1 cm before scoring)
     verify_max_front: float = 0.06  # share of landed points allowed in front of a partner's surface (real Kinect: 3-5% at right poses)
     verify_min_agree: float = 0.3  # share of landed points that must agree with the partners' depth
-    verify_min_normals: float = 0.6  # share of agreeing points whose normals agree (cos > 0.8)
+    verify_min_normals: float = 0.3  # share of agreeing points whose normals agree (cos > 0.8)
     verify_min_points: int = 300  # landed points (both directions, all partners) needed to verify at all
     verify_front_weight: float = 3.0  # score = agree - weight * front
     verify_margin: float = 0.05  # the best candidate must beat the best distinct runner-up by this much of score

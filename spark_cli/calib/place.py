@@ -98,7 +98,17 @@ class Placer:
         W = T.copy()
         W[k] = T0
         raw = verify.Candidate(T0, src, verify.score(self.views, W, k, partners, self.cfg), T0=T0)
-        return raw if raw.score.passed else verify.Candidate(self.polish(k, T0, T, partners), src, T0=T0)
+        if raw.score.passed:
+            return raw
+        c = verify.Candidate(self.polish(k, T0, T, partners), src, T0=T0)
+        deg, dist = se3.pose_error(c.T, T0)
+        if deg > 2 * self.cfg.verify_distinct_deg or dist > 2 * self.cfg.verify_distinct_t:
+            # A pose the ICP had to carry this far is a wrong prior, not a rough one: the polish may stop a degree
+            # or centimetres off in a shallow valley, so it is not a candidate (reported with the raw score).
+            raw.score.reason = (f"{raw.score.reason}; the ICP polish moved it {deg:.1f} deg / {dist:.2f} m (more than "
+                                f"{2 * self.cfg.verify_distinct_deg:g} deg / {2 * self.cfg.verify_distinct_t:g} m): a wrong prior")
+            return raw
+        return c
 
     def _check(self, k: int, T: np.ndarray, partners: list[int], cands: list[verify.Candidate]) -> verify.Decision:
         """verify.choose, and the planes guard for a depth-only winner."""

@@ -298,12 +298,19 @@ def _scale_from_matches(T: np.ndarray, matches: list[PairMatches]) -> float | No
             continue
         resid = pm.xyz_i - pm.xyz_j @ Tij[:3, :3].T
         s = resid @ t / (t @ t)
-        # Keep matches that agree with the pair's median (rejects wrong matches) and weigh pairs by support.
+        # Keep matches that agree with the pair's median (rejects wrong matches).
         med = np.median(s)
         est.append(s[np.abs(s - med) < 0.2 * abs(med) + 1e-6])
     if not est:
         return None
-    return float(np.median(np.concatenate(est)))
+    # Pairs with a wrongly placed camera give scattered scales; the right pairs agree with each other: take the
+    # pairs' consensus (most pairs within 3 %, weighed by matches), not the median over all matches.
+    meds = np.array([np.median(e) for e in est])
+    w = np.array([len(e) for e in est], float)
+    support = [(w * (np.abs(meds - m) < 0.03 * abs(m))).sum() for m in meds]
+    m = meds[int(np.argmax(support))]
+    agree = [e for e, x in zip(est, meds) if abs(x - m) < 0.03 * abs(m)]
+    return float(np.median(np.concatenate(agree)))
 
 
 def _scale_from_depth_consistency(T: np.ndarray, frame: Frame, cams: list[int], cfg: CalibConfig) -> float | None:

@@ -83,9 +83,12 @@ def start(frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool,
     notes.append(f"prior: {kind}; placed by verified candidates: " + ", ".join(f"{s} ({', '.join(c)})" for s, c in won.items())
                  + f"; {pl.depth_pairs} depth-only pair registration(s)")
     if fixed_src:
-        lost = [k for k in fixed if k in pl.decisions and (not pl.decisions[k].accepted or pl.decisions[k].source != fixed_src)]
+        def own(k):  # the fixed candidate of camera k as scored
+            return next((c for c in pl.decisions[k].candidates if c.source == fixed_src), None)
+
+        lost = [k for k in fixed if k in pl.decisions and own(k) is not None and not own(k).score.passed]
         for k in lost:
-            why = next((c.score.reason or c.score.short() for c in pl.decisions[k].candidates if c.source == fixed_src), "")
+            why = own(k).score.reason
             what = f"placed from {src[k]} instead" if k in pl.placed else "not placed"
             notes.append(f"prior: the {fixed_src} pose of {ids[k]} was rejected by the verification ({why}): {what}")
         for k in fixed:

@@ -77,13 +77,17 @@ def prepare(depths: list[list[np.ndarray]], K: np.ndarray, width: int = 160, edg
     x = (u - Kt[:, 0, 2, None, None]) / Kt[:, 0, 0, None, None] * d
     y = (v - Kt[:, 1, 2, None, None]) / Kt[:, 1, 1, None, None] * d
     P = torch.stack([x, y, d], -1)
+    # Normals from central differences 2 grid pixels to either side (1 pixel: Kinect noise at 3 m, ~1.5 cm, is
+    # as large as the grid spacing and the normals are noise).
     n = torch.zeros_like(P)
-    c = torch.cross(P[:, 1:-1, 2:] - P[:, 1:-1, :-2], P[:, 2:, 1:-1] - P[:, :-2, 1:-1], dim=-1)
-    n[:, 1:-1, 1:-1] = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    c = torch.cross(P[:, 2:-2, 4:] - P[:, 2:-2, :-4], P[:, 4:, 2:-2] - P[:, :-4, 2:-2], dim=-1)
+    n[:, 2:-2, 2:-2] = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     n = torch.where(((n * P).sum(-1) > 0)[..., None], -n, n)
     ok = valid & static & (jump <= edge * d)
-    ok[:, [0, -1]] = False
-    ok[:, :, [0, -1]] = False
+    ok[:, :2] = False
+    ok[:, -2:] = False
+    ok[:, :, :2] = False
+    ok[:, :, -2:] = False
     return Views(P, n, ok, Kt, d)
 
 
