@@ -108,12 +108,13 @@ class OnlineCalibrator:
         if not partners:
             return "no unmoved partner to re-initialize against; tracking from the previous pose"
         placer = Placer([frame.depth], frame.K, cfg)
+        fixed = [Candidate(self.T[k].copy(), "tracking")]
+        d = placer.decide(k, self.T, partners, fixed, [], False)  # a bump of a few deg / cm: the ICP polish suffices
         edges: list = []
-        if self.use_features:
+        if not d.accepted and self.use_features:  # decoding colors and matching keypoints cost ~1 s at 8 x VGA
             frame = self.with_color(frame)
             edges, _ = feature_edges(feature_matches([frame], [k] + partners, cfg, [(k, p) for p in partners]), cfg)
-        fixed = [Candidate(self.T[k].copy(), "tracking")]
-        d = placer.decide(k, self.T, partners, fixed, edges, False)
+            d = placer.decide(k, self.T, partners, fixed, edges, False)
         if not d.accepted:
             near = sorted(partners, key=lambda p: -self.pair_base.get((min(k, p), max(k, p)), 0.0))[:2]
             d = placer.decide(k, self.T, partners, fixed, edges, near)
