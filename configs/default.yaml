@@ -66,8 +66,6 @@ calib:
   geo_ransac_iterations: 10000
   geo_hypotheses: 4
   photo_min_ncc: 0.2
-  max_reinit_deg: 30.0
-  reinit_gain: 0.1
   verify_width: 160
   verify_sigmas: 5.0
   verify_tol: 0.015

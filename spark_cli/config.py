@@ -107,8 +107,6 @@ class CalibConfig:
     geo_hypotheses: int = 4  # distinct ICP-refined solutions per pair handed to the verification (symmetric rooms)
     # cross-view checks against symmetric / wrong registrations
     photo_min_ncc: float = 0.2  # gray-value NCC of overlapping depth points a pose must reach (color registered; 0 = off)
-    max_reinit_deg: float = 30.0  # degrees: a re-initialization / fallback this far from the tracked or rig.yaml pose is rejected
-    reinit_gain: float = 0.1  # online: a re-initialization must raise the camera's depth agreement by this much over tracking
     # verification of every placement (calib/verify.py; docs/calibration.md "Verification")
     verify_width: int = 160  # pixels: depth maps are scored on a grid about this wide (every pixel of it, not a sample)
     verify_sigmas: float = 5.0  # agreement tolerance in depth sigmas of both ends (3: right poses on real Kinect data, 7-Scenes, failed)
@@ -337,7 +335,7 @@ RULES: dict[str, Rule] = {
     "calib.frames": POS, "calib.max_features": POS, "calib.ratio": Rule(positive=True, hi=1.0), "calib.ransac_threshold": POS,
     "calib.ransac_iterations": POS, "calib.min_inliers": Rule(lo=3), "calib.geo_voxel": POS,
     "calib.geo_ransac_iterations": POS, "calib.geo_hypotheses": POS,
-    "calib.photo_min_ncc": Rule(lo=-1.0, hi=1.0, signed=True), "calib.max_reinit_deg": Rule(hi=180.0),
+    "calib.photo_min_ncc": Rule(lo=-1.0, hi=1.0, signed=True),
     "calib.prior_sigma_rot_deg": POS, "calib.prior_sigma_t": POS, "calib.sigma_px": POS, "calib.dense_samples": POS,
     "calib.dense_frames": POS, "calib.dense_dist_start": POS, "calib.dense_dist_end": POS, "calib.outer_iters": POS,
     "calib.rig_outer_iters": POS, "calib.rig_dense_samples": POS, "calib.depth_sigma0": POS, "calib.robust_k": POS,

@@ -5,10 +5,10 @@ L_temp whitens T^t - T^(t-1) by the information accumulated from past frames (de
 following each frame's noise. Before each solve, every camera pair's depth agreement at the current poses
 (dense.consistency) is compared with that pair's running baseline. A camera moved when the pairs that lost
 their agreement carry most of its usual agreement *and* each partner it lost still agrees with its other
-cameras (a partner of a bumped camera loses only the pair with it: it is not blamed). The moved camera gets a
-re-initialization candidate from a fresh prior on this frame, accepted only if it explains the depth clearly
-better than tracking, passes the photometric check and is not a symmetric-looking jump (> max_reinit_deg);
-otherwise it is tracked with the gate opened. Its temporal pull is dropped (accumulated information reset)
+cameras (a partner of a bumped camera loses only the pair with it: it is not blamed). The moved camera is
+re-placed by the proposal + verification code of the first calibration (calib/place.py: the tracked pose
+polished, keypoints, depth-only registrations; accepted only if verified and unambiguous); otherwise it is
+tracked with the gate opened. Its temporal pull is dropped (accumulated information reset)
 and it is marked settling until its per-frame change falls below settle_rot_deg / settle_t; both events are
 reported.
 """
