@@ -139,6 +139,9 @@ class CalibConfig:
     verify_min_points: int = 300  # landed points (both directions, all partners) needed to verify at all
     verify_front_weight: float = 3.0  # score = agree - weight * front
     verify_margin: float = 0.05  # the best candidate must beat the best distinct runner-up by this much of score
+    verify_dyn_weight: float = 1.0  # score -= weight * share of moving points (people) in front of a partner's same-frame depth
+    verify_max_dyn_front: float = 0.25  # a pose putting more of the moving points into seen-empty space fails
+    verify_min_dyn_points: int = 100  # moving points landed on partners' depth needed for that evidence to count
     verify_distinct_deg: float = 5.0  # candidates farther apart than this (or verify_distinct_t) are distinct
     verify_distinct_t: float = 0.1  # metres
     min_off_plane: float = 0.05  # depth-only placement needs this share of the camera's points off its 6 largest planes (4 cm)
@@ -372,7 +375,7 @@ RULES: dict[str, Rule] = {
     "calib.online_samples": POS, "calib.online_iters": POS, "calib.online_dist": POS, "calib.temp_window": POS,
     "calib.verify_width": POS, "calib.verify_sigmas": POS, "calib.verify_tol": POS, "calib.verify_max_front": UNIT,
     "calib.verify_min_agree": UNIT, "calib.verify_min_normals": UNIT, "calib.verify_min_points": POS, "calib.verify_front_weight": Rule(lo=0.0),
-    "calib.verify_margin": UNIT, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
+    "calib.verify_margin": UNIT, "calib.verify_dyn_weight": Rule(lo=0.0), "calib.verify_max_dyn_front": UNIT, "calib.verify_min_dyn_points": POS, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
     "calib.bump_inlier": POS, "calib.bump_drop": UNIT, "calib.bump_share": UNIT,
     "eval.assoc_radius": POS, "eval.temp_radius": POS, "eval.outlier_dist": POS, "eval.completeness_dist": POS,
     "eval.visible_tol": POS, "eval.gt_samples": POS, "eval.baseline_voxel": POS, "eval.sweep_frames": POS,

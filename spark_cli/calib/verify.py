@@ -10,7 +10,11 @@ they land on j's valid, static depth d_j:
   behind  z > d_j + tol                    occluded from j: says nothing
 and the same from j into k (both directions). Normal agreement is the share of agreeing points whose
 normals agree (cos > 0.8). Moving foreground (depth change over the given frames) and depth edges (mixed
-pixels) are left out at both ends. Score = agree share - front_weight * front share of the landed points.
+pixels) are left out at both ends. Score = agree share - front_weight * front share of the landed points
+- dyn_weight * the front share of the *moving* points: in every given frame, k's changed pixels (people walking)
+are moved into j and compared with j's depth of the same frame (the rig is synchronized): at the right pose a
+person k sees is where j sees it or hidden from j, at a wrong one it floats in space j saw empty. In bare,
+symmetric rooms (plain walls, a square box) that is the only evidence that tells turned poses apart.
 A wrong pose puts points into free space (front) or on nothing; a symmetric alternative (a bare room turned
 180 deg) agrees as well as the truth: that is what the margin rule of `choose` reports as ambiguous.
 """
@@ -37,6 +41,9 @@ class Views:
     ok: torch.Tensor
     K: torch.Tensor  # (N,3,3)
     depth: torch.Tensor  # (N,H,W)
+    dyn_pts: torch.Tensor | None = None  # (F,N,H,W,3) points of every frame
+    dyn: torch.Tensor | None = None  # (F,N,H,W) changed pixels (moving foreground), no depth edge
+    depths: torch.Tensor | None = None  # (F,N,H,W)
 
 
 @dataclass
@@ -49,6 +56,8 @@ class Score:
     partners: int  # partners with enough landed points
     passed: bool
     reason: str = ""
+    dyn_front: float = 0.0  # share of landed moving points in front of the partner's depth of the same frame
+    dyn_landed: int = 0
 
     def short(self) -> str:
         return f"score {self.score:.2f} (agree {self.agree:.2f}, free-space violations {self.front:.3f}, normals {self.normals:.2f}, {self.landed} pts)"
@@ -64,31 +73,69 @@ def prepare(depths: list[list[np.ndarray]], K: np.ndarray, width: int = 160, edg
     Kt[:, :2] /= s  # pixel m of the strided grid is pixel s*m of the original (centres shift by < 1 px: negligible)
     d = D[0]
     valid = (D > 0).all(0)
-    static = (D.amax(0) - D.amin(0)) <= moving * d
-    # Depth edges / mixed pixels: any 4-neighbour jump > edge * z.
-    jump = torch.zeros_like(d)
-    jx, jy = (d[:, :, 1:] - d[:, :, :-1]).abs(), (d[:, 1:] - d[:, :-1]).abs()
-    jump[:, :, 1:] = torch.maximum(jump[:, :, 1:], jx)
-    jump[:, :, :-1] = torch.maximum(jump[:, :, :-1], jx)
-    jump[:, 1:] = torch.maximum(jump[:, 1:], jy)
-    jump[:, :-1] = torch.maximum(jump[:, :-1], jy)
+    changed = (D.amax(0) - D.amin(0)) > moving * d.clamp(min=1e-6)
+    static = ~changed
+    # Depth edges / mixed pixels: any 4-neighbour jump > edge * z (per frame).
+    jump = torch.zeros_like(D)
+    jx, jy = (D[..., :, 1:] - D[..., :, :-1]).abs(), (D[..., 1:, :] - D[..., :-1, :]).abs()
+    jump[..., :, 1:] = torch.maximum(jump[..., :, 1:], jx)
+    jump[..., :, :-1] = torch.maximum(jump[..., :, :-1], jx)
+    jump[..., 1:, :] = torch.maximum(jump[..., 1:, :], jy)
+    jump[..., :-1, :] = torch.maximum(jump[..., :-1, :], jy)
+    smooth = jump <= edge * D
     N, H, W = d.shape
     v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
-    x = (u - Kt[:, 0, 2, None, None]) / Kt[:, 0, 0, None, None] * d
-    y = (v - Kt[:, 1, 2, None, None]) / Kt[:, 1, 1, None, None] * d
-    P = torch.stack([x, y, d], -1)
+    x = (u - Kt[:, 0, 2, None, None]) / Kt[:, 0, 0, None, None] * D
+    y = (v - Kt[:, 1, 2, None, None]) / Kt[:, 1, 1, None, None] * D
+    PF = torch.stack([x, y, D], -1)  # (F,N,H,W,3)
+    P = PF[0]
     # Normals from central differences 2 grid pixels to either side (1 pixel: Kinect noise at 3 m, ~1.5 cm, is
     # as large as the grid spacing and the normals are noise).
     n = torch.zeros_like(P)
     c = torch.cross(P[:, 2:-2, 4:] - P[:, 2:-2, :-4], P[:, 4:, 2:-2] - P[:, :-4, 2:-2], dim=-1)
     n[:, 2:-2, 2:-2] = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     n = torch.where(((n * P).sum(-1) > 0)[..., None], -n, n)
-    ok = valid & static & (jump <= edge * d)
-    ok[:, :2] = False
-    ok[:, -2:] = False
-    ok[:, :, :2] = False
-    ok[:, :, -2:] = False
-    return Views(P, n, ok, Kt, d)
+    ok = valid & static & smooth[0]
+    border = torch.zeros_like(ok)
+    border[:, :2] = border[:, -2:] = border[:, :, :2] = border[:, :, -2:] = True
+    ok &= ~border
+    dyn = (D > 0) & changed[None] & smooth & ~border[None]
+    return Views(P, n, ok, Kt, d, PF, dyn, D)
+
+
+def _project(K: torch.Tensor, p: torch.Tensor, H: int, W: int):
+    """Pixel (u, v), depth z and the inside mask of camera-frame points p (M,3) in a camera with intrinsics K."""
+    z = p[:, 2]
+    zc = z.clamp(min=1e-6)
+    u = torch.round(K[0, 0] * p[:, 0] / zc + K[0, 2]).long()
+    v = torch.round(K[1, 1] * p[:, 1] / zc + K[1, 2]).long()
+    inside = (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    return u[inside], v[inside], z[inside], inside
+
+
+def _tolerance(z: torch.Tensor, dj: torch.Tensor, cfg: CalibConfig) -> torch.Tensor:
+    sig = torch.sqrt(depth_sigma(z, cfg.depth_sigma0, cfg.depth_sigma2) ** 2 + depth_sigma(dj, cfg.depth_sigma0, cfg.depth_sigma2) ** 2)
+    return torch.clamp(cfg.verify_sigmas * sig, min=cfg.verify_tol)
+
+
+def _dyn_pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig) -> tuple[int, int]:
+    """(landed, front) of k's moving points of every frame moved into j, against j's depth of the same frame."""
+    if V.dyn is None:
+        return 0, 0
+    F, N, H, W = V.dyn.shape
+    land = front = 0
+    for f in range(F):
+        m = V.dyn[f, k]
+        if not bool(m.any()):
+            continue
+        p = V.dyn_pts[f, k][m] @ T_jk[:3, :3].T + T_jk[:3, 3]
+        u, v, z, _ = _project(V.K[j], p, H, W)
+        dj = V.depths[f, j][v, u]
+        on = dj > 0
+        z, dj = z[on], dj[on]
+        land += int(on.sum())
+        front += int((z < dj - _tolerance(z, dj, cfg)).sum())
+    return land, front
 
 
 def _pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
@@ -97,18 +144,12 @@ def _pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
     m = V.ok[k]
     p = V.pts[k][m] @ T_jk[:3, :3].T + T_jk[:3, 3]
     nk = V.nrm[k][m] @ T_jk[:3, :3].T
-    K = V.K[j]
-    z = p[:, 2]
-    zc = z.clamp(min=1e-6)
-    u = torch.round(K[0, 0] * p[:, 0] / zc + K[0, 2]).long()
-    v = torch.round(K[1, 1] * p[:, 1] / zc + K[1, 2]).long()
-    inside = (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    u, v, z, nk = u[inside], v[inside], z[inside], nk[inside]
+    u, v, z, inside = _project(V.K[j], p, H, W)
+    nk = nk[inside]
     land = V.ok[j][v, u]
     u, v, z, nk = u[land], v[land], z[land], nk[land]
     dj = V.depth[j][v, u]
-    sig = torch.sqrt(depth_sigma(z, cfg.depth_sigma0, cfg.depth_sigma2) ** 2 + depth_sigma(dj, cfg.depth_sigma0, cfg.depth_sigma2) ** 2)
-    tol = torch.clamp(cfg.verify_sigmas * sig, min=cfg.verify_tol)
+    tol = _tolerance(z, dj, cfg)
     agree = (z - dj).abs() <= tol
     front = z < dj - tol
     nok = ((nk[agree] * V.nrm[j][v[agree], u[agree]]).sum(-1) > 0.8).sum()
@@ -117,24 +158,31 @@ def _pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
 
 def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig) -> Score:
     """Verify camera k at pose T[k] against `partners` at T[j] (T: (N,4,4), any common frame)."""
-    land = agree = front = nok = 0
+    land = agree = front = nok = dland = dfront = 0
     used = 0
     for j in partners:
         if j == k:
             continue
         Tjk = torch.as_tensor(se3.inverse(T[j]) @ T[k], dtype=torch.float32)
+        Tkj = torch.linalg.inv(Tjk)
         a = _pair(V, k, j, Tjk, cfg)
-        b = _pair(V, j, k, torch.linalg.inv(Tjk), cfg)
+        b = _pair(V, j, k, Tkj, cfg)
         if a[0] + b[0] >= cfg.verify_min_points:
             used += 1
         land, agree, front, nok = land + a[0] + b[0], agree + a[1] + b[1], front + a[2] + b[2], nok + a[3] + b[3]
+        for dl, df in (_dyn_pair(V, k, j, Tjk, cfg), _dyn_pair(V, j, k, Tkj, cfg)):
+            dland, dfront = dland + dl, dfront + df
     if land < cfg.verify_min_points:
         return Score(-1.0, 0.0, 0.0, 0.0, land, used, False,
                      f"too little overlap with the placed cameras to verify it ({land} points land on their depth, need {cfg.verify_min_points})")
     ag, fr = agree / land, front / land
     nm = nok / max(agree, 1)
-    s = ag - cfg.verify_front_weight * fr
-    if fr > cfg.verify_max_front:
+    dfr = dfront / dland if dland >= cfg.verify_min_dyn_points else 0.0  # too few moving points: no evidence
+    s = ag - cfg.verify_front_weight * fr - cfg.verify_dyn_weight * dfr
+    if dfr > cfg.verify_max_dyn_front:
+        why = (f"{100 * dfr:.0f}% of the moving points (people) it sees land in space the other cameras saw empty in the same "
+               f"frame (allowed {100 * cfg.verify_max_dyn_front:.0f}%)")
+    elif fr > cfg.verify_max_front:
         why = (f"{100 * fr:.1f}% of the overlapping points lie in front of surfaces the other cameras measured "
                f"(free space; allowed {100 * cfg.verify_max_front:.0f}%)")
     elif ag < cfg.verify_min_agree:
@@ -143,7 +191,7 @@ def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig
         why = f"only {100 * nm:.0f}% of the agreeing points have agreeing normals (need {100 * cfg.verify_min_normals:.0f}%)"
     else:
         why = ""
-    return Score(s, ag, fr, nm, land, used, not why, why)
+    return Score(s, ag, fr, nm, land, used, not why, why, dfr, dland)
 
 
 @dataclass
@@ -193,7 +241,8 @@ def choose(V: Views, T: np.ndarray, k: int, partners: list[int], cands: list[Can
     d = Decision(best.T, False, best.source, margin, best.score, "", order)
     if not best.score.passed:
         d.reason = f"no candidate pose passes verification; best ({best.source}): {best.score.reason}"
-    elif rival is not None and rival.score.passed and margin < cfg.verify_margin:
+    elif rival is not None and rival.score.landed >= cfg.verify_min_points and margin < cfg.verify_margin:
+        # A rival within the margin explains the depth as well whether or not it clears a threshold by a hair.
         deg, dist = se3.pose_error(best.T, rival.T)
         d.reason = (f"ambiguous: two registrations {deg:.0f} deg / {dist:.2f} m apart explain the depth equally well "
                     f"(scores {best.score.score:.2f} {best.source} vs {rival.score.score:.2f} {rival.source}, margin {margin:.2f} "
