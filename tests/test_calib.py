@@ -81,11 +81,11 @@ def test_online_bump_detected_and_corrected(rig):
     gt = GroundTruth(rig).poses(ex.cam_ids)
     for t in range(BUMP_FRAME + 1, 12):
         r, d = se3.pose_error(se3.relative_to(ex.series[t], 0), se3.relative_to(gt[t], 0))
-        assert r[BUMP_CAM] < 0.2 and d[BUMP_CAM] < 0.01, (t, r[BUMP_CAM], d[BUMP_CAM])
+        assert r[BUMP_CAM] < 0.1 and d[BUMP_CAM] < 0.005, (t, r[BUMP_CAM], d[BUMP_CAM])  # the targets: 0.1 deg / 5 mm
     # Static cameras stay put: frame-to-frame jitter of the non-bumped cameras.
     others = [k for k in range(1, 6) if k != BUMP_CAM]
     jr, jt = se3.pose_error(ex.series[1:, others], ex.series[:-1, others])
-    assert jr.mean() < 0.03 and jt.mean() < 0.001, (jr.mean(), jt.mean())
+    assert jr.mean() < 0.01 and jt.mean() < 0.0005, (jr.mean(), jt.mean())  # the targets: 0.01 deg / 0.5 mm
 
 
 def test_file_prior_scaled_world_to_camera(rig, tmp_path):

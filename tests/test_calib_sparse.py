@@ -83,6 +83,8 @@ def test_sparse_ring_auto_with_outdated_rig_yaml(ring4):
     ex = calibrate(RigReader(ring4, frames=slice(0, BUMP_FRAME)), cfg4(prior="auto"), progress=False)
     check_right_or_reported(ex, ring4)
     assert len(ex.cam_ids) == 4 and any("prior: rig poses for" in n for n in ex.report["notes"]), ex.report["notes"]
+    for c, (r, t) in per_camera_errors(ex, ring4, 0).items():
+        assert r < 0.15 and t < 0.01, (c, r, t)  # from 5 deg / 10 cm off to the claim (0.13 deg), not "< 1 deg"; measured <= 0.12 deg / 7.1 mm (4 cams 320x240)
 
 
 def test_sparse_ring_rig_prior_online_bump(ring4):

@@ -99,7 +99,10 @@ def prepare(depths: list[list[np.ndarray]], K: np.ndarray, width: int = 160, edg
     border = torch.zeros_like(ok)
     border[:, :2] = border[:, -2:] = border[:, :, :2] = border[:, :, -2:] = True
     ok &= ~border
-    dyn = (D > 0) & changed[None] & smooth & ~border[None]
+    # Foreground of each frame: nearer than the farthest reading of that pixel over the frames (the person, not
+    # the wall it uncovers elsewhere: a wall agrees under a slide along itself and would dilute the evidence).
+    far = D.amax(0)
+    dyn = (D > 0) & (D < far - moving * far) & smooth & ~border[None]
     return Views(P, n, ok, Kt, d, PF, dyn, D)
 
 
