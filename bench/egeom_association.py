@@ -10,7 +10,6 @@ share of output points with two or more observations for both extrinsics.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -18,14 +17,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from sample_frame import one_frame  # noqa: E402
 from spark_cli.baselines import METHODS  # noqa: E402
-from spark_cli.config import SparkConfig  # noqa: E402
 from spark_cli.metrics.geom import CameraObservations, geometric_consistency, subsample  # noqa: E402
-from spark_cli.rig.groundtruth import GroundTruth  # noqa: E402
-from spark_cli.rig.reader import Frame, RigReader  # noqa: E402
+from spark_cli.rig.reader import Frame  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def nearest_neighbour_egeom(points: np.ndarray, frame: Frame, poses: np.ndarray, radius: float, max_points: int, seed: int) -> tuple[float, float]:
@@ -50,14 +48,8 @@ def nearest_neighbour_egeom(points: np.ndarray, frame: Frame, poses: np.ndarray,
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rig", type=Path, default=REPO / "data/samples/dynamic8")
-    ap.add_argument("--frame", type=int, default=0)
-    args = ap.parse_args(argv)
-    ec = SparkConfig().eval
-    reader = RigReader(args.rig, frames=slice(args.frame, args.frame + 1))
-    f = reader[0]
-    gt = GroundTruth(args.rig).poses(reader.rig.ids)[f.index]
+    args, ec, reader, f, truth = one_frame(__doc__, argv)
+    gt = truth.poses(reader.rig.ids)[f.index]
     rig_yaml = np.stack([c.T_world_cam for c in reader.cameras])
     out = {}
     for name, poses in (("gt extrinsics", gt), ("rig.yaml", rig_yaml)):

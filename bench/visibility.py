@@ -10,32 +10,22 @@ definitions (docs/metrics.md, "Which gt surface recall asks for").
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from sample_frame import one_frame  # noqa: E402
 from spark_cli.baselines import METHODS  # noqa: E402
-from spark_cli.config import SparkConfig  # noqa: E402
 from spark_cli.metrics.surface import FrameSurface, SurfaceGT, observer_depth, surface_metrics  # noqa: E402
-from spark_cli.rig.groundtruth import GroundTruth  # noqa: E402
-from spark_cli.rig.reader import RigReader  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rig", type=Path, default=REPO / "data/samples/dynamic8")
-    ap.add_argument("--frame", type=int, default=0)
-    args = ap.parse_args(argv)
-    ec = SparkConfig().eval
-    reader = RigReader(args.rig, frames=slice(args.frame, args.frame + 1))
-    f = reader[0]
-    gt = GroundTruth(args.rig)
+    args, ec, reader, f, gt = one_frame(__doc__, argv)
     poses = gt.poses(reader.rig.ids)[f.index]
     surf = SurfaceGT(gt.scene_mesh_path, ec.gt_samples, ec.seed)
     fs = surf.frame(None, f.K, poses, f.depth, ec.visible_tol, f.index)
