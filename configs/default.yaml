@@ -92,7 +92,7 @@ calib:
   verify_front_weight: 3.0
   verify_margin: 0.05
   verify_dyn_weight: 1.0
-  verify_max_dyn_front: 0.15
+  verify_max_dyn_front: 0.3
   verify_min_dyn_points: 100
   verify_distinct_deg: 5.0
   verify_distinct_t: 0.1

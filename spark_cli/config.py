@@ -140,7 +140,7 @@ class CalibConfig:
     verify_front_weight: float = 3.0  # score = agree - weight * front
     verify_margin: float = 0.05  # the best candidate must beat the best distinct runner-up by this much of score
     verify_dyn_weight: float = 1.0  # score -= weight * share of moving points (people) in front of a partner's same-frame depth
-    verify_max_dyn_front: float = 0.15  # a pose putting more of the moving points into seen-empty space fails (right poses: 0.4-2.6 %)
+    verify_max_dyn_front: float = 0.3  # a pose putting more of the moving points into seen-empty space fails (right poses: 0.4-20 %, turned look-alikes 76-99 %)
     verify_min_dyn_points: int = 100  # moving points landed on partners' depth needed for that evidence to count
     verify_distinct_deg: float = 5.0  # candidates farther apart than this (or verify_distinct_t) are distinct
     verify_distinct_t: float = 0.1  # metres
