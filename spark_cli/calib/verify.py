@@ -11,9 +11,10 @@ they land on j's valid, static depth d_j:
 and the same from j into k (both directions). Normal agreement is the share of agreeing points whose
 normals agree (cos > 0.8). Moving foreground (depth change over the given frames) and depth edges (mixed
 pixels) are left out at both ends. Score = agree share - front_weight * front share of the landed points
-- dyn_weight * the front share of the *moving* points: in every given frame, k's changed pixels (people walking)
-are moved into j and compared with j's depth of the same frame (the rig is synchronized): at the right pose a
-person k sees is where j sees it or hidden from j, at a wrong one it floats in space j saw empty. In bare,
+- dyn_weight * the front share of the *moving* points: in every given frame, k's foreground (nearer than that
+pixel's farthest reading over the frames: people walking) is moved into j and compared with j's depth of the same
+frame (the rig is synchronized): at the right pose a person k sees is where j sees it or hidden from j, at a
+wrong one it floats in space j saw empty. In bare,
 symmetric rooms (plain walls, a square box) that is the only evidence that tells turned poses apart.
 A wrong pose puts points into free space (front) or on nothing; a symmetric alternative (a bare room turned
 180 deg) agrees as well as the truth: that is what the margin rule of `choose` reports as ambiguous.
@@ -42,7 +43,7 @@ class Views:
     K: torch.Tensor  # (N,3,3)
     depth: torch.Tensor  # (N,H,W)
     dyn_pts: torch.Tensor | None = None  # (F,N,H,W,3) points of every frame
-    dyn: torch.Tensor | None = None  # (F,N,H,W) changed pixels (moving foreground), no depth edge
+    dyn: torch.Tensor | None = None  # (F,N,H,W) each frame's foreground (nearer than that pixel's farthest reading), no depth edge
     depths: torch.Tensor | None = None  # (F,N,H,W)
 
 
@@ -73,8 +74,8 @@ def prepare(depths: list[list[np.ndarray]], K: np.ndarray, width: int = 160, edg
     Kt[:, :2] /= s  # pixel m of the strided grid is pixel s*m of the original (centres shift by < 1 px: negligible)
     d = D[0]
     valid = (D > 0).all(0)
-    changed = (D.amax(0) - D.amin(0)) > moving * d.clamp(min=1e-6)
-    static = ~changed
+    far = D.amax(0)
+    static = (far - D.amin(0)) <= moving * d
     # Depth edges / mixed pixels: any 4-neighbour jump > edge * z (per frame).
     jump = torch.zeros_like(D)
     jx, jy = (D[..., :, 1:] - D[..., :, :-1]).abs(), (D[..., 1:, :] - D[..., :-1, :]).abs()
@@ -101,7 +102,6 @@ def prepare(depths: list[list[np.ndarray]], K: np.ndarray, width: int = 160, edg
     ok &= ~border
     # Foreground of each frame: nearer than the farthest reading of that pixel over the frames (the person, not
     # the wall it uncovers elsewhere: a wall agrees under a slide along itself and would dilute the evidence).
-    far = D.amax(0)
     dyn = (D > 0) & (D < far - moving * far) & smooth & ~border[None]
     return Views(P, n, ok, Kt, d, PF, dyn, D)
 
