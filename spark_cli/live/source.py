@@ -76,7 +76,16 @@ class FrameSource:
             if self.stop.is_set() or time.monotonic() - t0 > self.cfg.idle_timeout:
                 raise SparkError(f"no {RIG_FILE} appeared within {self.cfg.idle_timeout:g} s (live.idle_timeout)", self.root)
             time.sleep(self.cfg.poll_interval)
-        return load_rig(self.root)
+        # A capture program may write rig.yaml in place: a partial file is retried until it parses, for as long as
+        # an incomplete image would be (live.incomplete_timeout); then its error is the answer.
+        t1 = time.monotonic()
+        while True:
+            try:
+                return load_rig(self.root)
+            except SparkError:
+                if self.stop.is_set() or time.monotonic() - t1 > self.cfg.incomplete_timeout:
+                    raise
+                time.sleep(self.cfg.poll_interval)
 
     # -- follow mode -------------------------------------------------------------------------------------------
     def _files(self, t: int) -> list[Path]:
