@@ -34,17 +34,24 @@ from spark_cli.geometry import se3
 
 @dataclass
 class Views:
-    """Per camera, on a strided grid: points (N,H,W,3) in the camera frame, normals, usable mask (valid, static,
-    no depth edge), intrinsics of the grid."""
+    """Per frame and camera, on a strided grid: points (F,N,H,W,3) in the camera frame and depth; for the scored
+    (first) frame normals and the usable mask (valid, static, no depth edge); each frame's moving foreground;
+    intrinsics of the grid."""
 
-    pts: torch.Tensor
-    nrm: torch.Tensor
-    ok: torch.Tensor
+    all_pts: torch.Tensor  # (F,N,H,W,3)
+    nrm: torch.Tensor  # (N,H,W,3)
+    ok: torch.Tensor  # (N,H,W)
     K: torch.Tensor  # (N,3,3)
-    depth: torch.Tensor  # (N,H,W)
-    dyn_pts: torch.Tensor | None = None  # (F,N,H,W,3) points of every frame
-    dyn: torch.Tensor | None = None  # (F,N,H,W) each frame's foreground (nearer than that pixel's farthest reading), no depth edge
-    depths: torch.Tensor | None = None  # (F,N,H,W)
+    depths: torch.Tensor  # (F,N,H,W)
+    dyn: torch.Tensor  # (F,N,H,W) each frame's foreground (nearer than that pixel's farthest reading), no depth edge
+
+    @property
+    def pts(self) -> torch.Tensor:  # (N,H,W,3), the scored frame
+        return self.all_pts[0]
+
+    @property
+    def depth(self) -> torch.Tensor:  # (N,H,W)
+        return self.depths[0]
 
 
 @dataclass
@@ -103,7 +110,7 @@ def prepare(depths: list[list[np.ndarray]], K: np.ndarray, width: int = 160, edg
     # Foreground of each frame: nearer than the farthest reading of that pixel over the frames (the person, not
     # the wall it uncovers elsewhere: a wall agrees under a slide along itself and would dilute the evidence).
     dyn = (D > 0) & (D < far - moving * far) & smooth & ~border[None]
-    return Views(P, n, ok, Kt, d, PF, dyn, D)
+    return Views(PF, n, ok, Kt, D, dyn)
 
 
 def _project(K: torch.Tensor, p: torch.Tensor, H: int, W: int):
@@ -123,15 +130,13 @@ def _tolerance(z: torch.Tensor, dj: torch.Tensor, cfg: CalibConfig) -> torch.Ten
 
 def _dyn_pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig) -> tuple[int, int]:
     """(landed, front) of k's moving points of every frame moved into j, against j's depth of the same frame."""
-    if V.dyn is None:
-        return 0, 0
     F, N, H, W = V.dyn.shape
     land = front = 0
     for f in range(F):
         m = V.dyn[f, k]
         if not bool(m.any()):
             continue
-        p = V.dyn_pts[f, k][m] @ T_jk[:3, :3].T + T_jk[:3, 3]
+        p = V.all_pts[f, k][m] @ T_jk[:3, :3].T + T_jk[:3, 3]
         u, v, z, _ = _project(V.K[j], p, H, W)
         dj = V.depths[f, j][v, u]
         on = dj > 0
