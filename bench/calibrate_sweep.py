@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/calibrate_sweep.py --out /tmp/calib-sweep [--seeds 0:30] [--family textured,plain-people]
         [--jobs 1] [--frames 10] [--fps 10] [--timeout 600] [--calib-config FILE] [--keep-rigs] [--retry-errors]
+        [--rigs DIR]   (rendered rigs shared between sweeps of different code versions)
 
 Per (family, seed): `spark synth --scene random --seed S --cams 8` at 640x480, Kinect v1 noise, *no extrinsics in
 rig.yaml* (--no-rig-poses: calibrate starts from nothing), then `spark calibrate` in a subprocess (a crash or a
@@ -111,20 +112,30 @@ def classify(ex: dict, gt: np.ndarray, ids: list[str]) -> dict:
 def run_seed(family: str, seed: int, args) -> dict:
     """One row; never raises (an exception becomes the row's error)."""
     row = {"family": family, "seed": seed, "error": None}
-    rig = Path(args.out) / "rigs" / f"{family}-seed{seed}"
+    shared = args.rigs is not None
+    rig = (args.rigs if shared else Path(args.out) / "rigs") / f"{family}-seed{seed}"
     try:
         if not (rig / "rig.yaml").is_file():
-            cmd = ["synth", str(rig), "--scene", "random", "--seed", str(seed), "--cams", str(args.cams), "--frames", str(args.frames),
+            # rendered under a temporary name and renamed: a sweep beside this one never reads a half-rendered rig
+            tmp = rig.with_name(f".{rig.name}.{os.getpid()}")
+            rig.parent.mkdir(parents=True, exist_ok=True)
+            cmd = ["synth", str(tmp), "--scene", "random", "--seed", str(seed), "--cams", str(args.cams), "--frames", str(args.frames),
                    "--fps", str(args.fps), "--width", "640", "--height", "480", "--noise", "kinect", "--no-rig-poses", "--overwrite",
                    *FAMILIES[family]]
             p, row["synth_s"] = _spark(cmd, args.timeout)
             if p is None or p.returncode != 0:
                 row["error"] = "synth: " + ("timeout" if p is None else _last_line(p))
+                shutil.rmtree(tmp, ignore_errors=True)
                 return row
+            try:
+                tmp.rename(rig)
+            except OSError:  # another sweep rendered the same seed first: the two renders are identical
+                shutil.rmtree(tmp, ignore_errors=True)
         scene = json.loads((rig / "gt" / "scene.json").read_text())
         row["scene"] = {k: scene[k] for k in ("shape", "layout", "texture", "symmetric")} | {
             "room_m": scene["room_m"], "people": len(scene["people"]), "furniture": len(scene["furniture"])}
-        out = rig / "calib" / "extrinsics.json"
+        out = (Path(args.out) / "calib" / f"{family}-seed{seed}.json") if shared else rig / "calib" / "extrinsics.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
         if out.exists():
             out.unlink()
         cmd = ["calibrate", str(rig), "--out", str(out), "--no-progress"] + (["--config", str(args.calib_config)] if args.calib_config else [])
@@ -150,7 +161,7 @@ def run_seed(family: str, seed: int, args) -> dict:
     except Exception as e:  # a bug in one seed must not lose the sweep
         row["error"] = f"{type(e).__name__}: {e}"
     finally:
-        if not args.keep_rigs and row.get("error") is None and rig.exists():
+        if not (args.keep_rigs or shared) and row.get("error") is None and rig.exists():
             shutil.rmtree(rig, ignore_errors=True)
     return row
 
@@ -248,6 +259,8 @@ def main() -> None:
     ap.add_argument("--fps", type=float, default=10.0, help="frame rate: walkers move 5-10 cm per frame at 10 [10]")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per synth or calibrate call [600]")
     ap.add_argument("--calib-config", type=Path, default=None, help="config YAML passed to spark calibrate --config")
+    ap.add_argument("--rigs", type=Path, default=None,
+                    help="render rigs into (and reuse them from) this folder, shared between sweeps; calibrate writes under OUT/calib")
     ap.add_argument("--keep-rigs", action="store_true", help="keep the rendered rigs (~60 MB each) under OUT/rigs")
     ap.add_argument("--retry-errors", action="store_true", help="redo cached rows that hold an error")
     args = ap.parse_args()
