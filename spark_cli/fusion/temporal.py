@@ -40,33 +40,52 @@ V_MAX = 1.0  # m^2: aged variance stops growing here (finite: inf / inf would be
 THREADS = 1  # CPU threads of the stage: a few memory-bound passes; on a contested core more threads stall (fuseflow.auto_threads)
 
 
-def block_mean(x: torch.Tensor, w: torch.Tensor, b: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean of x over the pixels with weight w of each b x b block of (N,H,W) maps (H, W multiples of b), and
-    their count, both back at full resolution. Blocks, not sliding windows: two passes instead of (2b)^2 taps."""
-    N, H, W = x.shape
-    s = torch.stack([x * w, w]).view(2, N, H // b, b, W // b, b).sum((3, 5))
-    mean = s[0] / s[1].clamp(min=1.0)
-    up = lambda y: y[:, :, None, :, None].expand(N, H // b, b, W // b, b).reshape(N, H, W)  # noqa: E731
-    return up(mean), up(s[1])
+def _innovation(m, v, z, r, valid, cfg: TemporalConfig):
+    """z - m, the innovation u in its own sigmas (N(0,1) on a static pixel), and the pixels consistent with m."""
+    d = z - m
+    u = d * torch.rsqrt(r + v + 1e-12)
+    return d, u, valid & (v > 0) & (u.abs() <= cfg.k_sigma)
 
 
-def update(m: torch.Tensor, v: torch.Tensor, z: torch.Tensor, cfg: TemporalConfig, fc: FuseConfig):
-    """One frame of one estimator on (N,H,W) tensors: (new m, new v, filtered depth). v = 0: no state."""
+def still_blocks(m0, v0, m1, v1, z, cfg: TemporalConfig, fc: FuseConfig) -> torch.Tensor:
+    """The slow-motion test of both estimators on one camera's (H, W) maps (H, W multiples of motion_block):
+    (2, H/b, W/b) bool, True where a block's consistent pixels do not move together.
+
+    Motion too slow for one pixel to show (a ramp of < 1 sigma per frame: a surface sliding sideways, a slow
+    approach) moves the innovations of a whole patch the same way; on a static patch the mean of n of them
+    scatters by 1/sqrt(n). A block whose mean exceeds k_motion / sqrt(n), i.e. |sum| > k_motion sqrt(n), is reset.
+    Summed over the block's rows first, then its columns: compiled, the first sum is one vectorised pass that
+    reads each map once (a 4 x 4 reduction or a pooling window is not), and nothing full-size is stored."""
+    H, W = z.shape
+    b = cfg.motion_block
     valid = z > 0
     r = sigma_z(z, fc) ** 2
-    d = z - m
-    u = d * torch.rsqrt(r + v + 1e-12)  # the innovation in its own sigmas: N(0,1) on a static pixel
-    ok = valid & (v > 0) & (u.abs() <= cfg.k_sigma)
-    # Motion too slow for one pixel to show (a ramp of < 1 sigma per frame: a surface sliding sideways, a slow
-    # approach) moves the innovations of a whole patch the same way; on a static patch their mean over n pixels
-    # scatters by 1/sqrt(n). A patch (motion_block^2 pixels) whose mean innovation exceeds k_motion / sqrt(n) is
-    # reset. (H, W: multiples of motion_block, TemporalStage pads.)
-    um, n = block_mean(u, ok.to(u.dtype), cfg.motion_block)
-    ok = ok & (um.abs() * torch.sqrt(n) <= cfg.k_motion)
-    g = torch.clamp(v / (v + r).clamp(min=1e-12), min=1.0 / cfg.max_history)
-    m2 = torch.where(ok, m + g * d, torch.where(valid, z, m))
-    v2 = torch.where(ok, (1 - g) ** 2 * v + g * g * r, torch.where(valid, r, torch.clamp(v * AGE, max=V_MAX)))
-    return m2, v2, torch.where(valid, m2, 0.0)
+    out = []
+    for m, v in ((m0, v0), (m1, v1)):
+        _, u, ok = _innovation(m, v, z, r, valid, cfg)
+        w = ok.to(u.dtype)
+        s = (u * w).view(H // b, b, W).sum(1).view(H // b, W // b, b).sum(2)
+        n = w.view(H // b, b, W).sum(1).view(H // b, W // b, b).sum(2)
+        out.append(s.abs() <= cfg.k_motion * torch.sqrt(n))
+    return torch.stack(out)
+
+
+def update_pair(m0, v0, m1, v1, z, still, cfg: TemporalConfig, fc: FuseConfig) -> torch.Tensor:
+    """One frame of both estimators on one camera's (H, W) maps, in place; returns the first one's filtered depth.
+    still: (2, H/b, W) bool, still_blocks repeated over each block's columns (so the compiled loop reads it
+    vectorised along a row; a per-pixel block index is a gather). v = 0: no state."""
+    H, W = z.shape
+    b = cfg.motion_block
+    valid = z > 0
+    r = sigma_z(z, fc) ** 2
+    for e, (m, v) in enumerate(((m0, v0), (m1, v1))):
+        d, _, ok = _innovation(m, v, z, r, valid, cfg)
+        ok = ok & still[e][:, None, :].expand(H // b, b, W).reshape(H, W)
+        g = torch.clamp(v / (v + r).clamp(min=1e-12), min=1.0 / cfg.max_history)
+        v2 = torch.where(ok, (1 - g) ** 2 * v + g * g * r, torch.where(valid, r, torch.clamp(v * AGE, max=V_MAX)))
+        torch.where(ok, m + g * d, torch.where(valid, z, m), out=m)
+        v.copy_(v2)
+    return torch.where(valid, m0, 0.0)
 
 
 class TemporalStage:
@@ -79,8 +98,8 @@ class TemporalStage:
         self.device = resolve_device(device)
         # Compiled with fusion (fuse.compile): one fused loop, ~8x the eager ops on the CPU (docs/fusion.md).
         self.compiled = compiled
-        self._update = compiled_kernel(update) if compiled else update
-        self.state: list | None = None  # per estimator [m, v], each (N, H, W): all cameras, zero-padded to the largest
+        self._still, self._pair = (compiled_kernel(still_blocks), compiled_kernel(update_pair)) if compiled else (None, None)
+        self.state: list | None = None
         self.shapes: list | None = None
         self.last: int | None = None  # position of the last step
         self.seconds = 0.0  # time spent in step (the stage's share of the run)
@@ -124,44 +143,49 @@ class TemporalStage:
 
     def _step(self, p: int, depth: list[np.ndarray], reset: list[int]) -> list[np.ndarray]:
         shapes = [tuple(d.shape) for d in depth]
-        b = self.cfg.motion_block
-        H, W = -(-max(s[0] for s in shapes) // b) * b, -(-max(s[1] for s in shapes) // b) * b
-        if all(s == (H, W) for s in shapes):
-            z = torch.from_numpy(np.stack(depth).astype(np.float32, copy=False)).to(self.device)
-        else:  # cameras of different sizes: zero-padded (no reading, no state) to the largest, in whole blocks
-            z = torch.zeros((len(depth), H, W), dtype=torch.float32, device=self.device)
-            for k, d in enumerate(depth):  # per camera, not per pixel
-                z[k, : d.shape[0], : d.shape[1]] = torch.from_numpy(np.asarray(d, dtype=np.float32)).to(self.device)
         if self.state is None or shapes != self.shapes:
-            self.state = [self._empty(z), self._empty(z)]
+            self.state = [None] * len(shapes)  # per camera [m0, v0, m1, v1], (H, W) each, padded to whole blocks
             self.shapes = shapes
         h = self.cfg.restart
-        if p % h == 0:  # this estimator restarts: it becomes the young one
-            self.state[(p // h) % 2] = self._empty(z)
-        for e in range(2):
-            for k in reset:
-                self.state[e][1][k] = 0.0  # v = 0: no state
-        use = 0 if p < h else (p // h - 1) % 2  # the older estimator
-        out = None
-        for e in range(2):
-            m, v, f = self._run(*self.state[e], z)
-            self.state[e] = [m, v]
-            if e == use:
-                out = f.cpu().numpy()
-        return [out[k, : s[0], : s[1]] for k, s in enumerate(shapes)]
+        young = (p // h) % 2
+        use = 0 if p < h else 1 - young  # the older estimator
+        out = []
+        for k, d in enumerate(depth):  # per camera (not per pixel): no stacked copy of the frame, any mix of sizes
+            z = self._padded(d)
+            if self.state[k] is None:
+                self.state[k] = [torch.zeros_like(z) for _ in range(4)]
+            st = self.state[k]
+            if p % h == 0:  # this estimator restarts: it becomes the young one
+                st[2 * young].zero_(), st[2 * young + 1].zero_()
+            if k in reset:
+                st[1].zero_(), st[3].zero_()  # v = 0: no state
+            pair = st[2 * use : 2 * use + 2] + st[2 - 2 * use : 4 - 2 * use]  # the used estimator first
+            f = self._run(pair, z)
+            out.append(f.cpu().numpy()[: d.shape[0], : d.shape[1]])
+        return out
 
-    def _run(self, m, v, z):
-        if not self.compiled:
-            return update(m, v, z, self.cfg, self.fc)
-        try:
-            return self._update(m, v, z, self.cfg, self.fc)
-        except Exception as e:  # noqa: BLE001 - torch.compile raises backend-specific errors; as FuseFlow: run eager
-            warnings.warn(f"temporal stage: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); running eager")
-            self.compiled = False
-            return update(m, v, z, self.cfg, self.fc)
+    def _padded(self, d: np.ndarray) -> torch.Tensor:
+        """One camera's depth as a float32 tensor on the stage's device, zero-padded (no reading, no state) to
+        whole motion blocks; no copy on the CPU when it is float32 and whole blocks already."""
+        b = self.cfg.motion_block
+        a = np.ascontiguousarray(d, dtype=np.float32)
+        z = torch.from_numpy(a if a.flags.writeable else a.copy()).to(self.device)
+        H, W = -(-z.shape[0] // b) * b, -(-z.shape[1] // b) * b
+        return z if (H, W) == tuple(z.shape) else torch.nn.functional.pad(z, (0, W - z.shape[1], 0, H - z.shape[0]))
 
-    def _empty(self, z: torch.Tensor) -> list[torch.Tensor]:
-        return [torch.zeros_like(z), torch.zeros_like(z)]
+    def _run(self, pair: list[torch.Tensor], z: torch.Tensor) -> torch.Tensor:
+        """Both estimators' update of one camera (in place), through the compiled kernels when compiled; the
+        filtered depth of the first."""
+        b = self.cfg.motion_block
+        if self.compiled:
+            try:
+                still = self._still(*pair, z, self.cfg, self.fc).repeat_interleave(b, dim=2)
+                return self._pair(*pair, z, still, self.cfg, self.fc)
+            except Exception as e:  # noqa: BLE001 - torch.compile raises backend-specific errors; as FuseFlow: run eager
+                warnings.warn(f"temporal stage: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); running eager")
+                self.compiled = False
+        still = still_blocks(*pair, z, self.cfg, self.fc).repeat_interleave(b, dim=2)
+        return update_pair(*pair, z, still, self.cfg, self.fc)
 
 
 def pose_jumped(a: np.ndarray, b: np.ndarray, cfg: TemporalConfig) -> list[int]:
