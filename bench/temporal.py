@@ -2,6 +2,7 @@
 
     PYTHONPATH=. .venv/bin/python bench/temporal.py                                   # 8 cams VGA, seeds 11,12,13 (reporting)
     PYTHONPATH=. .venv/bin/python bench/temporal.py --size 320x240 --frames 12 --seeds 1   # while developing
+    PYTHONPATH=. .venv/bin/python bench/temporal.py --timing-only --compile --baseline /tmp/temporal_main.py  # speed only, vs main
 
 Rigs: `spark synth --scene dynamic` (a walking person, a swinging arm, a sliding box; Kinect v1 noise) per seed,
 with camera 3 bumped at --bump-frame (2 deg, 5 cm). Every method fuses with the exact per-frame poses, given as
@@ -14,8 +15,9 @@ online calibration reports; the stage resets that camera). Scored by `spark eval
 * static accuracy: the median distance of the other points to the gt surface;
 * frames to recover after the bump: the first k such that from bump + k on every frame's outlier rate (> 2 cm
   from gt) is at most stateless SPARK's + 0.1 % and its static accuracy at most stateless's;
-* stage time: TemporalStage.step against FuseFlow.fuse_frame on the same frames, one thread, median per frame
-  (eager, and with --compile both compiled, as `spark fuse` runs long sequences).
+* stage time: TemporalStage.step against FuseFlow.fuse_frame on the same frames, one thread, thread CPU time,
+  median per frame (eager, and with --compile both compiled, as `spark fuse` runs long sequences); --baseline
+  FILE times another version of fusion/temporal.py alongside (`git show main:spark_cli/fusion/temporal.py`).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from spark_cli.fusion.temporal import TemporalStage  # noqa: E402
 from spark_cli.io.extrinsics import Extrinsics, save_extrinsics  # noqa: E402
 from spark_cli.metrics.evaluate import evaluate  # noqa: E402
 from spark_cli.rig.groundtruth import GroundTruth  # noqa: E402
-from spark_cli.rig.reader import RigReader  # noqa: E402
+from spark_cli.rig.reader import Frame, RigReader  # noqa: E402
 
 BUMP_CAM = 3
 METHODS = ("spark", "spark-stateless", "raw")
@@ -79,8 +81,22 @@ def recovery(spark: dict, plain: dict, bump: int) -> int | None:
     return None
 
 
-def stage_time(rig: Path, frames: int, compiled: bool) -> dict:
-    """Median seconds per frame of the temporal stage and of fusion, one thread, on the rig's first frames."""
+def load_baseline(path: str):
+    """TemporalStage of another version of spark_cli/fusion/temporal.py (e.g. `git show main:...` into a file),
+    timed side by side with this one."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("temporal_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.TemporalStage
+
+
+def stage_time(rig: Path, frames: int, compiled: bool, baseline: str | None = None) -> dict:
+    """Median thread CPU seconds per frame of the temporal stage and of fusion (fed the stage's output), one
+    thread, interleaved frame by frame (the machine is shared: thread time, not wall time, and both under the same
+    load); with `baseline`, that version's stage too, on the same frames. Positions start at temporal.restart, so
+    both estimators run as in the steady state."""
     torch.set_num_threads(1)
     cfg = SparkConfig()
     cfg.fuse.compile = "on" if compiled else "off"
@@ -88,21 +104,28 @@ def stage_time(rig: Path, frames: int, compiled: bool) -> dict:
     reader = RigReader(rig)
     poses = np.stack([c.T_world_cam for c in reader.cameras])
     ff = FuseFlow(cfg.fuse, reader.cameras, "cpu")
-    st = TemporalStage(cfg.temporal, cfg.fuse, "cpu", compiled=compiled)
-    ts, tf = [], []
+    stages = {"stage": TemporalStage(cfg.temporal, cfg.fuse, "cpu", compiled=compiled)}
+    if baseline:
+        stages["baseline"] = load_baseline(baseline)(cfg.temporal, cfg.fuse, "cpu", compiled=compiled)
+    times: dict[str, list] = {k: [] for k in (*stages, "fusion")}
+    h = cfg.temporal.restart
     for p in range(min(frames, len(reader))):
         f = reader[p]
-        t0 = time.perf_counter()
-        d = st.step(p, f.depth)
-        t1 = time.perf_counter()
-        ff.fuse_frame(f, poses)
-        t2 = time.perf_counter()
-        if p >= 2:  # the first frames compile / allocate
-            ts.append(t1 - t0)
-            tf.append(t2 - t1)
-    del d
-    s, fu = statistics.median(ts), statistics.median(tf)
-    return {"compiled": compiled, "stage_ms": 1000 * s, "fusion_ms": 1000 * fu, "share": s / fu}
+        out = {}
+        for k, st in stages.items() if p % 2 else reversed(stages.items()):  # alternate the order
+            t0 = time.thread_time()
+            out[k] = st.step(h + p, f.depth)
+            times[k].append(time.thread_time() - t0)
+        if "baseline" in out and not all(np.array_equal(a, b) for a, b in zip(out["stage"], out["baseline"])):
+            print(f"note: frame {p}: the baseline's output differs from this version's")
+        t0 = time.thread_time()
+        ff.fuse_frame(Frame(f.index, f.timestamp, f.cameras, f.color, out["stage"], f.camera_times), poses)
+        times["fusion"].append(time.thread_time() - t0)
+    med = {k: statistics.median(v[2:]) for k, v in times.items()}  # the first frames compile / allocate
+    res = {"compiled": compiled, "frames": len(times["fusion"]) - 2, "fusion_ms": 1000 * med["fusion"]}
+    for k in stages:
+        res[f"{k}_ms"], res["share" if k == "stage" else f"{k}_share"] = 1000 * med[k], med[k] / med["fusion"]
+    return res
 
 
 def main() -> None:
@@ -115,11 +138,13 @@ def main() -> None:
     ap.add_argument("--bump-frame", type=int, default=10)
     ap.add_argument("--timing-frames", type=int, default=8)
     ap.add_argument("--compile", action="store_true", help="also time the stage and fusion compiled")
+    ap.add_argument("--baseline", help="another version's spark_cli/fusion/temporal.py, timed side by side")
+    ap.add_argument("--timing-only", action="store_true", help="skip the quality runs")
     a = ap.parse_args()
     root = Path(a.root)
     root.mkdir(parents=True, exist_ok=True)
     rows = []
-    for seed in (int(s) for s in a.seeds.split(",")):
+    for seed in () if a.timing_only else (int(s) for s in a.seeds.split(",")):
         rig = rig_for(root, seed, a)
         cfg = SparkConfig()
         cfg.eval.warmup = 1
@@ -132,9 +157,8 @@ def main() -> None:
         row["recover_frames"] = recovery(m["spark"]["per_frame"], m["spark-stateless"]["per_frame"], a.bump_frame) if a.bump_frame else None
         rows.append(row)
         print(json.dumps(row), flush=True)
-    timing = [stage_time(rig_for(root, int(a.seeds.split(",")[0]), a), a.timing_frames, False)]
-    if a.compile:
-        timing.append(stage_time(rig_for(root, int(a.seeds.split(",")[0]), a), a.timing_frames, True))
+    rig = rig_for(root, int(a.seeds.split(",")[0]), a)
+    timing = [stage_time(rig, a.timing_frames, c, a.baseline) for c in ((False, True) if a.compile else (False,))]
     res = {"args": vars(a), "rows": rows, "timing": timing}
     (root / "results.json").write_text(json.dumps(res, indent=1))
     print_table(res)
@@ -150,7 +174,9 @@ def print_table(res: dict) -> None:
         print(f"| {r['seed']} | {e[0]:.2f} / {e[1]:.2f} / {e[2]:.2f} | {e[2] / e[0]:.3f} | {e[2] / e[1]:.3f} | {lag[0]:.3f} / {lag[1]:.3f} | {lag[1] / lag[0]:.3f} | "
               f"{acc[0]:.2f} / {acc[1]:.2f} / {acc[2]:.2f} | {r['recover_frames']} |")
     for t in res["timing"]:
-        print(f"stage {'compiled' if t['compiled'] else 'eager'}: {t['stage_ms']:.1f} ms per frame vs fusion {t['fusion_ms']:.1f} ms: {100 * t['share']:.1f} %")
+        base = f"; baseline {t['baseline_ms']:.1f} ms: {100 * t['baseline_share']:.1f} %" if "baseline_ms" in t else ""
+        print(f"{'compiled' if t['compiled'] else 'eager'}, thread CPU, median of {t['frames']} frames: stage {t['stage_ms']:.1f} ms per frame vs fusion {t['fusion_ms']:.1f} ms: "
+              f"{100 * t['share']:.1f} %{base}")
 
 
 if __name__ == "__main__":

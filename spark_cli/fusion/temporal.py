@@ -40,29 +40,34 @@ V_MAX = 1.0  # m^2: aged variance stops growing here (finite: inf / inf would be
 THREADS = 1  # CPU threads of the stage: a few memory-bound passes; on a contested core more threads stall (fuseflow.auto_threads)
 
 
-def _innovation(m, v, z, r, valid, cfg: TemporalConfig):
-    """z - m, the innovation u in its own sigmas (N(0,1) on a static pixel), and the pixels consistent with m."""
-    d = z - m
-    u = d * torch.rsqrt(r + v + 1e-12)
-    return d, u, valid & (v > 0) & (u.abs() <= cfg.k_sigma)
+def _terms(m0, v0, m1, v1, z, cfg: TemporalConfig, fc: FuseConfig):
+    """What the block test and the update share: the readings' mask and variance r = sigma_z(z)^2, and per
+    estimator z - m, its variance r + v and the pixels consistent with the estimate, |z - m| <= k_sigma sqrt(r + v)
+    (tested squared: no root where none is needed)."""
+    valid = z > 0
+    r = sigma_z(z, fc) ** 2
+    per = []
+    for m, v in ((m0, v0), (m1, v1)):
+        d = z - m
+        s2 = r + v + 1e-12
+        per.append((d, s2, valid & (v > 0) & (d * d <= cfg.k_sigma**2 * s2)))
+    return valid, r, per
 
 
-def still_blocks(m0, v0, m1, v1, z, cfg: TemporalConfig, fc: FuseConfig) -> torch.Tensor:
-    """The slow-motion test of both estimators on one camera's (H, W) maps (H, W multiples of motion_block):
-    (2, H/b, W/b) bool, True where a block's consistent pixels do not move together.
+def _block_test(terms, cfg: TemporalConfig) -> torch.Tensor:
+    """(2, H/b, W/b) bool: True where a block's consistent pixels do not move together.
 
     Motion too slow for one pixel to show (a ramp of < 1 sigma per frame: a surface sliding sideways, a slow
     approach) moves the innovations of a whole patch the same way; on a static patch the mean of n of them
     scatters by 1/sqrt(n). A block whose mean exceeds k_motion / sqrt(n), i.e. |sum| > k_motion sqrt(n), is reset.
     Summed over the block's rows first, then its columns: compiled, the first sum is one vectorised pass that
     reads each map once (a 4 x 4 reduction or a pooling window is not), and nothing full-size is stored."""
-    H, W = z.shape
+    valid, _, per = terms
+    H, W = valid.shape
     b = cfg.motion_block
-    valid = z > 0
-    r = sigma_z(z, fc) ** 2
     out = []
-    for m, v in ((m0, v0), (m1, v1)):
-        _, u, ok = _innovation(m, v, z, r, valid, cfg)
+    for d, s2, ok in per:
+        u = d * torch.rsqrt(s2)  # the innovation in its own sigmas: N(0,1) on a static pixel
         w = ok.to(u.dtype)
         s = (u * w).view(H // b, b, W).sum(1).view(H // b, W // b, b).sum(2)
         n = w.view(H // b, b, W).sum(1).view(H // b, W // b, b).sum(2)
@@ -70,22 +75,48 @@ def still_blocks(m0, v0, m1, v1, z, cfg: TemporalConfig, fc: FuseConfig) -> torc
     return torch.stack(out)
 
 
-def update_pair(m0, v0, m1, v1, z, still, cfg: TemporalConfig, fc: FuseConfig) -> torch.Tensor:
-    """One frame of both estimators on one camera's (H, W) maps, in place; returns the first one's filtered depth.
-    still: (2, H/b, W) bool, still_blocks repeated over each block's columns (so the compiled loop reads it
-    vectorised along a row; a per-pixel block index is a gather). v = 0: no state."""
+def _apply(m0, v0, m1, v1, z, terms, still, cfg: TemporalConfig) -> torch.Tensor:
+    """The update of both estimators, in place; the first one's filtered depth. still: the block test repeated
+    over each block's columns, (2, H/b, W) (by_columns: the compiled loop then reads it vectorised along a row;
+    a per-pixel block index is a gather)."""
+    valid, r, per = terms
     H, W = z.shape
     b = cfg.motion_block
-    valid = z > 0
-    r = sigma_z(z, fc) ** 2
-    for e, (m, v) in enumerate(((m0, v0), (m1, v1))):
-        d, _, ok = _innovation(m, v, z, r, valid, cfg)
+    for e, ((m, v), (d, _, ok)) in enumerate(zip(((m0, v0), (m1, v1)), per)):
         ok = ok & still[e][:, None, :].expand(H // b, b, W).reshape(H, W)
         g = torch.clamp(v / (v + r).clamp(min=1e-12), min=1.0 / cfg.max_history)
         v2 = torch.where(ok, (1 - g) ** 2 * v + g * g * r, torch.where(valid, r, torch.clamp(v * AGE, max=V_MAX)))
         torch.where(ok, m + g * d, torch.where(valid, z, m), out=m)
         v.copy_(v2)
     return torch.where(valid, m0, 0.0)
+
+
+_INT_OF_BYTES = {1: torch.uint8, 2: torch.int16, 4: torch.int32, 8: torch.int64}
+
+
+def by_columns(still: torch.Tensor, b: int) -> torch.Tensor:
+    """(..., W/b) bool -> (..., W), each entry repeated b times. For b of 1, 2, 4 or 8 bytes: the 0/1 times
+    0x0101.. as a b-byte integer, seen as bytes (4x faster than repeat_interleave: 1 ms a frame at 8 x VGA)."""
+    if b not in _INT_OF_BYTES:
+        return still.repeat_interleave(b, dim=-1)
+    return (still.to(_INT_OF_BYTES[b]) * int.from_bytes(b"\x01" * b, "little")).view(torch.uint8).view(torch.bool)
+
+
+# One frame of both estimators on one camera's (H, W) maps (H, W multiples of motion_block; v = 0: no state),
+# updated in place, returning the first one's filtered depth. Compiled, as two kernels: still_blocks (one pass:
+# the block sums) and update_pair (one pass: the update, recomputing the shared terms, cheaper than storing
+# them); eager, as step_pair (the shared terms once).
+def still_blocks(m0, v0, m1, v1, z, cfg: TemporalConfig, fc: FuseConfig) -> torch.Tensor:
+    return _block_test(_terms(m0, v0, m1, v1, z, cfg, fc), cfg)
+
+
+def update_pair(m0, v0, m1, v1, z, still, cfg: TemporalConfig, fc: FuseConfig) -> torch.Tensor:
+    return _apply(m0, v0, m1, v1, z, _terms(m0, v0, m1, v1, z, cfg, fc), still, cfg)
+
+
+def step_pair(m0, v0, m1, v1, z, cfg: TemporalConfig, fc: FuseConfig) -> torch.Tensor:
+    t = _terms(m0, v0, m1, v1, z, cfg, fc)
+    return _apply(m0, v0, m1, v1, z, t, by_columns(_block_test(t, cfg), cfg.motion_block), cfg)
 
 
 class TemporalStage:
@@ -179,13 +210,12 @@ class TemporalStage:
         b = self.cfg.motion_block
         if self.compiled:
             try:
-                still = self._still(*pair, z, self.cfg, self.fc).repeat_interleave(b, dim=2)
+                still = by_columns(self._still(*pair, z, self.cfg, self.fc), b)
                 return self._pair(*pair, z, still, self.cfg, self.fc)
             except Exception as e:  # noqa: BLE001 - torch.compile raises backend-specific errors; as FuseFlow: run eager
                 warnings.warn(f"temporal stage: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); running eager")
                 self.compiled = False
-        still = still_blocks(*pair, z, self.cfg, self.fc).repeat_interleave(b, dim=2)
-        return update_pair(*pair, z, still, self.cfg, self.fc)
+        return step_pair(*pair, z, self.cfg, self.fc)
 
 
 def pose_jumped(a: np.ndarray, b: np.ndarray, cfg: TemporalConfig) -> list[int]:
