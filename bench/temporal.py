@@ -160,7 +160,7 @@ def main() -> None:
     rig = rig_for(root, int(a.seeds.split(",")[0]), a)
     timing = [stage_time(rig, a.timing_frames, c, a.baseline) for c in ((False, True) if a.compile else (False,))]
     res = {"args": vars(a), "rows": rows, "timing": timing}
-    (root / "results.json").write_text(json.dumps(res, indent=1))
+    (root / ("timing.json" if a.timing_only else "results.json")).write_text(json.dumps(res, indent=1))
     print_table(res)
 
 

@@ -70,6 +70,91 @@ def test_estimator_hand_derived():
         st.step(6, [z])
 
 
+def reference_stage(frames, cfg, resets):
+    """The stage as docs/fusion.md states it, one estimator at a time, float64, per camera: a 4 x 4 block's mean
+    innovation over its consistent pixels n, reset beyond k_motion / sqrt(n); two estimators emptied in turn
+    every `restart` positions, the older one's output."""
+    tc, fc = cfg.temporal, cfg.fuse
+    b, h = tc.motion_block, tc.restart
+    out, state = [], None
+    for p, (zs, reset) in enumerate(zip(frames, resets)):
+        if state is None:
+            state = [[[np.zeros_like(z, np.float64) for _ in range(2)] for z in zs] for _ in range(2)]
+        if p % h == 0:
+            state[(p // h) % 2] = [[np.zeros_like(z, np.float64) for _ in range(2)] for z in zs]
+        use = 0 if p < h else (p // h - 1) % 2
+        res = []
+        for k, z0 in enumerate(zs):
+            H, W = -(-z0.shape[0] // b) * b, -(-z0.shape[1] // b) * b
+            z = np.zeros((H, W))
+            z[: z0.shape[0], : z0.shape[1]] = z0
+            for e in range(2):
+                m, v = state[e][k]
+                if m.shape != z.shape:
+                    m, v = np.zeros_like(z), np.zeros_like(z)
+                if k in reset:
+                    v = np.zeros_like(v)
+                valid = z > 0
+                r = (fc.noise_a + fc.noise_b * (z - fc.noise_z0) ** 2) ** 2
+                u = (z - m) / np.sqrt(r + v + 1e-12)
+                ok = valid & (v > 0) & (np.abs(u) <= tc.k_sigma)
+                blocks = lambda x: x.reshape(H // b, b, W // b, b).sum((1, 3))  # noqa: E731
+                s, n = blocks(u * ok), blocks(ok.astype(np.float64))
+                still = np.abs(s) / np.maximum(n, 1) * np.sqrt(n) <= tc.k_motion
+                ok &= np.kron(still, np.ones((b, b), bool))
+                g = np.maximum(v / (v + r), 1 / tc.max_history)
+                m2 = np.where(ok, m + g * (z - m), np.where(valid, z, m))
+                v2 = np.where(ok, (1 - g) ** 2 * v + g * g * r, np.where(valid, r, np.minimum(v * 1.25, 1.0)))
+                state[e][k] = [m2, v2]
+                if e == use:
+                    res.append(np.where(valid, m2, 0.0)[: z0.shape[0], : z0.shape[1]])
+        out.append(res)
+    return out
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_both_estimators_in_one_pass_are_the_reference(seed):
+    """TemporalStage runs both estimators of all cameras in two passes (block sums, then the update in place);
+    its output is the one-estimator-at-a-time reference's over 40 frames (two restarts), cameras of two sizes (one
+    not in whole blocks), holes, a patch that drifts slowly (the block test), jumps and a camera reset."""
+    cfg = SparkConfig()
+    cfg.temporal.restart = 16
+    rng = np.random.default_rng(seed)
+    shapes = [(24, 32), (18, 30)]
+    base = [2.0 + 0.3 * rng.random(s) for s in shapes]
+    frames, resets = [], []
+    for t in range(40):
+        zs = []
+        for k, s in enumerate(shapes):
+            sig = cfg.fuse.noise_a + cfg.fuse.noise_b * (base[k] - cfg.fuse.noise_z0) ** 2
+            z = base[k] + sig * rng.standard_normal(s)
+            z[4:12, 8:16] += 0.4 * sig[4:12, 8:16] * t  # slow drift: < 1 sigma a frame, seen by whole blocks
+            z[rng.random(s) < 0.05] = 0.0  # holes
+            jump = rng.random(s) < 0.02
+            z[jump] += 0.3
+            zs.append(z.astype(np.float32))
+        frames.append(zs)
+        resets.append({1} if t == 25 else set())
+    ref = reference_stage(frames, cfg, resets)
+    st = TemporalStage(cfg.temporal, cfg.fuse)
+    close = total = 0
+    for p, (zs, reset) in enumerate(zip(frames, resets)):
+        got = st.step(p, zs, sorted(reset))
+        for a, e in zip(got, ref[p]):
+            assert a.shape == e.shape and np.array_equal(a == 0, e == 0)
+            close += int((np.abs(a - e) <= 1e-5).sum())
+            total += a.size
+    assert close >= 0.999 * total, (close, total)  # float32 vs float64: a block exactly at the threshold may flip
+
+
+def test_by_columns_repeats_each_entry():
+    from spark_cli.fusion.temporal import by_columns
+
+    s = torch.from_numpy(np.random.default_rng(0).random((2, 3, 5)) > 0.5)
+    for b in (1, 2, 3, 4, 8):
+        assert torch.equal(by_columns(s, b), torch.from_numpy(np.repeat(s.numpy(), b, axis=-1))), b
+
+
 def test_reset_camera_returns_the_raw_reading():
     cfg = SparkConfig()
     cams = [camera("a"), camera("b")]
