@@ -17,8 +17,9 @@ Exact chunk boundaries. Two such estimators run side by side and are restarted (
 temporal.restart positions; a frame's output is the older one's, which has seen >= restart frames (its history
 cap makes older frames weigh < (1 - 1/max_history)^restart anyway). So the output at reader position p is a
 function of the frames at positions start_of(p) .. p only, and a run that starts there (a Ray chunk, --resume)
-reproduces an uninterrupted run bit for bit. The price: 2 x the per-pixel work, and a chunk decodes up to
-2 restart - 1 earlier depth maps to warm up (warm_positions).
+reproduces an uninterrupted run bit for bit. The price: 2 x the per-pixel arithmetic (the pair shares one
+pass over each camera's maps: still_blocks, update_pair), and a chunk decodes up to 2 restart - 1 earlier depth
+maps to warm up (warm_positions).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from spark_cli.fusion.fuseflow import compiled_kernel
 
 AGE = 1.25  # variance growth per frame without a reading: a pixel unseen for ~max_history frames takes the next one as new
 V_MAX = 1.0  # m^2: aged variance stops growing here (finite: inf / inf would be nan)
-THREADS = 1  # CPU threads of the stage: a few memory-bound passes; on a contested core more threads stall (fuseflow.auto_threads)
+THREADS = 1  # CPU threads of the stage: two short passes per camera; on a contested core more threads stall (fuseflow.auto_threads)
 
 
 def _terms(m0, v0, m1, v1, z, cfg: TemporalConfig, fc: FuseConfig):
@@ -127,7 +128,7 @@ class TemporalStage:
             raise ValueError("temporal.max_history and temporal.restart must be >= 1")
         self.cfg, self.fc = cfg, fuse_cfg
         self.device = resolve_device(device)
-        # Compiled with fusion (fuse.compile): one fused loop, ~8x the eager ops on the CPU (docs/fusion.md).
+        # Compiled with fusion (fuse.compile): two fused passes per camera, ~7x the eager ops on the CPU (docs/fusion.md).
         self.compiled = compiled
         self._still, self._pair = (compiled_kernel(still_blocks), compiled_kernel(update_pair)) if compiled else (None, None)
         self.state: list | None = None
