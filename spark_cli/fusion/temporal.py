@@ -128,7 +128,7 @@ class TemporalStage:
             raise ValueError("temporal.max_history and temporal.restart must be >= 1")
         self.cfg, self.fc = cfg, fuse_cfg
         self.device = resolve_device(device)
-        # Compiled with fusion (fuse.compile): two fused passes per camera, ~7x the eager ops on the CPU (docs/fusion.md).
+        # Compiled with fusion (fuse.compile): two fused passes per camera, ~6x the eager ops on the CPU (docs/fusion.md).
         self.compiled = compiled
         self._still, self._pair = (compiled_kernel(still_blocks), compiled_kernel(update_pair)) if compiled else (None, None)
         self.state: list | None = None
