@@ -165,8 +165,9 @@ def main() -> None:
 
 
 def print_table(res: dict) -> None:
-    print("\n| seed | E_temp raw / stateless / spark (mm²) | spark / raw | spark / stateless | moving: stateless / spark (mm) | ratio | static acc: raw / stateless / spark (mm) | recover (frames) |")
-    print("|---|---|---|---|---|---|---|---|")
+    if res["rows"]:
+        print("\n| seed | E_temp raw / stateless / spark (mm²) | spark / raw | spark / stateless | moving: stateless / spark (mm) | ratio | static acc: raw / stateless / spark (mm) | recover (frames) |")
+        print("|---|---|---|---|---|---|---|---|")
     for r in res["rows"]:
         e = [r[k]["e_temp_mm2"] for k in ("raw", "spark-stateless", "spark")]
         lag = [r[k]["lag_mm"] for k in ("spark-stateless", "spark")]
