@@ -239,6 +239,7 @@ class LiveConfig:
     prefetch: int = 2  # frames read and decoded ahead on the source thread
     rerun_every: int = 1  # --rerun / --viewer: log every k-th frame's cloud (poses, events and metrics of every frame)
     quiet_fuse: bool = True  # writing and decoding ahead wait while fusion runs on several threads (a preempted thread stalls the region)
+    overlap: bool = True  # GMAC's step and the filter of the next frame run on their own thread while fusion runs (each in frame order)
 
 
 @dataclass

@@ -38,7 +38,7 @@ from spark_cli.io.manifest import MANIFEST, FrameManifest, file_size
 from spark_cli.io.outputs import claim_output_dir
 from spark_cli.io.ply import cloud_parts, read_cloud, write_bytes
 from spark_cli.io.writer import AsyncWriter
-from spark_cli.live.threads import ThreadGovernor, cores
+from spark_cli.live.threads import ThreadGovernor, ahead, cores
 from spark_cli.rig.format import RIG_FILE, frame_name
 from spark_cli.rig.reader import Frame, RigReader
 
@@ -234,12 +234,21 @@ class FusePipeline:
         return cloud, dt
 
     def clouds(self, positions=None) -> Iterator[tuple[int, FusedCloud, float]]:
-        """(frame index, fused cloud, compute seconds) per frame, without writing anything."""
+        """(frame index, fused cloud, compute seconds) per frame, without writing anything. The temporal stage
+        runs on its own thread one frame ahead of fusion (in frame order: its state), overlapping it."""
         positions = list(range(len(self.reader))) if positions is None else list(positions)
-        for p, frame in zip(positions, self.reader.stream(positions, prefetch=max(1, self.cfg.reader.prefetch))):
-            t0 = time.perf_counter()
-            cloud, _ = self.fuse_one(self.denoise(p, frame))
-            yield frame.index, cloud, time.perf_counter() - t0  # compute: the temporal stage and fusion
+        self.fuser, self.temporal  # noqa: B018 - built here, not on the temporal stage's thread
+
+        def denoised():
+            for p, frame in zip(positions, self.reader.stream(positions, prefetch=max(1, self.cfg.reader.prefetch))):
+                t0 = time.perf_counter()
+                frame = self.denoise(p, frame)
+                yield frame, time.perf_counter() - t0
+
+        frames = ahead(denoised(), depth=1) if self.temporal is not None else denoised()
+        for frame, dt in frames:
+            cloud, dt_fuse = self.fuse_one(frame)
+            yield frame.index, cloud, dt + dt_fuse  # compute: the temporal stage and fusion
 
     def frame_path(self, t: int) -> Path:
         return self.out_dir / f"frame_{frame_name(t)}.{self.cfg.fuse.format}"

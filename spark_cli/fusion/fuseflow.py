@@ -35,7 +35,7 @@ from spark_cli.config import FuseConfig
 from spark_cli.errors import SparkError
 from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.confidence import border_distance, box_sums, estimate_from_sums, gate, margin, pad_depth, window_sums
-from spark_cli.fusion.device import resolve_device, synchronize, tune_malloc
+from spark_cli.fusion.device import release_gil_in_kernels, resolve_device, synchronize, tune_malloc
 from spark_cli.fusion.overlap import all_pairs, neighbor_pairs, overlap_matrix, pair_covisibility, pair_tiles, pair_transforms, seen_by
 from spark_cli.fusion.visibility import classify, pack_tolerance, pair_project, project_pixels, tile_index, tolerance, unpack_tolerance
 from spark_cli.rig.format import CameraSpec
@@ -333,6 +333,7 @@ def compiled_kernel(fn):
     if key not in _COMPILED:
         import torch._inductor.config as inductor_config
 
+        release_gil_in_kernels()  # our decode / temporal / writer threads run while a kernel does
         # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False

@@ -73,6 +73,8 @@ class LiveLoop:
         self.start_seconds = 0.0
         self.fused = 0  # frames fused so far
         self.quiet = QuietGate()
+        self.overlapped = False  # True: prepare() runs on its own thread, overlapping fuse() (session.py)
+        self._last_fused = 0.0
 
     def _start(self) -> None:
         t0 = time.perf_counter()
@@ -90,29 +92,37 @@ class LiveLoop:
             self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=auto_threads())
         self.started = True
 
-    def process_frame(self, arrival: Arrival) -> list[FrameResult]:
-        """Track and fuse one arrived frame; returns the results now complete (none while the tracker starts)."""
+    def prepare(self, arrival: Arrival) -> list["Prepared"]:
+        """Track one arrived frame (GMAC step, events) and filter it: the part that must run in frame order.
+        Returns the frames now ready to fuse (none while the tracker starts)."""
         self.pending.append(arrival)
         if not self.started:
             if len(self.pending) < self.tracker.needs:
                 return []
             self._start()
-        out = [self._one(a) for a in self.pending]
+        out = [self._prepare(a) for a in self.pending]
         self.pending = []
         return out
 
-    def finish(self) -> list[FrameResult]:
-        """End of stream: frames still waiting for the tracker's start are processed with what arrived."""
+    def prepare_rest(self) -> list["Prepared"]:
+        """End of stream: frames still waiting for the tracker's start are prepared with what arrived."""
         if not self.pending:
             return []
         if not self.started:
             self._start()
-        out = [self._one(a) for a in self.pending]
+        out = [self._prepare(a) for a in self.pending]
         self.pending = []
         return out
 
-    def _one(self, a: Arrival) -> FrameResult:
-        sec = {"decode": a.decode_s}
+    def process_frame(self, arrival: Arrival) -> list[FrameResult]:
+        """Track and fuse one arrived frame; returns the results now complete (none while the tracker starts)."""
+        return [self.fuse(x) for x in self.prepare(arrival)]
+
+    def finish(self) -> list[FrameResult]:
+        """End of stream: frames still waiting for the tracker's start are processed with what arrived."""
+        return [self.fuse(x) for x in self.prepare_rest()]
+
+    def _prepare(self, a: Arrival) -> "Prepared":
         t0 = time.perf_counter()
         poses = self.tracker.step(a.frame)
         events = self.tracker.pop_events()
@@ -120,15 +130,34 @@ class LiveLoop:
         moved = [e["camera"] for e in events if e["event"] == "moved"]
         frame = self.filter(subset(a.frame, self.keep), poses, moved)
         t2 = time.perf_counter()
+        return Prepared(a, frame, poses, events, {"decode": a.decode_s, "gmac": t1 - t0, "filter": t2 - t1})
+
+    def fuse(self, x: "Prepared") -> FrameResult:
+        """FUSE-Flow of a prepared frame (any thread; frames in order). The governor is told the interval since
+        the previous frame was fused, not the fusion alone: with the tracking overlapped (live.overlap) one thread
+        beside it may give more frames per second than two threads that make the tracking wait (quiet_fuse)."""
         threads = self.fuser.threads
         if self.governor is not None:
             threads = self.fuser.threads = self.governor.pick()
+        t2 = time.perf_counter()
         with self.quiet.closed(threads > 1 and self.cfg.live.quiet_fuse):
-            cloud = self.fuser.fuse_frame(frame, poses)
+            cloud = self.fuser.fuse_frame(x.frame, x.poses)
         t3 = time.perf_counter()
         if self.governor is not None and self.fused:  # the first frame pays for compiling / allocation
-            self.governor.record(threads, t3 - t2)
+            self.governor.record(threads, t3 - (self._last_fused if self.overlapped else t2))
+        self._last_fused = t3
         self.fused += 1
-        sec.update(gmac=t1 - t0, filter=t2 - t1, fuse=t3 - t2)
-        return FrameResult(a.frame.index, poses, cloud, events, sec, a.arrived, threads,
+        sec = dict(x.seconds, fuse=t3 - t2)
+        return FrameResult(x.arrival.frame.index, x.poses, cloud, x.events, sec, x.arrival.arrived, threads,
                            float(cloud.views.mean()) if len(cloud) and cloud.views is not None else 0.0)
+
+
+@dataclass
+class Prepared:
+    """A frame tracked and filtered, ready to fuse."""
+
+    arrival: Arrival
+    frame: Frame  # the tracked cameras' frame after the filter
+    poses: np.ndarray
+    events: list[dict]
+    seconds: dict  # decode, gmac, filter

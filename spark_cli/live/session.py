@@ -24,6 +24,7 @@ from spark_cli.io.outputs import claim_output_dir
 from spark_cli.live.loop import LiveLoop
 from spark_cli.live.outputs import FORMATS, LiveOutputs
 from spark_cli.live.source import FrameSource
+from spark_cli.live.threads import ahead
 from spark_cli.live.tracker import GmacTracker
 
 STAGES = ("decode", "gmac", "filter", "fuse", "write", "rerun", "idle")
@@ -99,22 +100,30 @@ def run_live(rig, cfg: SparkConfig, cams=None, frames: slice | None = None, extr
         idle = 0.0
         t_wait = time.perf_counter()
         first_out = None
-        try:
+
+        def prepared():
+            """Tracked and filtered frames in order (on their own thread with live.overlap)."""
             for arrival in source:
-                idle += time.perf_counter() - t_wait
-                outputs.note(source.pop_events())
-                for r in loop.process_frame(arrival):
-                    outputs.submit(r, source.newest if follow else None)
-                    first_out = first_out or (time.perf_counter(), len(outputs.frames))
-                    bar.update(1)
-                    bar.set_postfix(lag=outputs.results[-1]["lag"], points=len(r.cloud), threads=r.threads)
+                loop.quiet.wait()  # like the decoding: not beside a multi-threaded fusion region
+                yield from loop.prepare(arrival)
                 if stop.is_set():
                     break
+            yield from loop.prepare_rest()
+
+        loop.overlapped = cfg.live.overlap
+        try:
+            # The main thread fuses; with live.overlap the GMAC step and the filter of frame t+1 run meanwhile on
+            # their own thread (the compiled kernels release the GIL), each stage still in frame order.
+            for x in ahead(prepared(), depth=1, name="spark-track") if cfg.live.overlap else prepared():
+                idle += time.perf_counter() - t_wait  # waiting for the next frame: its arrival / decoding / tracking
+                outputs.note(source.pop_events())
+                r = loop.fuse(x)
+                outputs.submit(r, source.newest if follow else None)
+                first_out = first_out or (time.perf_counter(), len(outputs.frames))  # after it: steady state
+                bar.update(1)
+                bar.set_postfix(lag=outputs.results[-1]["lag"], points=len(r.cloud), threads=r.threads)
                 t_wait = time.perf_counter()
             outputs.note(source.pop_events())
-            for r in loop.finish():
-                outputs.submit(r, source.newest if follow else None)
-                bar.update(1)
         finally:
             bar.close()
             outputs.close()  # every submitted frame is on disk (or the writer's error is raised)

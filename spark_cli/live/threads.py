@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import queue
 import threading
+from typing import Iterable, Iterator
 
 
 def cores() -> int:
@@ -79,3 +81,55 @@ class ThreadGovernor:
             self.since[k] = 0 if k == c else self.since[k] + 1
         if c != b and m is not None:  # an exploration: back off while it stays slower
             self.explore[c] = self.base if self.mean[c] < self.mean[b] else min(16 * self.base, 2 * self.explore[c])
+
+
+_DONE = object()
+
+
+def ahead(items: Iterable, depth: int = 1, torch_threads: int | None = 1, name: str = "spark-ahead") -> Iterator:
+    """Iterate `items` on a background thread, up to `depth` items ahead of the consumer, in order.
+
+    Why: a stage that must run in frame order (the temporal stage, GMAC's step) but not on fusion's thread then
+    overlaps with the fusion of the frame before, on the other core (compiled kernels release the GIL:
+    fusion/device.py). `torch_threads`: the intra-op threads of that thread (its OpenMP setting is its own), 1
+    so that it does not start a parallel region of its own next to fusion's. An exception in `items` is raised
+    in the consumer; a consumer that stops early stops the thread (at its next item)."""
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(x) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(x, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run() -> None:
+        try:
+            if torch_threads:
+                import torch
+
+                torch.set_num_threads(torch_threads)
+            for x in items:
+                if not put((x, None)):
+                    return
+        except BaseException as e:  # noqa: BLE001 - surfaced in the consumer
+            put((_DONE, e))
+            return
+        put((_DONE, None))
+
+    th = threading.Thread(target=run, name=name, daemon=True)
+    th.start()
+    try:
+        while True:
+            x, err = q.get()
+            if x is _DONE:
+                if err is not None:
+                    raise err
+                return
+            yield x
+    finally:
+        stop.set()
+        th.join(timeout=30)
