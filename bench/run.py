@@ -21,14 +21,17 @@ import argparse
 import dataclasses
 import json
 import os
+import resource
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# SPARK_BENCH_CODE=DIR: import spark_cli from DIR instead of this tree (--baseline runs main's code this way)
+sys.path.insert(0, os.environ.get("SPARK_BENCH_CODE") or str(Path(__file__).resolve().parents[1]))
 
 from spark_cli.config import SparkConfig, SynthConfig  # noqa: E402
 from spark_cli.fusion.fuseflow import FuseFlow  # noqa: E402
@@ -119,31 +122,42 @@ def warm_compile(npy: Path, ex_path: Path) -> float:
     return time.perf_counter() - t0
 
 
+def process_cpu() -> float:
+    """Seconds of CPU (user + system, every thread) this process has used."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def fuse_row(rig: Path, ex: Path, frames: int, out: Path, threads: int) -> dict:
     cfg = SparkConfig()
     cfg.fuse.compile, cfg.fuse.threads = "on", threads
-    l0 = load()
+    l0, c0 = load(), process_cpu()
     pipe = FusePipeline(rig, cfg, frames=slice(0, frames), extrinsics_path=ex, out_dir=out)
     s = pipe.run(progress=False)
     n = s["frames"]
+    cpu = 1000 * (process_cpu() - c0) / n
     used = "fixed" if pipe.governor is None else {c: round(1000 * m, 1) for c, m in pipe.governor.mean.items() if m is not None}
-    stages = {"decode": None, "gmac": 0.0, "filter": 0.0, "fuse": 1000 * s["compute_seconds"] / n, "write": 1000 * s["write_seconds"] / n,
-              "rerun": 0.0, "idle": 1000 * (s["wall_seconds"] - s["compute_seconds"]) / n}
-    return {"fps": s["end_to_end_fps"], "end_to_end_fps": s["end_to_end_fps"], "stages_ms": stages,
+    temporal = s.get("temporal_seconds") or 0.0  # the filter (temporal stage): on its own thread since run 5
+    fuse = s["compute_seconds"] - temporal
+    stages = {"decode": None, "gmac": 0.0, "filter": 1000 * temporal / n, "fuse": 1000 * fuse / n, "write": 1000 * s["write_seconds"] / n,
+              "rerun": 0.0, "idle": 1000 * (s["wall_seconds"] - fuse) / n}  # idle: the fusing thread not fusing
+    return {"fps": s["end_to_end_fps"], "end_to_end_fps": s["end_to_end_fps"], "stages_ms": stages, "cpu_ms": cpu,
             "threads": threads or f"governor, ms by threads {used}", "load": [l0, load()], "frames": n}
 
 
-def run_row(rig: Path, ex: Path, frames: int, out: Path, quiet: bool = True, rerun: bool = False) -> dict:
+def run_row(rig: Path, ex: Path, frames: int, out: Path, quiet: bool = True, rerun: bool = False, overlap: bool = True) -> dict:
     cfg = SparkConfig()
     cfg.fuse.compile = "on"
     cfg.live.quiet_fuse = quiet
-    l0 = load()
+    cfg.live.overlap = overlap  # (code without the knob: an attribute nothing reads)
+    l0, c0 = load(), process_cpu()
     s = run_live(rig, cfg, frames=slice(0, frames), extrinsics=ex, out_dir=out, rerun_path=out / "run.rrd" if rerun else None, progress=False, overwrite=True,
                  echo=lambda m: None)
     n, m = s["frames"], max(1, s["steady_frames"])
+    cpu = 1000 * (process_cpu() - c0) / n  # includes the tracker's start (--extrinsics: one refinement)
     stages = {k: 1000 * v / n for k, v in s["stage_seconds"].items()}
     stages.update({k: 1000 * v / m for k, v in s["steady_stage_seconds"].items()})  # the frames steady_fps counts
-    return {"fps": s["steady_fps"], "end_to_end_fps": s["end_to_end_fps"], "start_s": s["start_seconds"], "stages_ms": stages, "threads": s["fuse_threads"], "load": [l0, load()], "frames": n}
+    return {"fps": s["steady_fps"], "end_to_end_fps": s["end_to_end_fps"], "start_s": s["start_seconds"], "stages_ms": stages, "cpu_ms": cpu, "threads": s["fuse_threads"], "load": [l0, load()], "frames": n}
 
 
 def cpu_bound(iso: dict, cores: int = 2) -> dict:
@@ -161,62 +175,100 @@ def fmt(v, spec=".1f") -> str:
     return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
 
 
+def plan_rows(png: Path, npy: Path, ex: Path, frames: int, rerun: bool) -> dict:
+    """short key -> (command, container, setting, fn(out dir) -> row)."""
+    plan = {"fuse-png": ("spark fuse", "PNG", "auto", lambda o: fuse_row(png, ex, frames, o, 0)),
+            "fuse-npy": ("spark fuse", ".npy", "auto", lambda o: fuse_row(npy, ex, frames, o, 0)),
+            "fuse-npy-t2": ("spark fuse", ".npy", "fuse.threads 2", lambda o: fuse_row(npy, ex, frames, o, 2)),
+            "run-png": ("spark run", "PNG", "auto", lambda o: run_row(png, ex, frames, o)),
+            "run-npy": ("spark run", ".npy", "auto", lambda o: run_row(npy, ex, frames, o)),
+            "run-npy-noquiet": ("spark run", ".npy", "auto, live.quiet_fuse off", lambda o: run_row(npy, ex, frames, o, quiet=False)),
+            "run-npy-nooverlap": ("spark run", ".npy", "auto, live.overlap off", lambda o: run_row(npy, ex, frames, o, overlap=False))}
+    if rerun:
+        plan["run-npy-rerun"] = ("spark run", ".npy", "auto + --rerun", lambda o: run_row(npy, ex, frames, o, rerun=True))
+    return plan
+
+
+def one_row_in_subprocess(a, key: str, code: str | None, out: Path) -> dict:
+    """Row `key` in a fresh process importing spark_cli from `code` (None: this tree): back-to-back comparisons
+    of two versions of the code under the same load."""
+    env = dict(os.environ, SPARK_BENCH_CODE=code or "")
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--one", key, "--rig", str(a.rig), "--frames", str(a.frames), "--out", str(out)]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    line = next((x for x in p.stdout.splitlines()[::-1] if x.startswith("ROW ")), None)
+    if line is None:
+        raise RuntimeError(f"row {key} with code {code or 'this tree'} failed: {p.stderr[-2000:]}")
+    return json.loads(line[4:])
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rig", type=Path, default=REPO / "out/bench/live8-vga", help="8-camera VGA rig (rendered if missing)")
     ap.add_argument("--frames", type=int, default=40, help="frames per end-to-end row (and rendered)")
     ap.add_argument("--reps", type=int, default=8, help="frames per isolated stage timing")
     ap.add_argument("--skip-png", action="store_true", help="only the .npy rows")
+    ap.add_argument("--skip-isolated", action="store_true", help="no per-stage timings, only the end-to-end rows")
+    ap.add_argument("--rows", default="", help="comma-separated row keys (fuse-png, fuse-npy, fuse-npy-t2, run-png, run-npy, "
+                                               "run-npy-noquiet, run-npy-nooverlap, run-npy-rerun); default: all but nooverlap")
     ap.add_argument("--rerun", action="store_true", help="add a `spark run --rerun` row")
     ap.add_argument("--repeats", type=int, default=1, help="run the rows this many times, interleaved; the best FPS of each is kept")
+    ap.add_argument("--baseline", default="", help="a checkout of other code (e.g. /work/main): every row runs with its code and "
+                                                  "this tree's, back to back, each in a fresh process")
+    ap.add_argument("--one", default="", help=argparse.SUPPRESS)  # internal: one row in this process, printed as JSON
     ap.add_argument("--out", type=Path, default=REPO / "out/bench/run")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     png, npy, ex = ensure_rigs(a.rig, a.frames)
+    plan = plan_rows(png, npy, ex, a.frames, a.rerun or a.rows.find("rerun") >= 0)
+    if a.one:
+        warm_compile(npy, ex)
+        r = plan[a.one][3](a.out / "row")
+        shutil.rmtree(a.out / "row", ignore_errors=True)
+        print("ROW " + json.dumps(r))
+        return r
     res = {"machine": {"cores": os.cpu_count(), "load_start": load()}}
-    print(f"compiling the fusion kernels once: {warm_compile(npy, ex):.1f} s (load {load()})", flush=True)
-    res["isolated"] = isolated_stages(png, npy, ex, a.reps, a.out)
-    print("\n## Each stage alone (one thread; 8 cameras 640x480)\n\n| stage | CPU ms / frame | wall ms / frame | load |\n|---|---|---|---|")
-    for k, v in res["isolated"].items():
-        print(f"| {k} | {fmt(v['cpu_ms'])} | {fmt(v['wall_ms'])} | {v['load']} |")
-    res["cpu_bound"] = cpu_bound(res["isolated"])
-    print("\n## CPU per frame, all stages (one thread each), and the FPS bound on 2 cores if they packed perfectly\n")
-    print("| command | container | CPU ms / frame | FPS bound (2 cores) | vs target |\n|---|---|---|---|---|")
-    for k, v in res["cpu_bound"].items():
-        print(f"| {k} | {v['cpu_ms']} | {v['fps_bound']} | {v['fps_bound'] / TARGETS[k.split(' | ')[0]]:.2f}x |")
+    if not a.baseline:
+        print(f"compiling the fusion kernels once: {warm_compile(npy, ex):.1f} s (load {load()})", flush=True)
+    if not a.skip_isolated:
+        res["isolated"] = isolated_stages(png, npy, ex, a.reps, a.out)
+        print("\n## Each stage alone (one thread; 8 cameras 640x480)\n\n| stage | CPU ms / frame | wall ms / frame | load |\n|---|---|---|---|")
+        for k, v in res["isolated"].items():
+            print(f"| {k} | {fmt(v['cpu_ms'])} | {fmt(v['wall_ms'])} | {v['load']} |")
+        res["cpu_bound"] = cpu_bound(res["isolated"])
+        print("\n## CPU per frame, all stages (one thread each), and the FPS bound on 2 cores if they packed perfectly\n")
+        print("| command | container | CPU ms / frame | FPS bound (2 cores) | vs target |\n|---|---|---|---|---|")
+        for k, v in res["cpu_bound"].items():
+            print(f"| {k} | {v['cpu_ms']} | {v['fps_bound']} | {v['fps_bound'] / TARGETS[k.split(' | ')[0]]:.2f}x |")
+    keys = [k.strip() for k in a.rows.split(",") if k.strip()] or [k for k in plan if k != "run-npy-nooverlap"]
+    keys = [k for k in keys if not (a.skip_png and k.endswith("png"))]
+    versions = [("baseline", a.baseline), ("this", None)] if a.baseline else [("this", None)]
     rows = {}
-    plan = [("spark fuse", "PNG", "auto", lambda o: fuse_row(png, ex, a.frames, o, 0)),
-            ("spark fuse", ".npy", "auto", lambda o: fuse_row(npy, ex, a.frames, o, 0)),
-            ("spark fuse", ".npy", "fuse.threads 2", lambda o: fuse_row(npy, ex, a.frames, o, 2)),
-            ("spark run", "PNG", "auto", lambda o: run_row(png, ex, a.frames, o)),
-            ("spark run", ".npy", "auto", lambda o: run_row(npy, ex, a.frames, o)),
-            ("spark run", ".npy", "auto, live.quiet_fuse off", lambda o: run_row(npy, ex, a.frames, o, quiet=False))]
-    if a.rerun:
-        plan.append(("spark run", ".npy", "auto + --rerun", lambda o: run_row(npy, ex, a.frames, o, rerun=True)))
     for rep in range(a.repeats):  # interleaved, so that a load change hits every row alike
-        for i, (cmd, container, setting, fn) in enumerate(plan):
-            if a.skip_png and container == "PNG":
-                continue
-            key = f"{cmd} | {container} | {setting}"
-            print(f"running {key} (repeat {rep + 1}/{a.repeats}) ...", flush=True)
-            r = fn(a.out / f"row{i}")
-            shutil.rmtree(a.out / f"row{i}", ignore_errors=True)
-            print(f"  -> {fmt(r['fps'], '.2f')} FPS, stages ms " + ", ".join(f"{k} {fmt(r['stages_ms'].get(k))}" for k in STAGES)
-                  + f", threads {r['threads']}, load {r['load']}", flush=True)
-            if key not in rows or (r["fps"] or 0) > (rows[key]["fps"] or 0):
-                rows[key] = r
-            res["rows"] = rows
-            (a.out / "run_bench.json").write_text(json.dumps(res, indent=1))  # partial results survive a cut-off run
-    print("\n## End to end (steady state; stage budget in wall ms per frame)\n")
-    print("| command | container | threads | FPS | vs target | vs PNG | " + " | ".join(STAGES) + " | fuse threads used | load (start, end) |")
-    print("|---|---|---|---|---|---|" + "---|" * len(STAGES) + "---|---|")
-    for key, r in rows.items():
-        cmd, container, setting = key.split(" | ")
-        base = rows.get(f"{cmd} | PNG | auto")
+        for key in keys:
+            cmd, container, setting, fn = plan[key]
+            for version, code in versions:
+                name = f"{cmd} | {container} | {setting}" + (f" | {version}" if a.baseline else "")
+                print(f"running {name} (repeat {rep + 1}/{a.repeats}) ...", flush=True)
+                out = a.out / f"row-{key}-{version}"
+                r = one_row_in_subprocess(a, key, code, out) if a.baseline else fn(out)
+                shutil.rmtree(out, ignore_errors=True)
+                print(f"  -> {fmt(r['fps'], '.2f')} FPS, CPU {fmt(r.get('cpu_ms'))} ms/frame, stages ms "
+                      + ", ".join(f"{k} {fmt(r['stages_ms'].get(k))}" for k in STAGES) + f", threads {r['threads']}, load {r['load']}", flush=True)
+                if name not in rows or (r["fps"] or 0) > (rows[name]["fps"] or 0):
+                    rows[name] = r
+                res["rows"] = rows
+                (a.out / "run_bench.json").write_text(json.dumps(res, indent=1))  # partial results survive a cut-off run
+    print("\n## End to end (steady state; stage budget in wall ms per frame; CPU = the process, every thread)\n")
+    print("| command | container | threads | code | FPS | vs target | vs baseline | CPU ms / frame | " + " | ".join(STAGES) + " | fuse threads used | load (start, end) |")
+    print("|---|---|---|---|---|---|---|---|" + "---|" * len(STAGES) + "---|---|")
+    for name, r in rows.items():
+        cmd, container, setting, *v = name.split(" | ")
+        version = v[0] if v else "this"
+        base = rows.get(f"{cmd} | {container} | {setting} | baseline")
         ratio = r["fps"] / base["fps"] if base and base["fps"] and r["fps"] else None
         st = " | ".join(fmt(r["stages_ms"].get(k)) for k in STAGES)
-        print(f"| {cmd} | {container} | {setting} | {fmt(r['fps'], '.2f')} | {fmt(r['fps'] / TARGETS[cmd] if r['fps'] else None, '.2f')}x | "
-              f"{fmt(ratio, '.2f')}x | {st} | {r['threads']} | {r['load'][0]}, {r['load'][1]} |")
+        print(f"| {cmd} | {container} | {setting} | {version} | {fmt(r['fps'], '.2f')} | {fmt(r['fps'] / TARGETS[cmd] if r['fps'] else None, '.2f')}x | "
+              f"{fmt(ratio, '.2f')}x | {fmt(r.get('cpu_ms'))} | {st} | {r['threads']} | {r['load'][0]}, {r['load'][1]} |")
     res["machine"]["load_end"] = load()
     (a.out / "run_bench.json").write_text(json.dumps(res, indent=1))
     print(f"\nwrote {a.out / 'run_bench.json'}")

@@ -38,7 +38,7 @@ from spark_cli.io.manifest import MANIFEST, FrameManifest, file_size
 from spark_cli.io.outputs import claim_output_dir
 from spark_cli.io.ply import cloud_parts, read_cloud, write_bytes
 from spark_cli.io.writer import AsyncWriter
-from spark_cli.live.threads import ThreadGovernor, ahead, cores
+from spark_cli.live.threads import FreeCores, ThreadGovernor, ahead, cores
 from spark_cli.rig.format import RIG_FILE, frame_name
 from spark_cli.rig.reader import Frame, RigReader
 
@@ -174,7 +174,7 @@ class FusePipeline:
             if self.cfg.fuse.threads <= 0:  # a contested core stalls every op: start leaving one to decoding and the
                 self._fuser.threads = auto_threads(reserve=1)  # PLY writer, then keep the thread count measured fastest
                 if self._fuser.device.type == "cpu":
-                    self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=self._fuser.threads)
+                    self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=self._fuser.threads, free=FreeCores())
         return self._fuser
 
     def should_compile(self, frames: int) -> bool:

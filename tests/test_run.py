@@ -343,3 +343,63 @@ def test_a_second_run_into_the_same_out_needs_overwrite(tiny, tmp_path, capsys):
     main(["run", str(tiny), "--frames", "0:1", "--out", str(out), "--overwrite", "--no-progress"])
     assert [p.name for p in out.glob("frame_*")] == [first[0]] and len(first) > 1  # the earlier run's other frames are gone
     assert (out / "notes.txt").read_text() == "mine" and json.loads((out / "summary.json").read_text())["frames"] == 1
+
+
+def test_thread_governor_never_tries_more_threads_than_the_free_cores():
+    from spark_cli.live.threads import ThreadGovernor
+
+    free = [2.0]
+    g = ThreadGovernor([1, 2], explore=2, first=1, free=lambda: free[0])
+    cost = {1: 0.2, 2: 0.1}
+    picks = []
+    for i in range(30):
+        if i == 10:
+            free[0] = 0.4  # another process takes the second core: a 2-thread frame would stall (seconds)
+        c = g.pick()
+        picks.append(c)
+        g.record(c, cost[c])
+    assert picks[:2] == [1, 2] and picks[2:10].count(2) >= 6  # both free: the faster 2 threads
+    assert set(picks[10:]) == {1}  # not even explored while a core is taken, although 2 was measured faster
+
+
+def test_free_cores_discounts_this_process_own_load(monkeypatch):
+    import os
+
+    from spark_cli.live import threads
+
+    monkeypatch.setattr(threads, "cores", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.9, 1.9, 1.9))
+    f = threads.FreeCores()
+    f.samples = [(0.0, 0.0)]  # as if 100 s ago at CPU 0: then this process has used ~0 CPU per second since
+    assert abs(f() - 0.1) < 0.01  # the load is someone else's: 0.1 cores free
+    import resource
+    import time
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    f.samples = [(time.monotonic() - 10.0, r.ru_utime + r.ru_stime - 18.0)]  # 1.8 cores of our own over 10 s
+    assert abs(f() - 1.9) < 0.05  # our own threads make most of the load: 1.9 free
+
+
+def test_ahead_keeps_order_raises_in_the_consumer_and_stops_early():
+    import threading
+
+    from spark_cli.live.threads import ahead
+
+    names = []
+
+    def items(n, fail_at=None):
+        for i in range(n):
+            names.append(threading.current_thread().name)
+            if i == fail_at:
+                raise ValueError(f"item {i}")
+            yield i
+
+    assert list(ahead(items(20), depth=2, torch_threads=None)) == list(range(20))
+    assert set(names) == {"spark-ahead"}  # produced on the background thread
+    with pytest.raises(ValueError, match="item 3"):
+        list(ahead(items(10, fail_at=3), torch_threads=None))
+    names.clear()
+    it = ahead(items(1000), depth=1, torch_threads=None)
+    assert next(it) == 0
+    it.close()  # the consumer leaves: the producer stops within its queue depth
+    assert len(names) <= 4

@@ -21,7 +21,7 @@ from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.fuseflow import FuseFlow, auto_threads
 from spark_cli.fusion.temporal import make_filter
 from spark_cli.live.source import Arrival
-from spark_cli.live.threads import QuietGate, ThreadGovernor, cores
+from spark_cli.live.threads import FreeCores, QuietGate, ThreadGovernor, cores
 from spark_cli.live.tracker import PoseTracker
 from spark_cli.rig.reader import Frame
 
@@ -89,7 +89,7 @@ class LiveLoop:
         if self.filter is None:
             self.filter = make_filter(self.cfg, str(self.fuser.device), self.fuser.compiled) or no_filter
         if fc.threads <= 0 and self.fuser.device.type == "cpu":
-            self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=auto_threads())
+            self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=auto_threads(), free=FreeCores())
         self.started = True
 
     def prepare(self, arrival: Arrival) -> list["Prepared"]:

@@ -39,6 +39,34 @@ class QuietGate:
             self._open.set()
 
 
+class FreeCores:
+    """Cores that other processes leave free, from the 1-minute load average minus this process's own share.
+
+    The load average counts our own threads too (a benchmark alone on 2 cores reads 1.7-2.8), so it is corrected
+    by the CPU this process used over about the same minute (getrusage, sampled at each call). Called per frame."""
+
+    def __init__(self, window: float = 60.0):
+        self.window = window
+        self.samples: list[tuple[float, float]] = []  # (monotonic time, process CPU seconds)
+
+    def __call__(self) -> float:
+        import resource
+        import time
+
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        now, cpu = time.monotonic(), r.ru_utime + r.ru_stime
+        self.samples.append((now, cpu))
+        while len(self.samples) > 2 and now - self.samples[1][0] >= self.window:
+            self.samples.pop(0)
+        t0, c0 = self.samples[0]
+        own = (cpu - c0) / (now - t0) if now - t0 > 1.0 else 0.0
+        try:
+            load = os.getloadavg()[0]
+        except OSError:
+            return float(cores())
+        return cores() - max(0.0, load - own)
+
+
 class ThreadGovernor:
     """fuse.threads = 0 in the live loop: each frame runs with the thread count that has been fastest *measured*.
 
@@ -49,8 +77,12 @@ class ThreadGovernor:
     doubling each time it is still slower (at most 16x), so a load change is followed within a few frames and a
     stalling setting costs little."""
 
-    def __init__(self, candidates: list[int], explore: int = 8, first: int | None = None):
+    def __init__(self, candidates: list[int], explore: int = 8, first: int | None = None, free=None):
         self.cands = sorted(set(max(1, c) for c in candidates))
+        # free() -> cores other processes leave free (FreeCores): a count above it is neither tried nor kept. Why: on
+        # a loaded machine one 2-thread frame took 8-30 s (each of its barriers waits for a preempted thread), so
+        # even one exploration there cost more than the whole run gains (docs/live.md run 5).
+        self.free = free
         self.first = first if first in self.cands else self.cands[-1]  # tried first (e.g. auto_threads(): the load now)
         self.mean: dict[int, float | None] = {c: None for c in self.cands}
         self.explore = {c: explore for c in self.cands}
@@ -62,13 +94,16 @@ class ThreadGovernor:
         return min(known, key=known.get) if known else self.cands[-1]
 
     def pick(self) -> int:
-        if self.mean[self.first] is None:
+        cap = self.cands[-1] if self.free is None else max(1, int(self.free() + 0.5))
+        cands = [c for c in self.cands if c <= cap] or self.cands[:1]
+        if self.first in cands and self.mean[self.first] is None:
             return self.first
-        for c in reversed(self.cands):
+        for c in reversed(cands):
             if self.mean[c] is None:
                 return c
-        b = self.best()
-        for c in self.cands:
+        known = {c: self.mean[c] for c in cands}
+        b = min(known, key=known.get)
+        for c in cands:
             if c != b and self.since[c] >= self.explore[c]:
                 return c
         return b
