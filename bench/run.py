@@ -141,11 +141,11 @@ def fuse_row(rig: Path, ex: Path, frames: int, out: Path, threads: int) -> dict:
     fuse = s["compute_seconds"] - temporal
     stages = {"decode": None, "gmac": 0.0, "filter": 1000 * temporal / n, "fuse": 1000 * fuse / n, "write": 1000 * s["write_seconds"] / n,
               "rerun": 0.0, "idle": 1000 * (s["wall_seconds"] - fuse) / n}  # idle: the fusing thread not fusing
-    return {"fps": s["end_to_end_fps"], "end_to_end_fps": s["end_to_end_fps"], "stages_ms": stages, "cpu_ms": cpu,
+    return {"fps": s["end_to_end_fps"], "end_to_end_fps": s["end_to_end_fps"], "stages_ms": stages, "cpu_ms": cpu, "overlap": s.get("overlap"),
             "threads": threads or f"governor, ms by threads {used}", "load": [l0, load()], "frames": n}
 
 
-def run_row(rig: Path, ex: Path, frames: int, out: Path, quiet: bool = True, rerun: bool = False, overlap: bool = True, threads: int = 0) -> dict:
+def run_row(rig: Path, ex: Path, frames: int, out: Path, quiet: bool = True, rerun: bool = False, overlap: str = "auto", threads: int = 0) -> dict:
     cfg = SparkConfig()
     cfg.fuse.compile, cfg.fuse.threads = "on", threads
     cfg.live.quiet_fuse = quiet
@@ -157,7 +157,7 @@ def run_row(rig: Path, ex: Path, frames: int, out: Path, quiet: bool = True, rer
     cpu = 1000 * (process_cpu() - c0) / n  # includes the tracker's start (--extrinsics: one refinement)
     stages = {k: 1000 * v / n for k, v in s["stage_seconds"].items()}
     stages.update({k: 1000 * v / m for k, v in s["steady_stage_seconds"].items()})  # the frames steady_fps counts
-    return {"fps": s["steady_fps"], "end_to_end_fps": s["end_to_end_fps"], "start_s": s["start_seconds"], "stages_ms": stages, "cpu_ms": cpu, "threads": s["fuse_threads"], "load": [l0, load()], "frames": n}
+    return {"fps": s["steady_fps"], "end_to_end_fps": s["end_to_end_fps"], "start_s": s["start_seconds"], "stages_ms": stages, "cpu_ms": cpu, "threads": s["fuse_threads"], "overlap": s.get("overlap"), "load": [l0, load()], "frames": n}
 
 
 def cpu_bound(iso: dict, cores: int = 2) -> dict:
@@ -185,7 +185,7 @@ def plan_rows(png: Path, npy: Path, ex: Path, frames: int, rerun: bool) -> dict:
             "run-npy": ("spark run", ".npy", "auto", lambda o: run_row(npy, ex, frames, o)),
             "run-npy-t1": ("spark run", ".npy", "fuse.threads 1", lambda o: run_row(npy, ex, frames, o, threads=1)),
             "run-npy-noquiet": ("spark run", ".npy", "auto, live.quiet_fuse off", lambda o: run_row(npy, ex, frames, o, quiet=False)),
-            "run-npy-nooverlap": ("spark run", ".npy", "auto, live.overlap off", lambda o: run_row(npy, ex, frames, o, overlap=False))}
+            "run-npy-nooverlap": ("spark run", ".npy", "auto, live.overlap off", lambda o: run_row(npy, ex, frames, o, overlap="off"))}
     if rerun:
         plan["run-npy-rerun"] = ("spark run", ".npy", "auto + --rerun", lambda o: run_row(npy, ex, frames, o, rerun=True))
     return plan

@@ -175,4 +175,4 @@ live:
   prefetch: 2
   rerun_every: 1
   quiet_fuse: true
-  overlap: true
+  overlap: auto

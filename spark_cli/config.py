@@ -239,7 +239,7 @@ class LiveConfig:
     prefetch: int = 2  # frames read and decoded ahead on the source thread
     rerun_every: int = 1  # --rerun / --viewer: log every k-th frame's cloud (poses, events and metrics of every frame)
     quiet_fuse: bool = True  # writing and decoding ahead wait while fusion runs on several threads (a preempted thread stalls the region)
-    overlap: bool = True  # GMAC's step and the filter of the next frame run on their own thread while fusion runs (each in frame order)
+    overlap: str = "auto"  # on | off | auto (= on when a core is free at the start): the stages before fusion (spark run: GMAC + filter; spark fuse: the temporal stage) run one frame ahead on their own thread
 
 
 @dataclass
@@ -358,6 +358,7 @@ RULES: dict[str, Rule] = {
     "synth.color_format": Rule(choices=("png", "jpg")),
     "synth.jpeg_quality": Rule(lo=1, hi=100), "synth.png_compression": Rule(lo=0, hi=9),
     "fuse.device": Rule(choices=("auto", "cpu", "cuda")),
+    "live.overlap": Rule(choices=("auto", "on", "off")),
     "fuse.tau": UNIT, "fuse.sigma_unit": POS, "fuse.min_overlap": UNIT, "fuse.tile": Rule(lo=2), "fuse.chunk_tiles": POS,
     "fuse.free_space": Rule(choices=("drop", "keep")), "fuse.format": Rule(choices=("ply", "npz")),
     "fuse.compile": Rule(choices=("on", "off", "auto")),

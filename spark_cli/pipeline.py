@@ -38,7 +38,7 @@ from spark_cli.io.manifest import MANIFEST, FrameManifest, file_size
 from spark_cli.io.outputs import claim_output_dir
 from spark_cli.io.ply import cloud_parts, read_cloud, write_bytes
 from spark_cli.io.writer import AsyncWriter
-from spark_cli.live.threads import FreeCores, ThreadGovernor, ahead, cores
+from spark_cli.live.threads import FreeCores, ThreadGovernor, ahead, cores, overlap_on
 from spark_cli.rig.format import RIG_FILE, frame_name
 from spark_cli.rig.reader import Frame, RigReader
 
@@ -137,6 +137,7 @@ class FusePipeline:
         self._fuser: FuseFlow | None = None
         self._temporal: TemporalStage | None = None
         self.governor: ThreadGovernor | None = None  # fuse.threads = 0 on the CPU: the measured-fastest thread count
+        self.overlapped = False  # the temporal stage runs on its own thread (clouds(), live.overlap)
         self._fused = 0  # frames fused by this pipeline (the first pays for compiling / allocation: not timed for the governor)
         self.expected_frames = len(self.reader)  # what fuse.compile = auto weighs (run() sets the frames to do)
 
@@ -235,7 +236,8 @@ class FusePipeline:
 
     def clouds(self, positions=None) -> Iterator[tuple[int, FusedCloud, float]]:
         """(frame index, fused cloud, compute seconds) per frame, without writing anything. The temporal stage
-        runs on its own thread one frame ahead of fusion (in frame order: its state), overlapping it."""
+        runs on its own thread one frame ahead of fusion (in frame order: its state), overlapping it
+        (live.overlap; auto: when a core is free)."""
         positions = list(range(len(self.reader))) if positions is None else list(positions)
         self.fuser, self.temporal  # noqa: B018 - built here, not on the temporal stage's thread
 
@@ -245,7 +247,8 @@ class FusePipeline:
                 frame = self.denoise(p, frame)
                 yield frame, time.perf_counter() - t0
 
-        frames = ahead(denoised(), depth=1) if self.temporal is not None else denoised()
+        self.overlapped = self.temporal is not None and overlap_on(self.cfg.live.overlap)
+        frames = ahead(denoised(), depth=1) if self.overlapped else denoised()
         for frame, dt in frames:
             cloud, dt_fuse = self.fuse_one(frame)
             yield frame.index, cloud, dt + dt_fuse  # compute: the temporal stage and fusion
@@ -399,6 +402,7 @@ class FusePipeline:
             "wall_seconds": float(wall),
             "write_seconds": float(getattr(self, "write_seconds", 0.0)),
             "temporal_seconds": None if self._temporal is None else float(self._temporal.seconds),  # in-process: the stage's share of compute_seconds
+            "overlap": bool(self.overlapped),  # the temporal stage on its own thread (live.overlap)
             **getattr(self, "engine_info", {"engine": "in-process", "workers": 1}),
             "per_worker": per_worker,
             "format": self.cfg.fuse.format,

@@ -31,7 +31,9 @@ from spark_cli.synth import generate
 
 REPO = Path(__file__).resolve().parents[1]
 FRAMES, BUMP_CAM, BUMP_FRAME = 9, 2, 5
-CONFIG = "calib:\n  frames: 1\n  dense_frames: 1\n  prior: features\nfuse:\n  compile: 'off'\n"
+# live.overlap on: the runs below take the overlapped path (tracking / temporal stage on their own thread) whatever
+# the load; test_overlap_off_gives_the_same_run checks the serial path against it.
+CONFIG = "calib:\n  frames: 1\n  dense_frames: 1\n  prior: features\nfuse:\n  compile: 'off'\nlive:\n  overlap: 'on'\n"
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +80,20 @@ def test_same_as_calibrate_online_then_fuse(rig, config, batch, tmp_path):
     s = json.loads((batch / "summary.json").read_text())
     assert s["frames"] == FRAMES and s["ended"] == "end of the rig" and s["cameras"] == 6
     assert set(s["stage_seconds"]) == {"decode", "gmac", "filter", "fuse", "write", "rerun", "idle"}
+
+
+def test_overlap_off_gives_the_same_run(rig, config, batch, tmp_path):
+    serial = tmp_path / "serial.yaml"
+    serial.write_text(CONFIG.replace("overlap: 'on'", "overlap: 'off'"))
+    main(["run", str(rig), "--out", str(tmp_path / "run"), "--config", str(serial), "--no-progress"])
+    main(["fuse", str(rig), "--extrinsics", str(batch / "extrinsics.json"), "--config", str(serial), "--out", str(tmp_path / "fuse"), "--no-progress"])
+    main(["fuse", str(rig), "--extrinsics", str(batch / "extrinsics.json"), "--config", str(config), "--out", str(tmp_path / "fuse-on"), "--no-progress"])
+    assert json.loads((batch / "summary.json").read_text())["overlap"] and not json.loads((tmp_path / "run" / "summary.json").read_text())["overlap"]
+    assert json.loads((tmp_path / "fuse-on" / "summary.json").read_text())["overlap"]
+    np.testing.assert_array_equal(load_extrinsics(tmp_path / "run" / "extrinsics.json").series, load_extrinsics(batch / "extrinsics.json").series)
+    assert_same_clouds(clouds(tmp_path / "run"), clouds(batch))
+    assert_same_clouds(clouds(tmp_path / "fuse"), clouds(batch))
+    assert_same_clouds(clouds(tmp_path / "fuse-on"), clouds(batch))
 
 
 def test_bump_event_and_points_on_gt_after_it(rig, batch):

@@ -24,7 +24,7 @@ from spark_cli.io.outputs import claim_output_dir
 from spark_cli.live.loop import LiveLoop
 from spark_cli.live.outputs import FORMATS, LiveOutputs
 from spark_cli.live.source import FrameSource
-from spark_cli.live.threads import ahead
+from spark_cli.live.threads import ahead, overlap_on
 from spark_cli.live.tracker import GmacTracker
 
 STAGES = ("decode", "gmac", "filter", "fuse", "write", "rerun", "idle")
@@ -110,11 +110,11 @@ def run_live(rig, cfg: SparkConfig, cams=None, frames: slice | None = None, extr
                     break
             yield from loop.prepare_rest()
 
-        loop.overlapped = cfg.live.overlap
+        loop.overlapped = overlap_on(cfg.live.overlap)
         try:
             # The main thread fuses; with live.overlap the GMAC step and the filter of frame t+1 run meanwhile on
             # their own thread (the compiled kernels release the GIL), each stage still in frame order.
-            for x in ahead(prepared(), depth=1, name="spark-track") if cfg.live.overlap else prepared():
+            for x in ahead(prepared(), depth=1, name="spark-track") if loop.overlapped else prepared():
                 idle += time.perf_counter() - t_wait  # waiting for the next frame: its arrival / decoding / tracking
                 outputs.note(source.pop_events())
                 r = loop.fuse(x)
@@ -174,6 +174,7 @@ def _summary(rig, spec, cfg, loop, outputs, source, stop, wall, idle, first_out,
         "stage_seconds": stage,  # wall seconds per stage; decode, write and rerun run on their own threads (overlapped)
         "steady_frames": n - skip,
         "steady_stage_seconds": steady_stage,  # the same over the frames that steady_fps counts (write/rerun/idle: whole run)
+        "overlap": bool(loop.overlapped),  # live.overlap: tracking (GMAC + filter) on its own thread, beside fusion
         "fuse_threads": {str(k): sum(1 for r in res if r["threads"] == k) for k in sorted({r["threads"] for r in res})},
         "lag_frames": None if not source.follow else {"max": int(max(r["lag"] for r in res)), "mean": float(np.mean([r["lag"] for r in res]))},
         "latency_ms": None if not len(lat) else {"p50": float(1000 * np.percentile(lat, 50)), "p95": float(1000 * np.percentile(lat, 95)),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import queue
+import sys
 import threading
 from typing import Iterable, Iterator
 
@@ -67,6 +68,14 @@ class FreeCores:
         return cores() - max(0.0, load - own)
 
 
+def overlap_on(setting: str) -> bool:
+    """live.overlap: on | off | auto. auto: on when other processes leave a whole core free at the start; on a
+    machine whose cores are all taken the extra thread only adds GIL hand-overs (run 5 at load 10: 0.83-0.91x)."""
+    if setting != "auto":
+        return setting == "on"
+    return cores() >= 2 and FreeCores()() >= 1.5
+
+
 class ThreadGovernor:
     """fuse.threads = 0 in the live loop: each frame runs with the thread count that has been fastest *measured*.
 
@@ -119,6 +128,7 @@ class ThreadGovernor:
 
 
 _DONE = object()
+GIL_SWITCH_S = 0.0005  # seconds: Python's switch interval while an `ahead` thread runs (default 0.005)
 
 
 def ahead(items: Iterable, depth: int = 1, torch_threads: int | None = 1, name: str = "spark-ahead") -> Iterator:
@@ -156,6 +166,10 @@ def ahead(items: Iterable, depth: int = 1, torch_threads: int | None = 1, name: 
         put((_DONE, None))
 
     th = threading.Thread(target=run, name=name, daemon=True)
+    # The fusing thread re-takes the GIL after every kernel (~40 per frame); while the other thread runs Python
+    # (GMAC's step) it would wait up to the switch interval (5 ms) each time: a shorter one while both run.
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch, GIL_SWITCH_S))
     th.start()
     try:
         while True:
@@ -168,3 +182,4 @@ def ahead(items: Iterable, depth: int = 1, torch_threads: int | None = 1, name: 
     finally:
         stop.set()
         th.join(timeout=30)
+        sys.setswitchinterval(switch)
