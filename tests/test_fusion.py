@@ -277,6 +277,10 @@ def test_compiled_kernels_match_eager():
     blob = empty.copy()
     blob[50, 49:52] = 2.0  # 3 readings in a row: only the middle one has 2 agreeing neighbours
     assert len(fuser.fuse_frame(frame_of(cams, [blob, empty]), poses)) == 1 and fuser.compiled
+    # ... and ran as kernels that release the GIL (fusion/device.py): the binding inductor generated calls them so
+    from torch._inductor.codecache import CppPythonBindingsCodeCache
+
+    assert "spark_nogil" in CppPythonBindingsCodeCache.call_entry_function
 
 
 def test_compile_failure_falls_back_to_eager(monkeypatch):
