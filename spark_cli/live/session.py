@@ -101,9 +101,17 @@ def run_live(rig, cfg: SparkConfig, cams=None, frames: slice | None = None, extr
         t_wait = time.perf_counter()
         first_out = None
 
+        source_wait = [0.0]  # seconds spent waiting for the source (arrival, decoding)
+
         def prepared():
             """Tracked and filtered frames in order (on their own thread with live.overlap)."""
-            for arrival in source:
+            frames = iter(source)
+            while True:
+                t0 = time.perf_counter()
+                arrival = next(frames, None)
+                source_wait[0] += time.perf_counter() - t0
+                if arrival is None:
+                    break
                 loop.quiet.wait()  # like the decoding: not beside a multi-threaded fusion region
                 yield from loop.prepare(arrival)
                 if stop.is_set():
@@ -115,7 +123,7 @@ def run_live(rig, cfg: SparkConfig, cams=None, frames: slice | None = None, extr
             # The main thread fuses; with live.overlap the GMAC step and the filter of frame t+1 run meanwhile on
             # their own thread (the compiled kernels release the GIL), each stage still in frame order.
             for x in ahead(prepared(), depth=1, name="spark-track") if loop.overlapped else prepared():
-                idle += time.perf_counter() - t_wait  # waiting for the next frame: its arrival / decoding / tracking
+                idle += time.perf_counter() - t_wait  # overlapped: fusion waiting for the next tracked frame
                 outputs.note(source.pop_events())
                 r = loop.fuse(x)
                 outputs.submit(r, source.newest if follow else None)
@@ -124,6 +132,8 @@ def run_live(rig, cfg: SparkConfig, cams=None, frames: slice | None = None, extr
                 bar.set_postfix(lag=outputs.results[-1]["lag"], points=len(r.cloud), threads=r.threads)
                 t_wait = time.perf_counter()
             outputs.note(source.pop_events())
+            if not loop.overlapped:  # the loop above also ran the tracking: idle is the wait for the source
+                idle = source_wait[0]
         finally:
             bar.close()
             outputs.close()  # every submitted frame is on disk (or the writer's error is raised)
