@@ -1,7 +1,8 @@
 """FusePipeline: rig directory -> FUSE-Flow per frame -> DIR/frame_NNNNNN.ply (+ summary.json), as a stream.
 
 In process (default): frames are decoded ahead by RigReader.stream (prefetch), denoised by the temporal stage
-(fusion/temporal.py, unless temporal.stateless), fused one at a time and handed to a writer thread, so reading, compute and disk I/O overlap. With an engine from
+(fusion/temporal.py, unless temporal.stateless; on its own thread one frame ahead where a core is free, live.overlap),
+fused one at a time and handed to a writer thread, so reading, compute and disk I/O overlap. With an engine from
 spark_cli.engine (Ray), chunks of frames are fused by tasks that each rebuild this pipeline in their worker
 (`fuse_chunk`); the temporal stage's output at a frame depends only on a bounded run of frames before it, which
 a chunk (or --resume) steps over first (depth only), so every engine writes the same bytes. Either way memory stays flat for any length: the run keeps running sums, never per-frame lists.
