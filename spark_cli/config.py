@@ -239,7 +239,7 @@ class LiveConfig:
     prefetch: int = 2  # frames read and decoded ahead on the source thread
     rerun_every: int = 1  # --rerun / --viewer: log every k-th frame's cloud (poses, events and metrics of every frame)
     quiet_fuse: bool = True  # writing and decoding ahead wait while fusion runs on several threads (a preempted thread stalls the region)
-    overlap: str = "auto"  # on | off | auto (= on when a core is free at the start): the stages before fusion (spark run: GMAC + filter; spark fuse: the temporal stage) run one frame ahead on their own thread
+    overlap: str = "auto"  # on | off | auto (= on when a core is idle at the start): the stages before fusion (spark run: GMAC + filter; spark fuse: the temporal stage) run one frame ahead on their own thread
 
 
 @dataclass

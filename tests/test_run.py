@@ -419,3 +419,18 @@ def test_ahead_keeps_order_raises_in_the_consumer_and_stops_early():
     assert next(it) == 0
     it.close()  # the consumer leaves: the producer stops within its queue depth
     assert len(names) <= 4
+
+
+def test_overlap_auto_follows_the_idle_cores(monkeypatch):
+    from spark_cli.live import threads
+
+    monkeypatch.setattr(threads, "cores", lambda: 2)
+    monkeypatch.setattr(threads.os, "cpu_count", lambda: 2)
+    seen = iter([(1000.0, 4000.0), (1036.0, 4040.0)])  # 36 of 40 jiffies idle on 2 CPUs: 1.8 cores idle
+    monkeypatch.setattr(threads, "_cpu_times", lambda: next(seen))
+    assert abs(threads.idle_cores(0.0) - 1.8) < 1e-9
+    seen = iter([(1000.0, 4000.0), (1036.0, 4040.0)])
+    assert threads.overlap_on("auto") and threads.overlap_on("on") and not threads.overlap_on("off")
+    seen = iter([(1000.0, 4000.0), (1002.0, 4040.0)])  # others keep both CPUs busy: 0.1 idle
+    monkeypatch.setattr(threads, "_cpu_times", lambda: next(seen))
+    assert not threads.overlap_on("auto")

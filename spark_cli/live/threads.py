@@ -68,12 +68,38 @@ class FreeCores:
         return cores() - max(0.0, load - own)
 
 
+def _cpu_times() -> tuple[float, float] | None:
+    """(idle, total) jiffies of all CPUs from /proc/stat (Linux), None elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            v = [float(x) for x in f.readline().split()[1:9]]  # user nice system idle iowait irq softirq steal
+    except (OSError, ValueError):
+        return None
+    return v[3] + v[4], sum(v)
+
+
+def idle_cores(window: float = 0.2) -> float:
+    """Cores idle right now: /proc/stat sampled `window` seconds apart (not the 1-minute load average, which a
+    run that just ended, e.g. the previous benchmark row, still carries); FreeCores() where /proc/stat is absent."""
+    import time
+
+    a = _cpu_times()
+    if a is None:
+        return FreeCores()()
+    time.sleep(window)
+    b = _cpu_times()
+    if b is None or b[1] <= a[1]:
+        return FreeCores()()
+    n = os.cpu_count() or 1  # /proc/stat counts every CPU of the machine
+    return min(float(cores()), n * (b[0] - a[0]) / (b[1] - a[1]))
+
+
 def overlap_on(setting: str) -> bool:
-    """live.overlap: on | off | auto. auto: on when other processes leave a whole core free at the start; on a
-    machine whose cores are all taken the extra thread only adds GIL hand-overs (run 5 at load 10: 0.83-0.91x)."""
+    """live.overlap: on | off | auto. auto: on when a whole core is idle at the start; on a machine whose cores
+    are all taken the extra thread only adds GIL hand-overs (run 5 at load 10: 0.83-0.91x)."""
     if setting != "auto":
         return setting == "on"
-    return cores() >= 2 and FreeCores()() >= 1.5
+    return cores() >= 2 and idle_cores() >= 1.5
 
 
 class ThreadGovernor:
