@@ -1,7 +1,8 @@
 """FusePipeline: rig directory -> FUSE-Flow per frame -> DIR/frame_NNNNNN.ply (+ summary.json), as a stream.
 
 In process (default): frames are decoded ahead by RigReader.stream (prefetch), denoised by the temporal stage
-(fusion/temporal.py, unless temporal.stateless), fused one at a time and handed to a writer thread, so reading, compute and disk I/O overlap. With an engine from
+(fusion/temporal.py, unless temporal.stateless; on its own thread one frame ahead where a core is free, live.overlap),
+fused one at a time and handed to a writer thread, so reading, compute and disk I/O overlap. With an engine from
 spark_cli.engine (Ray), chunks of frames are fused by tasks that each rebuild this pipeline in their worker
 (`fuse_chunk`); the temporal stage's output at a frame depends only on a bounded run of frames before it, which
 a chunk (or --resume) steps over first (depth only), so every engine writes the same bytes. Either way memory stays flat for any length: the run keeps running sums, never per-frame lists.
@@ -38,7 +39,7 @@ from spark_cli.io.manifest import MANIFEST, FrameManifest, file_size
 from spark_cli.io.outputs import claim_output_dir
 from spark_cli.io.ply import cloud_parts, read_cloud, write_bytes
 from spark_cli.io.writer import AsyncWriter
-from spark_cli.live.threads import ThreadGovernor, cores
+from spark_cli.live.threads import FreeCores, ThreadGovernor, ahead, cores, overlap_on
 from spark_cli.rig.format import RIG_FILE, frame_name
 from spark_cli.rig.reader import Frame, RigReader
 
@@ -137,6 +138,7 @@ class FusePipeline:
         self._fuser: FuseFlow | None = None
         self._temporal: TemporalStage | None = None
         self.governor: ThreadGovernor | None = None  # fuse.threads = 0 on the CPU: the measured-fastest thread count
+        self.overlapped = False  # the temporal stage runs on its own thread (clouds(), live.overlap)
         self._fused = 0  # frames fused by this pipeline (the first pays for compiling / allocation: not timed for the governor)
         self.expected_frames = len(self.reader)  # what fuse.compile = auto weighs (run() sets the frames to do)
 
@@ -174,7 +176,7 @@ class FusePipeline:
             if self.cfg.fuse.threads <= 0:  # a contested core stalls every op: start leaving one to decoding and the
                 self._fuser.threads = auto_threads(reserve=1)  # PLY writer, then keep the thread count measured fastest
                 if self._fuser.device.type == "cpu":
-                    self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=self._fuser.threads)
+                    self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=self._fuser.threads, free=FreeCores())
         return self._fuser
 
     def should_compile(self, frames: int) -> bool:
@@ -234,12 +236,23 @@ class FusePipeline:
         return cloud, dt
 
     def clouds(self, positions=None) -> Iterator[tuple[int, FusedCloud, float]]:
-        """(frame index, fused cloud, compute seconds) per frame, without writing anything."""
+        """(frame index, fused cloud, compute seconds) per frame, without writing anything. The temporal stage
+        runs on its own thread one frame ahead of fusion (in frame order: its state), overlapping it
+        (live.overlap; auto: when a core is free)."""
         positions = list(range(len(self.reader))) if positions is None else list(positions)
-        for p, frame in zip(positions, self.reader.stream(positions, prefetch=max(1, self.cfg.reader.prefetch))):
-            t0 = time.perf_counter()
-            cloud, _ = self.fuse_one(self.denoise(p, frame))
-            yield frame.index, cloud, time.perf_counter() - t0  # compute: the temporal stage and fusion
+        self.fuser, self.temporal  # noqa: B018 - built here, not on the temporal stage's thread
+
+        def denoised():
+            for p, frame in zip(positions, self.reader.stream(positions, prefetch=max(1, self.cfg.reader.prefetch))):
+                t0 = time.perf_counter()
+                frame = self.denoise(p, frame)
+                yield frame, time.perf_counter() - t0
+
+        self.overlapped = self.temporal is not None and overlap_on(self.cfg.live.overlap)
+        frames = ahead(denoised(), depth=1) if self.overlapped else denoised()
+        for frame, dt in frames:
+            cloud, dt_fuse = self.fuse_one(frame)
+            yield frame.index, cloud, dt + dt_fuse  # compute: the temporal stage and fusion
 
     def frame_path(self, t: int) -> Path:
         return self.out_dir / f"frame_{frame_name(t)}.{self.cfg.fuse.format}"
@@ -390,6 +403,7 @@ class FusePipeline:
             "wall_seconds": float(wall),
             "write_seconds": float(getattr(self, "write_seconds", 0.0)),
             "temporal_seconds": None if self._temporal is None else float(self._temporal.seconds),  # in-process: the stage's share of compute_seconds
+            "overlap": bool(self.overlapped),  # the temporal stage on its own thread (live.overlap)
             **getattr(self, "engine_info", {"engine": "in-process", "workers": 1}),
             "per_worker": per_worker,
             "format": self.cfg.fuse.format,

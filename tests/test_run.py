@@ -31,7 +31,9 @@ from spark_cli.synth import generate
 
 REPO = Path(__file__).resolve().parents[1]
 FRAMES, BUMP_CAM, BUMP_FRAME = 9, 2, 5
-CONFIG = "calib:\n  frames: 1\n  dense_frames: 1\n  prior: features\nfuse:\n  compile: 'off'\n"
+# live.overlap on: the runs below take the overlapped path (tracking / temporal stage on their own thread) whatever
+# the load; test_overlap_off_gives_the_same_run checks the serial path against it.
+CONFIG = "calib:\n  frames: 1\n  dense_frames: 1\n  prior: features\nfuse:\n  compile: 'off'\nlive:\n  overlap: 'on'\n"
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +80,20 @@ def test_same_as_calibrate_online_then_fuse(rig, config, batch, tmp_path):
     s = json.loads((batch / "summary.json").read_text())
     assert s["frames"] == FRAMES and s["ended"] == "end of the rig" and s["cameras"] == 6
     assert set(s["stage_seconds"]) == {"decode", "gmac", "filter", "fuse", "write", "rerun", "idle"}
+
+
+def test_overlap_off_gives_the_same_run(rig, config, batch, tmp_path):
+    serial = tmp_path / "serial.yaml"
+    serial.write_text(CONFIG.replace("overlap: 'on'", "overlap: 'off'"))
+    main(["run", str(rig), "--out", str(tmp_path / "run"), "--config", str(serial), "--no-progress"])
+    main(["fuse", str(rig), "--extrinsics", str(batch / "extrinsics.json"), "--config", str(serial), "--out", str(tmp_path / "fuse"), "--no-progress"])
+    main(["fuse", str(rig), "--extrinsics", str(batch / "extrinsics.json"), "--config", str(config), "--out", str(tmp_path / "fuse-on"), "--no-progress"])
+    assert json.loads((batch / "summary.json").read_text())["overlap"] and not json.loads((tmp_path / "run" / "summary.json").read_text())["overlap"]
+    assert json.loads((tmp_path / "fuse-on" / "summary.json").read_text())["overlap"]
+    np.testing.assert_array_equal(load_extrinsics(tmp_path / "run" / "extrinsics.json").series, load_extrinsics(batch / "extrinsics.json").series)
+    assert_same_clouds(clouds(tmp_path / "run"), clouds(batch))
+    assert_same_clouds(clouds(tmp_path / "fuse"), clouds(batch))
+    assert_same_clouds(clouds(tmp_path / "fuse-on"), clouds(batch))
 
 
 def test_bump_event_and_points_on_gt_after_it(rig, batch):
@@ -343,3 +359,78 @@ def test_a_second_run_into_the_same_out_needs_overwrite(tiny, tmp_path, capsys):
     main(["run", str(tiny), "--frames", "0:1", "--out", str(out), "--overwrite", "--no-progress"])
     assert [p.name for p in out.glob("frame_*")] == [first[0]] and len(first) > 1  # the earlier run's other frames are gone
     assert (out / "notes.txt").read_text() == "mine" and json.loads((out / "summary.json").read_text())["frames"] == 1
+
+
+def test_thread_governor_never_tries_more_threads_than_the_free_cores():
+    from spark_cli.live.threads import ThreadGovernor
+
+    free = [2.0]
+    g = ThreadGovernor([1, 2], explore=2, first=1, free=lambda: free[0])
+    cost = {1: 0.2, 2: 0.1}
+    picks = []
+    for i in range(30):
+        if i == 10:
+            free[0] = 0.4  # another process takes the second core: a 2-thread frame would stall (seconds)
+        c = g.pick()
+        picks.append(c)
+        g.record(c, cost[c])
+    assert picks[:2] == [1, 2] and picks[2:10].count(2) >= 6  # both free: the faster 2 threads
+    assert set(picks[10:]) == {1}  # not even explored while a core is taken, although 2 was measured faster
+
+
+def test_free_cores_discounts_this_process_own_load(monkeypatch):
+    import os
+
+    from spark_cli.live import threads
+
+    monkeypatch.setattr(threads, "cores", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.9, 1.9, 1.9))
+    f = threads.FreeCores()
+    f.samples = [(0.0, 0.0)]  # as if 100 s ago at CPU 0: then this process has used ~0 CPU per second since
+    assert abs(f() - 0.1) < 0.01  # the load is someone else's: 0.1 cores free
+    import resource
+    import time
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    f.samples = [(time.monotonic() - 10.0, r.ru_utime + r.ru_stime - 18.0)]  # 1.8 cores of our own over 10 s
+    assert abs(f() - 1.9) < 0.05  # our own threads make most of the load: 1.9 free
+
+
+def test_ahead_keeps_order_raises_in_the_consumer_and_stops_early():
+    import threading
+
+    from spark_cli.live.threads import ahead
+
+    names = []
+
+    def items(n, fail_at=None):
+        for i in range(n):
+            names.append(threading.current_thread().name)
+            if i == fail_at:
+                raise ValueError(f"item {i}")
+            yield i
+
+    assert list(ahead(items(20), depth=2, torch_threads=None)) == list(range(20))
+    assert set(names) == {"spark-ahead"}  # produced on the background thread
+    with pytest.raises(ValueError, match="item 3"):
+        list(ahead(items(10, fail_at=3), torch_threads=None))
+    names.clear()
+    it = ahead(items(1000), depth=1, torch_threads=None)
+    assert next(it) == 0
+    it.close()  # the consumer leaves: the producer stops within its queue depth
+    assert len(names) <= 4
+
+
+def test_overlap_auto_follows_the_idle_cores(monkeypatch):
+    from spark_cli.live import threads
+
+    monkeypatch.setattr(threads, "cores", lambda: 2)
+    monkeypatch.setattr(threads.os, "cpu_count", lambda: 2)
+    seen = iter([(1000.0, 4000.0), (1036.0, 4040.0)])  # 36 of 40 jiffies idle on 2 CPUs: 1.8 cores idle
+    monkeypatch.setattr(threads, "_cpu_times", lambda: next(seen))
+    assert abs(threads.idle_cores(0.0) - 1.8) < 1e-9
+    seen = iter([(1000.0, 4000.0), (1036.0, 4040.0)])
+    assert threads.overlap_on("auto") and threads.overlap_on("on") and not threads.overlap_on("off")
+    seen = iter([(1000.0, 4000.0), (1002.0, 4040.0)])  # others keep both CPUs busy: 0.1 idle
+    monkeypatch.setattr(threads, "_cpu_times", lambda: next(seen))
+    assert not threads.overlap_on("auto")

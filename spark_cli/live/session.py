@@ -24,6 +24,7 @@ from spark_cli.io.outputs import claim_output_dir
 from spark_cli.live.loop import LiveLoop
 from spark_cli.live.outputs import FORMATS, LiveOutputs
 from spark_cli.live.source import FrameSource
+from spark_cli.live.threads import ahead, overlap_on
 from spark_cli.live.tracker import GmacTracker
 
 STAGES = ("decode", "gmac", "filter", "fuse", "write", "rerun", "idle")
@@ -99,22 +100,40 @@ def run_live(rig, cfg: SparkConfig, cams=None, frames: slice | None = None, extr
         idle = 0.0
         t_wait = time.perf_counter()
         first_out = None
-        try:
-            for arrival in source:
-                idle += time.perf_counter() - t_wait
-                outputs.note(source.pop_events())
-                for r in loop.process_frame(arrival):
-                    outputs.submit(r, source.newest if follow else None)
-                    first_out = first_out or (time.perf_counter(), len(outputs.frames))
-                    bar.update(1)
-                    bar.set_postfix(lag=outputs.results[-1]["lag"], points=len(r.cloud), threads=r.threads)
+
+        source_wait = [0.0]  # seconds spent waiting for the source (arrival, decoding)
+
+        def prepared():
+            """Tracked and filtered frames in order (on their own thread with live.overlap)."""
+            frames = iter(source)
+            while True:
+                t0 = time.perf_counter()
+                arrival = next(frames, None)
+                source_wait[0] += time.perf_counter() - t0
+                if arrival is None:
+                    break
+                loop.quiet.wait()  # like the decoding: not beside a multi-threaded fusion region
+                yield from loop.prepare(arrival)
                 if stop.is_set():
                     break
+            yield from loop.prepare_rest()
+
+        loop.overlapped = overlap_on(cfg.live.overlap)
+        try:
+            # The main thread fuses; with live.overlap the GMAC step and the filter of frame t+1 run meanwhile on
+            # their own thread (the compiled kernels release the GIL), each stage still in frame order.
+            for x in ahead(prepared(), depth=1, name="spark-track") if loop.overlapped else prepared():
+                idle += time.perf_counter() - t_wait  # overlapped: fusion waiting for the next tracked frame
+                outputs.note(source.pop_events())
+                r = loop.fuse(x)
+                outputs.submit(r, source.newest if follow else None)
+                first_out = first_out or (time.perf_counter(), len(outputs.frames))  # after it: steady state
+                bar.update(1)
+                bar.set_postfix(lag=outputs.results[-1]["lag"], points=len(r.cloud), threads=r.threads)
                 t_wait = time.perf_counter()
             outputs.note(source.pop_events())
-            for r in loop.finish():
-                outputs.submit(r, source.newest if follow else None)
-                bar.update(1)
+            if not loop.overlapped:  # the loop above also ran the tracking: idle is the wait for the source
+                idle = source_wait[0]
         finally:
             bar.close()
             outputs.close()  # every submitted frame is on disk (or the writer's error is raised)
@@ -165,6 +184,7 @@ def _summary(rig, spec, cfg, loop, outputs, source, stop, wall, idle, first_out,
         "stage_seconds": stage,  # wall seconds per stage; decode, write and rerun run on their own threads (overlapped)
         "steady_frames": n - skip,
         "steady_stage_seconds": steady_stage,  # the same over the frames that steady_fps counts (write/rerun/idle: whole run)
+        "overlap": bool(loop.overlapped),  # live.overlap: tracking (GMAC + filter) on its own thread, beside fusion
         "fuse_threads": {str(k): sum(1 for r in res if r["threads"] == k) for k in sorted({r["threads"] for r in res})},
         "lag_frames": None if not source.follow else {"max": int(max(r["lag"] for r in res)), "mean": float(np.mean([r["lag"] for r in res]))},
         "latency_ms": None if not len(lat) else {"p50": float(1000 * np.percentile(lat, 50)), "p95": float(1000 * np.percentile(lat, 95)),

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import queue
+import sys
 import threading
+from typing import Iterable, Iterator
 
 
 def cores() -> int:
@@ -37,6 +40,68 @@ class QuietGate:
             self._open.set()
 
 
+class FreeCores:
+    """Cores that other processes leave free, from the 1-minute load average minus this process's own share.
+
+    The load average counts our own threads too (a benchmark alone on 2 cores reads 1.7-2.8), so it is corrected
+    by the CPU this process used over about the same minute (getrusage, sampled at each call). Called per frame."""
+
+    def __init__(self, window: float = 60.0):
+        self.window = window
+        self.samples: list[tuple[float, float]] = []  # (monotonic time, process CPU seconds)
+
+    def __call__(self) -> float:
+        import resource
+        import time
+
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        now, cpu = time.monotonic(), r.ru_utime + r.ru_stime
+        self.samples.append((now, cpu))
+        while len(self.samples) > 2 and now - self.samples[1][0] >= self.window:
+            self.samples.pop(0)
+        t0, c0 = self.samples[0]
+        own = (cpu - c0) / (now - t0) if now - t0 > 1.0 else 0.0
+        try:
+            load = os.getloadavg()[0]
+        except OSError:
+            return float(cores())
+        return cores() - max(0.0, load - own)
+
+
+def _cpu_times() -> tuple[float, float] | None:
+    """(idle, total) jiffies of all CPUs from /proc/stat (Linux), None elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            v = [float(x) for x in f.readline().split()[1:9]]  # user nice system idle iowait irq softirq steal
+    except (OSError, ValueError):
+        return None
+    return v[3] + v[4], sum(v)
+
+
+def idle_cores(window: float = 0.2) -> float:
+    """Cores idle right now: /proc/stat sampled `window` seconds apart (not the 1-minute load average, which a
+    run that just ended, e.g. the previous benchmark row, still carries); FreeCores() where /proc/stat is absent."""
+    import time
+
+    a = _cpu_times()
+    if a is None:
+        return FreeCores()()
+    time.sleep(window)
+    b = _cpu_times()
+    if b is None or b[1] <= a[1]:
+        return FreeCores()()
+    n = os.cpu_count() or 1  # /proc/stat counts every CPU of the machine
+    return min(float(cores()), n * (b[0] - a[0]) / (b[1] - a[1]))
+
+
+def overlap_on(setting: str) -> bool:
+    """live.overlap: on | off | auto. auto: on when a whole core is idle at the start; on a machine whose cores
+    are all taken the extra thread only adds GIL hand-overs (run 5 at load 10: 0.83-0.91x)."""
+    if setting != "auto":
+        return setting == "on"
+    return cores() >= 2 and idle_cores() >= 1.5
+
+
 class ThreadGovernor:
     """fuse.threads = 0 in the live loop: each frame runs with the thread count that has been fastest *measured*.
 
@@ -47,8 +112,12 @@ class ThreadGovernor:
     doubling each time it is still slower (at most 16x), so a load change is followed within a few frames and a
     stalling setting costs little."""
 
-    def __init__(self, candidates: list[int], explore: int = 8, first: int | None = None):
+    def __init__(self, candidates: list[int], explore: int = 8, first: int | None = None, free=None):
         self.cands = sorted(set(max(1, c) for c in candidates))
+        # free() -> cores other processes leave free (FreeCores): a count above it is neither tried nor kept. Why: on
+        # a loaded machine one 2-thread frame took 8-30 s (each of its barriers waits for a preempted thread), so
+        # even one exploration there cost more than the whole run gains (docs/live.md run 5).
+        self.free = free
         self.first = first if first in self.cands else self.cands[-1]  # tried first (e.g. auto_threads(): the load now)
         self.mean: dict[int, float | None] = {c: None for c in self.cands}
         self.explore = {c: explore for c in self.cands}
@@ -60,13 +129,16 @@ class ThreadGovernor:
         return min(known, key=known.get) if known else self.cands[-1]
 
     def pick(self) -> int:
-        if self.mean[self.first] is None:
+        cap = self.cands[-1] if self.free is None else max(1, int(self.free() + 0.5))
+        cands = [c for c in self.cands if c <= cap] or self.cands[:1]
+        if self.first in cands and self.mean[self.first] is None:
             return self.first
-        for c in reversed(self.cands):
+        for c in reversed(cands):
             if self.mean[c] is None:
                 return c
-        b = self.best()
-        for c in self.cands:
+        known = {c: self.mean[c] for c in cands}
+        b = min(known, key=known.get)
+        for c in cands:
             if c != b and self.since[c] >= self.explore[c]:
                 return c
         return b
@@ -79,3 +151,61 @@ class ThreadGovernor:
             self.since[k] = 0 if k == c else self.since[k] + 1
         if c != b and m is not None:  # an exploration: back off while it stays slower
             self.explore[c] = self.base if self.mean[c] < self.mean[b] else min(16 * self.base, 2 * self.explore[c])
+
+
+_DONE = object()
+GIL_SWITCH_S = 0.0005  # seconds: Python's switch interval while an `ahead` thread runs (default 0.005)
+
+
+def ahead(items: Iterable, depth: int = 1, torch_threads: int | None = 1, name: str = "spark-ahead") -> Iterator:
+    """Iterate `items` on a background thread, up to `depth` items ahead of the consumer, in order.
+
+    Why: a stage that must run in frame order (the temporal stage, GMAC's step) but not on fusion's thread then
+    overlaps with the fusion of the frame before, on the other core (compiled kernels release the GIL:
+    fusion/device.py). `torch_threads`: the intra-op threads of that thread (its OpenMP setting is its own), 1
+    so that it does not start a parallel region of its own next to fusion's. An exception in `items` is raised
+    in the consumer; a consumer that stops early stops the thread (at its next item)."""
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(x) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(x, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run() -> None:
+        try:
+            if torch_threads:
+                import torch
+
+                torch.set_num_threads(torch_threads)
+            for x in items:
+                if not put((x, None)):
+                    return
+        except BaseException as e:  # noqa: BLE001 - surfaced in the consumer
+            put((_DONE, e))
+            return
+        put((_DONE, None))
+
+    th = threading.Thread(target=run, name=name, daemon=True)
+    # The fusing thread re-takes the GIL after every kernel (~40 per frame); while the other thread runs Python
+    # (GMAC's step) it would wait up to the switch interval (5 ms) each time: a shorter one while both run.
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch, GIL_SWITCH_S))
+    th.start()
+    try:
+        while True:
+            x, err = q.get()
+            if x is _DONE:
+                if err is not None:
+                    raise err
+                return
+            yield x
+    finally:
+        stop.set()
+        th.join(timeout=30)
+        sys.setswitchinterval(switch)
