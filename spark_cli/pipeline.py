@@ -18,7 +18,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import re
 import socket
 import threading
 import time
@@ -36,7 +35,7 @@ from spark_cli.fusion.temporal import TemporalStage, depth_frame, moved_events, 
 from spark_cli.io.atomic import atomic_file, remove_stale_temps
 from spark_cli.io.extrinsics import load_extrinsics
 from spark_cli.io.manifest import MANIFEST, FrameManifest, file_size
-from spark_cli.io.outputs import claim_output_dir
+from spark_cli.io.outputs import claim_output_dir, stream_names
 from spark_cli.io.ply import cloud_parts, read_cloud, write_bytes
 from spark_cli.io.writer import AsyncWriter
 from spark_cli.live.threads import FreeCores, ThreadGovernor, ahead, cores, overlap_on
@@ -45,7 +44,7 @@ from spark_cli.rig.reader import Frame, RigReader
 
 FORMATS = ("ply", "npz")
 # What a fuse run writes into OUT (and --overwrite removes; nothing else there is touched).
-OWNED = re.compile(r"^(frame_\d{6,}\.(ply|npz)|summary\.json|" + re.escape(MANIFEST) + r")$")
+OWNED = stream_names("summary.json", MANIFEST)
 # fuse.compile = auto (docs/performance.md "compile: auto", bench/compile_auto.py): compile when the seconds it
 # saves, (eager - compiled) per megapixel-frame x pixels x cameras x frames, exceed what compiling costs.
 COMPILE_SAVING_S_PER_MPX = 0.12  # seconds saved per (megapixel x camera x frame), one compute thread

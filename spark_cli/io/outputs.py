@@ -60,6 +60,11 @@ def check_output_file(path: str | Path, option: str = "--out") -> Path:
     return p
 
 
+def stream_names(*files: str) -> re.Pattern:
+    """What a streaming run owns in its folder: the per-frame clouds (frame_NNNNNN.ply / .npz) and `files`."""
+    return re.compile(r"^(frame_\d{6,}\.(ply|npz)|" + "|".join(map(re.escape, files)) + r")$")
+
+
 def claim_output_dir(path: str | Path, owned: re.Pattern, resume: bool = False, overwrite: bool = False, option: str = "--out",
                      can_resume: bool = True) -> Path:
     """Make `path` ready for a streaming run. `owned` matches the names an earlier run of the same command writes

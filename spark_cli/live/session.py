@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import re
 import signal
 import threading
 import time
@@ -20,7 +19,7 @@ from spark_cli.config import SparkConfig, config_to_dict
 from spark_cli.errors import SparkError
 from spark_cli.io.atomic import atomic_file
 from spark_cli.io.extrinsics import load_extrinsics, save_extrinsics
-from spark_cli.io.outputs import claim_output_dir
+from spark_cli.io.outputs import claim_output_dir, stream_names
 from spark_cli.live.loop import LiveLoop
 from spark_cli.live.outputs import FORMATS, LiveOutputs
 from spark_cli.live.source import FrameSource
@@ -29,7 +28,7 @@ from spark_cli.live.tracker import GmacTracker
 
 STAGES = ("decode", "gmac", "filter", "fuse", "write", "rerun", "idle")
 # What a run writes in OUT: --overwrite removes exactly these; anything else there is never touched.
-OWNED = re.compile(r"^(frame_\d{6,}\.(ply|npz)|extrinsics\.json|summary\.json)$")
+OWNED = stream_names("extrinsics.json", "summary.json")
 
 
 class Stop(threading.Event):
