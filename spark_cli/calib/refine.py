@@ -36,6 +36,19 @@ def associate_all(views: list[dense.DepthViews], T: np.ndarray, pairs, gate: flo
     return dense.Associations(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("i", "j", "p", "q", "n", "sigma")))
 
 
+def gate_matches(m: Matches, T: np.ndarray, gate: float, cfg: CalibConfig, gate_sigmas: float = 3.0) -> Matches:
+    """The keypoint matches that agree with the poses T: lifted points within max(gate, 3 sigma) of each other in
+    the reference frame, like the dense association's gate. A RANSAC edge can be wrong (a pair with little overlap
+    whose inliers fit a look-alike); its matches then project far off, or behind the camera, where the reprojection
+    residual is ~1e8 and its gradient swamped the whole solve (the poses stopped moving: 0.3 deg / 11 mm left)."""
+    Xi = np.einsum("mij,mj->mi", T[m.i, :3, :3], m.p_i) + T[m.i, :3, 3]
+    Xj = np.einsum("mij,mj->mi", T[m.j, :3, :3], m.p_j) + T[m.j, :3, 3]
+    sig = lambda z: cfg.depth_sigma0 + cfg.depth_sigma2 * np.maximum(z - 0.4, 0) ** 2
+    tol = np.maximum(gate, gate_sigmas * np.hypot(sig(m.p_i[:, 2]), sig(m.p_j[:, 2])))
+    k = np.linalg.norm(Xi - Xj, axis=1) < tol
+    return Matches(m.i[k], m.j[k], m.uv_i[k], m.uv_j[k], m.p_i[k], m.p_j[k])
+
+
 @dataclass
 class CameraStats:
     residual_mm: float  # median |point-to-plane| over its associations
@@ -133,9 +146,12 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
     T = T.copy()
     lam = 0.0 if variant in ("no_geo", "prior") else cfg.lambda_geo
 
-    def matches_of(cams):
+    def matches_of(cams, gate=None):
         keep = [m for m in matches if m.i in cams and m.j in cams]
-        return Matches.from_pairs(keep) if (keep and cfg.sparse_weight > 0) else None
+        if not keep or cfg.sparse_weight <= 0:
+            return None
+        m = Matches.from_pairs(keep)
+        return m if gate is None else gate_matches(m, T, gate, cfg)
 
     def run_rounds(cams, gates, converge=0):
         """Association + solve per gate, then up to `converge` more rounds at the last gate until no camera moves
@@ -146,7 +162,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
         sol = None
         for r, gate in enumerate(list(gates) + [gates[-1]] * converge):
             assoc = associate_all(views, T, ordered_pairs(cams), gate, cfg)
-            pb = Problem(T, free, K, matches_of(cams), assoc, prior_poses, L_prior, lam=lam, sigma_px=cfg.sigma_px / max(cfg.sparse_weight, 1e-9),
+            pb = Problem(T, free, K, matches_of(cams, gate), assoc, prior_poses, L_prior, lam=lam, sigma_px=cfg.sigma_px / max(cfg.sparse_weight, 1e-9),
                          robust_k=cfg.robust_k)
             if variant == "prior":
                 break
@@ -163,7 +179,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
     for _ in range(2):
         free = [k for k in cams if k != ref]
         assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
-        H = information(Problem(T, free, K, matches_of(cams), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
+        H = information(Problem(T, free, K, matches_of(cams, cfg.dense_dist_end), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
         bad = {}
         for k in free:
             st = camera_stats(k, assoc, T, 0, np.zeros((6, 6)), H[k])
@@ -182,7 +198,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
             sol = run_rounds(cams, [cfg.dense_dist_end], cfg.converge_rounds)
     free = [k for k in cams if k != ref]
     assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
-    H = information(Problem(T, free, K, matches_of(cams), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
+    H = information(Problem(T, free, K, matches_of(cams, cfg.dense_dist_end), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
     cov = sol.cov if sol is not None else np.zeros((n, 6, 6))
     if sol is None:  # prior only: the prior's own uncertainty
         for k in free:
