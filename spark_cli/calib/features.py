@@ -36,7 +36,7 @@ class PairMatches:
 
 def _detector(method: str, max_features: int):
     if method == "sift":
-        return cv2.SIFT_create(nfeatures=max_features)
+        return cv2.SIFT_create(nfeatures=max_features, enable_precise_upscale=True)
     if method == "orb":
         return cv2.ORB_create(nfeatures=max_features)
     raise ValueError(f"unknown feature method {method!r} (sift | orb)")
