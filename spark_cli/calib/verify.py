@@ -243,6 +243,12 @@ def choose(V: Views, T: np.ndarray, k: int, partners: list[int], cands: list[Can
         Tk[k] = c.T
         c.score = score(V, Tk, k, partners, cfg)
     order = sorted(cands, key=lambda c: -c.score.score)
+    # A given pose (rig.yaml, a prior file) that passes and is not distinct from the best, within the margin, is kept:
+    # the verification cannot tell poses a few cm apart, so a keypoint edge must not replace it by a hair of score.
+    given = next((c for c in order if c.source in ("rig", "file") and c.score.passed and not distinct(c.T, order[0].T, cfg)
+                  and order[0].score.score - c.score.score < cfg.verify_margin), None)
+    if given is not None:
+        order = [given] + [c for c in order if c is not given]
     best = order[0]
     rival = next((c for c in order[1:] if distinct(c.T, best.T, cfg)), None)
     margin = best.score.score - rival.score.score if rival is not None else float("nan")
