@@ -120,6 +120,10 @@ calib:
   min_dense_inliers: 300
   max_sigma_rot_deg: 0.5
   max_sigma_t: 0.02
+  accuracy_rot_deg: 0.1
+  accuracy_t: 0.005
+  accuracy_sigmas: 3.0
+  max_norm_residual: 0.5
   online_samples: 600
   online_downsample: 0
   online_iters: 1

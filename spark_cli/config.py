@@ -171,6 +171,11 @@ class CalibConfig:
     min_dense_inliers: int = 300  # associations (all partners, all frames) at the final pose
     max_sigma_rot_deg: float = 0.5  # degrees, geometric-only uncertainty above which a camera fails
     max_sigma_t: float = 0.02  # metres, same for translation
+    # "uncertain" (placed, but flagged in the report): the accuracy the result claims and how it is checked
+    accuracy_rot_deg: float = 0.1  # degrees, the claimed accuracy (docs/calibration.md)
+    accuracy_t: float = 0.005  # metres
+    accuracy_sigmas: float = 3.0  # uncertain when this many 1-sigma (largest axis) exceed the claim
+    max_norm_residual: float = 0.5  # uncertain above this median |residual| / noise sigma (good poses: 0.18-0.24)
     # online (Eq. 7)
     online_samples: int = 600  # source pixels per camera and frame
     online_downsample: int = 0  # per-frame depth taken every f-th pixel (0 = auto: about 160 px wide; 320x240 -> 2, VGA -> 4)
@@ -371,7 +376,7 @@ RULES: dict[str, Rule] = {
     "calib.prior_sigma_rot_deg": POS, "calib.prior_sigma_t": POS, "calib.sigma_px": POS, "calib.dense_samples": POS,
     "calib.dense_frames": POS, "calib.dense_dist_start": POS, "calib.dense_dist_end": POS, "calib.outer_iters": POS,
     "calib.rig_outer_iters": POS, "calib.rig_dense_samples": POS, "calib.depth_sigma0": POS, "calib.robust_k": POS,
-    "calib.max_nfev": POS, "calib.min_valid_depth": UNIT, "calib.max_sigma_rot_deg": POS, "calib.max_sigma_t": POS,
+    "calib.max_nfev": POS, "calib.min_valid_depth": UNIT, "calib.max_sigma_rot_deg": POS, "calib.max_sigma_t": POS, "calib.accuracy_rot_deg": POS, "calib.accuracy_t": POS, "calib.accuracy_sigmas": POS, "calib.max_norm_residual": POS,
     "calib.online_samples": POS, "calib.online_iters": POS, "calib.online_dist": POS, "calib.temp_window": POS,
     "calib.verify_width": POS, "calib.verify_sigmas": POS, "calib.verify_tol": POS, "calib.verify_max_front": UNIT,
     "calib.verify_min_agree": UNIT, "calib.verify_min_normals": UNIT, "calib.verify_min_points": POS, "calib.verify_front_weight": Rule(lo=0.0),

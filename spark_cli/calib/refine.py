@@ -59,6 +59,8 @@ class CameraStats:
     sigma_t_mm: float  # 1-sigma translation uncertainty (largest axis)
     geo_sigma_rot_deg: float  # same from the geometric terms alone (degeneracy check)
     geo_sigma_t_mm: float
+    norm_residual: float = float("nan")  # median |point-to-plane| / the pair's noise sigma (~0.5-1 where the model fits)
+    weak_axis: tuple = (0.0, 0.0, 0.0)  # reference-frame direction of the largest geometric translation uncertainty
 
 
 def _sigmas(C: np.ndarray) -> tuple[float, float]:
@@ -73,15 +75,19 @@ def camera_stats(k: int, assoc: dense.Associations, T: np.ndarray, n_matches: in
         nw = np.einsum("mij,mj->mi", T[assoc.j[sel], :3, :3], assoc.n[sel])
         r = np.abs((nw * (X - Q)).sum(1)) * 1000
         med, rms = float(np.median(r)), float(np.sqrt(np.mean(r**2)))
+        nres = float(np.median(r / (1000 * assoc.sigma[sel])))
     else:
-        med = rms = float("nan")
+        med = rms = nres = float("nan")
     sr, st = _sigmas(cov)
+    axis = (0.0, 0.0, 0.0)
     try:
         Cg = np.linalg.inv(H_geo + 1e-12 * np.eye(6))
         gr, gt = _sigmas(Cg)
+        w, V = np.linalg.eigh(Cg[3:, 3:])
+        axis = tuple(float(x) for x in np.round(V[:, -1] * np.sign(V[np.argmax(np.abs(V[:, -1])), -1]), 2))
     except np.linalg.LinAlgError:
         gr = gt = float("inf")
-    return CameraStats(med, rms, int(sel.sum()), n_matches, sr, st, gr, gt)
+    return CameraStats(med, rms, int(sel.sum()), n_matches, sr, st, gr, gt, nres, axis)
 
 
 def photo_failures(frame: Frame, T: np.ndarray, cams: list[int], ref: int, assoc: dense.Associations, cfg: CalibConfig) -> dict:

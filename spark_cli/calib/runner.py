@@ -129,6 +129,7 @@ class Start:
     notes: list[str]
     timing: dict
     checks: dict  # camera -> final verify.Score at the refined pose
+    uncertain: dict = dataclasses.field(default_factory=dict)  # placed camera -> why its accuracy is not supported
 
 
 def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: str | None = None, variant: str = "full",
@@ -204,7 +205,29 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
                 guess[k] = T[k].copy()
         active = [k for k in active if k not in failed]
     timing["verify_s"] = time.perf_counter() - t0
-    return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks)
+    uncertain = {k: why for k in active if k != ref and k in stats and (why := uncertainty(stats[k], cfg))} if variant != "prior" else {}
+    return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks, uncertain)
+
+
+def uncertainty(s, cfg: CalibConfig) -> str:
+    """Why a placed camera's refined pose is not supported to the claimed accuracy ('' when it is): the solver's
+    1-sigma (largest axis, joint or geometric-only, whichever is larger) times accuracy_sigmas above
+    accuracy_rot_deg / accuracy_t (degenerate geometry, little overlap: the verification still passes it), or its
+    depth fitting the others worse than the noise model (median |residual| / sigma above max_norm_residual: a pose
+    the solve did not settle, or a depth the model does not describe). Measured on 20 textured 8 x VGA rooms: right
+    poses 0.4-1.0 mm / 0.01-0.02 deg 1-sigma, median 0.18-0.24 sigma."""
+    why = []
+    sr, st = max(s.sigma_rot_deg, s.geo_sigma_rot_deg), max(s.sigma_t_mm, s.geo_sigma_t_mm) / 1000
+    k = cfg.accuracy_sigmas
+    if k * sr > cfg.accuracy_rot_deg or k * st > cfg.accuracy_t:
+        ax = ", ".join(f"{a:+.2f}" for a in s.weak_axis)
+        why.append(f"poorly constrained: 1-sigma {sr:.3f} deg / {1000 * st:.1f} mm (weakest along ({ax}) in the reference frame), "
+                   f"{k:g} sigma exceed the {cfg.accuracy_rot_deg:g} deg / {1000 * cfg.accuracy_t:g} mm claimed: little or "
+                   "one-sided overlap (e.g. one wall); add a camera or texture-rich geometry between it and its partners")
+    if np.isfinite(s.norm_residual) and s.norm_residual > cfg.max_norm_residual:
+        why.append(f"its depth fits the other cameras' worse than the noise model (median residual {s.norm_residual:.2f} sigma > "
+                   f"{cfg.max_norm_residual:g}): the pose may be off by more than the claimed accuracy")
+    return "; ".join(why)
 
 
 def calibrate(reader: RigReader, cfg: CalibConfig, online: bool = False, variant: str = "full", progress: bool = True,
@@ -294,6 +317,8 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
     ser = None if series is None else A[None, None] @ series[:, keep]
     for k, reason in sorted(failed.items()):
         events.append({"frame": None, "camera": ids[k], "event": "failed", "detail": f"camera {ids[k]} not calibrated: {reason}"})
+    for k, reason in sorted(st.uncertain.items()):
+        events.append({"frame": None, "camera": ids[k], "event": "uncertain", "detail": f"camera {ids[k]} placed but uncertain: {reason}"})
     cams_rep = {ids[k]: camera_row(st, k, ref) for k in keep}
     report = {
         "reference": ids[ref],
@@ -305,6 +330,7 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         "cameras": cams_rep,
         "events": events,
         "failed": {ids[k]: r for k, r in failed.items()},
+        "uncertain": {ids[k]: r for k, r in st.uncertain.items()},
         "placement": placement_report(st, ids),
         "notes": notes,
         "timing": timing,
@@ -321,10 +347,11 @@ def camera_row(st: Start, k: int, ref: int) -> dict:
     row = {"prior": st.prior.source[k] or "", "residual_mm": None, "rms_mm": None, "inliers": 0, "matches": 0,
            "sigma_rot_deg": 0.0, "sigma_t_mm": 0.0, "candidate": "reference" if k == ref else (d.source if d else ""),
            "candidates": len(d.candidates) if d else 0, "margin": _finite(d.margin) if d else None, "verify": c.score if c else None,
-           "free_space": c.front if c else None}
+           "free_space": c.front if c else None, "uncertain": st.uncertain.get(k), "norm_residual": None}
     if s is not None:
         row.update(residual_mm=s.residual_mm, rms_mm=s.rms_mm, inliers=s.inliers, matches=s.matches,
-                   sigma_rot_deg=0.0 if k == ref else s.sigma_rot_deg, sigma_t_mm=0.0 if k == ref else s.sigma_t_mm)
+                   sigma_rot_deg=0.0 if k == ref else s.sigma_rot_deg, sigma_t_mm=0.0 if k == ref else s.sigma_t_mm,
+                   norm_residual=_finite(s.norm_residual))
     return row
 
 
