@@ -122,7 +122,7 @@ calib:
   max_sigma_t: 0.02
   accuracy_rot_deg: 0.1
   accuracy_t: 0.005
-  accuracy_sigmas: 3.0
+  accuracy_sigmas: 2.0
   max_norm_residual: 0.5
   online_samples: 600
   online_downsample: 0

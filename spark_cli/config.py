@@ -174,7 +174,7 @@ class CalibConfig:
     # "uncertain" (placed, but flagged in the report): the accuracy the result claims and how it is checked
     accuracy_rot_deg: float = 0.1  # degrees, the claimed accuracy (docs/calibration.md)
     accuracy_t: float = 0.005  # metres
-    accuracy_sigmas: float = 3.0  # uncertain when this many 1-sigma (largest axis) exceed the claim
+    accuracy_sigmas: float = 2.0  # uncertain when this many 1-sigma (largest axis) exceed the claim (right poses: errors 1-4 sigma)
     max_norm_residual: float = 0.5  # uncertain above this median |residual| / noise sigma (good poses: 0.18-0.24)
     # online (Eq. 7)
     online_samples: int = 600  # source pixels per camera and frame

@@ -214,8 +214,10 @@ def uncertainty(s, cfg: CalibConfig) -> str:
     1-sigma (largest axis, joint or geometric-only, whichever is larger) times accuracy_sigmas above
     accuracy_rot_deg / accuracy_t (degenerate geometry, little overlap: the verification still passes it), or its
     depth fitting the others worse than the noise model (median |residual| / sigma above max_norm_residual: a pose
-    the solve did not settle, or a depth the model does not describe). Measured on 20 textured 8 x VGA rooms: right
-    poses 0.4-1.0 mm / 0.01-0.02 deg 1-sigma, median 0.18-0.24 sigma."""
+    the solve did not settle, or a depth the model does not describe). Measured on right poses: 8 x VGA textured
+    rooms 0.4-1.0 mm / 0.01-0.02 deg 1-sigma, 6 x 320x240 on one frame 1.3-1.6 mm / 0.02-0.04 deg; median 0.18-0.25
+    sigma. The errors were 1-4 sigma, so sigma is a scale, not a bound: the flag is for geometry that leaves a camera
+    several mm loose, not a guarantee for the others."""
     why = []
     sr, st = max(s.sigma_rot_deg, s.geo_sigma_rot_deg), max(s.sigma_t_mm, s.geo_sigma_t_mm) / 1000
     k = cfg.accuracy_sigmas
