@@ -97,12 +97,14 @@ def classify(ex: dict, gt: np.ndarray, ids: list[str]) -> dict:
         r, t = se3.pose_error(rel, rel_gt)
         r, t = float(r), float(t)
         outcome = "ok" if (r <= OK_DEG and t <= OK_M) else ("wrong" if (r > WRONG_DEG or t > WRONG_M) else "off")
-        cams[c] = {"outcome": outcome, "rot_deg": round(r, 4), "trans_mm": round(1000 * t, 2), "prior": rep.get("cameras", {}).get(c, {}).get("prior", "")}
+        cams[c] = {"outcome": outcome, "rot_deg": round(r, 4), "trans_mm": round(1000 * t, 2), "prior": rep.get("cameras", {}).get(c, {}).get("prior", ""),
+                   "uncertain": c in rep.get("uncertain", {})}
     count = {k: sum(v["outcome"] == k for v in cams.values()) for k in ("ok", "off", "failed", "wrong")}
     errs = [v for v in cams.values() if "rot_deg" in v and v is not cams.get(ref)]
     return {
         "success": count["ok"] == len(ids),
         **{f"n_{k}": n for k, n in count.items()},
+        "n_uncertain": sum(bool(v.get("uncertain")) for v in cams.values()),
         "max_rot_deg": max((v["rot_deg"] for v in errs), default=None),
         "max_trans_mm": max((v["trans_mm"] for v in errs), default=None),
         "cameras": cams,
@@ -157,6 +159,7 @@ def run_seed(family: str, seed: int, args) -> dict:
         row.update(classify(ex, GroundTruth(rig).poses(ids)[0], ids))
         t = ex.get("report", {}).get("timing", {})
         row["time_s"] = t.get("total_s")
+        row["cpu_s"] = t.get("cpu_s")
         row["notes"] = ex.get("report", {}).get("notes", [])
     except Exception as e:  # a bug in one seed must not lose the sweep
         row["error"] = f"{type(e).__name__}: {e}"
@@ -182,6 +185,7 @@ def summarize(rows: list[dict]) -> dict:
         rs = [r for r in rows if r["family"] == fam]
         done = [r for r in rs if not r.get("error")]
         times = [r["time_s"] for r in done if r.get("time_s") is not None]
+        cpus = [r["cpu_s"] for r in done if r.get("cpu_s") is not None]
         out[fam] = {
             "seeds": len(rs), "errors": len(rs) - len(done), "timeouts": sum("timeout" in (r.get("error") or "") for r in rs),
             "success": sum(r["success"] for r in done), "success_pct": round(100 * sum(r["success"] for r in done) / max(len(rs), 1), 1),
@@ -189,6 +193,8 @@ def summarize(rows: list[dict]) -> dict:
             "cams_reported_failed": sum(r["n_failed"] for r in done), "cams_off": sum(r["n_off"] for r in done),
             "time_median_s": round(float(np.median(times)), 2) if times else None, "time_max_s": round(max(times), 2) if times else None,
             "seeds_over_15s": sum(t > 15 for t in times),
+            "cams_uncertain": sum(r.get("n_uncertain", 0) for r in done),
+            "cpu_median_s": round(float(np.median(cpus)), 2) if cpus else None, "cpu_max_s": round(max(cpus), 2) if cpus else None,
         }
     return out
 
@@ -198,11 +204,12 @@ def _secs(v) -> str:
 
 
 def markdown(rows: list[dict], summary: dict, command: str) -> str:
-    lines = [f"`{command}`", "", "| family | seeds | success | seeds silently wrong | cams silently wrong | cams reported failed | cams off | errors (timeouts) | median s | max s | > 15 s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"`{command}`", "", "| family | seeds | success | seeds silently wrong | cams silently wrong | cams reported failed | cams off | errors (timeouts) | median s | max s | > 15 s | cams flagged uncertain | CPU s median / max |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for fam, s in summary.items():
         lines.append(f"| {fam} | {s['seeds']} | {s['success']} ({s['success_pct']:g}%) | {s['seeds_silently_wrong']} | {s['cams_silently_wrong']} | "
-                     f"{s['cams_reported_failed']} | {s['cams_off']} | {s['errors']} ({s['timeouts']}) | {s['time_median_s']} | {s['time_max_s']} | {s['seeds_over_15s']} |")
+                     f"{s['cams_reported_failed']} | {s['cams_off']} | {s['errors']} ({s['timeouts']}) | {s['time_median_s']} | {s['time_max_s']} | {s['seeds_over_15s']} | "
+                     f"{s.get('cams_uncertain', 0)} | {s.get('cpu_median_s')} / {s.get('cpu_max_s')} |")
     lines += ["", "| family | seed | scene | outcome | ok/off/failed/wrong | max err deg / mm | calibrate s | synth s | detail |", "|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["family"], r["seed"])):
         sc = r.get("scene", {})

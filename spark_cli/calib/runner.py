@@ -261,7 +261,7 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         raise SparkError(f"reference camera '{cfg.ref}' not in the rig ({', '.join(ids)})", reader.root / "rig.yaml")
     ref = ids.index(cfg.ref) if cfg.ref else 0
     timing = {}
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
 
     # Frames for the static prior and refinement: spread over the range offline; the first ones online.
     pos = list(range(min(cfg.frames, len(reader)))) if online else _spread(len(reader), cfg.frames)
@@ -310,6 +310,8 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         if reinit:  # frames where a camera moved: fresh prior (keypoints or depth-only) and a full solve
             timing["online_reinit_ms"] = 1000 * float(np.mean(reinit))
     timing["total_s"] = time.perf_counter() - t_start
+    # CPU seconds of this process (all its threads): on a shared machine the wall clock mostly measures the others.
+    timing["cpu_s"] = time.process_time() - c_start
 
     # World: the reference camera's frame, or rig.yaml's world anchored at the reference camera's pose.
     anchor = rig.cameras[ref].T_world_cam
