@@ -137,3 +137,28 @@ def test_uncertain_flag_follows_the_claimed_accuracy(rig):
     assert set(tight.report["uncertain"]) == set(ex.cam_ids[1:])
     assert all("poorly constrained" in why for why in tight.report["uncertain"].values())
     assert any(e["event"] == "uncertain" for e in tight.report["events"])
+
+
+def test_wrong_keypoint_edge_does_not_freeze_the_refinement(rig):
+    """Matches of a wrong pair fit (points that land behind the partner at the true poses) are gated out each round:
+    the refinement from a 0.5 deg / 1 cm start still reaches the truth (ungated, their ~1e8 px residuals stopped
+    every LM step: 0.3 deg / 11 mm left on an 8-camera room)."""
+    from spark_cli.calib import priors as P
+    from spark_cli.calib.features import PairMatches
+    from spark_cli.calib.refine import refine_static
+
+    frames = [RigReader(rig)[0]]
+    n = len(frames[0].cameras)
+    cfg = fast_cfg()
+    _, inl = P.feature_edges(P.feature_matches(frames, list(range(n)), cfg), cfg)
+    gt = se3.relative_to(GroundTruth(rig).poses()[0], 0)
+    rng = np.random.default_rng(5)
+    # A bogus edge 0-3: camera 0's points paired with points of camera 3 mirrored behind it.
+    p0 = rng.uniform([-1, -1, 1.5], [1, 1, 3.5], (200, 3))
+    p3 = se3.apply(np.linalg.inv(gt[3]) @ gt[0], p0) * np.array([1.0, 1.0, -1.0])
+    bogus = PairMatches(0, 3, rng.uniform(0, 320, (200, 2)), rng.uniform(0, 240, (200, 2)), p0, p3)
+    start = gt.copy()
+    start[1:] = np.stack([se3.perturb(g, 0.5, 0.01, rng) for g in gt[1:]])
+    T, _, bad, _ = refine_static(frames, start, list(range(n)), 0, start.copy(), [np.zeros((6, 6))] * n, inl + [bogus], cfg, "full")
+    r, d = se3.pose_error(T, gt)
+    assert not bad and r.max() < 0.1 and d.max() < 0.005, (r, d)
