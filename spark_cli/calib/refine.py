@@ -209,6 +209,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
     if sol is None:  # prior only: the prior's own uncertainty
         for k in free:
             cov[k] = np.linalg.inv(L_prior[k].T @ L_prior[k])
-    nm = {k: sum(len(m) for m in matches if k in (m.i, m.j)) for k in cams}
+    mf = matches_of(cams, cfg.dense_dist_end)  # the matches the final pose agrees with (those the solve used)
+    nm = {k: 0 if mf is None else int(((mf.i == k) | (mf.j == k)).sum()) for k in cams}
     stats = {k: camera_stats(k, assoc, T, nm[k], cov[k], H[k]) for k in cams}
     return T, stats, failed, assoc
