@@ -123,6 +123,10 @@ calib:
   accuracy_rot_deg: 0.1
   accuracy_t: 0.005
   accuracy_sigmas: 2.0
+  resolve_deg: 10.0
+  resolve_t: 0.3
+  resolve_agree_deg: 0.05
+  resolve_agree_t: 0.002
   max_norm_residual: 0.5
   online_samples: 600
   online_downsample: 0

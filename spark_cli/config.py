@@ -175,6 +175,10 @@ class CalibConfig:
     accuracy_rot_deg: float = 0.1  # degrees, the claimed accuracy (docs/calibration.md)
     accuracy_t: float = 0.005  # metres
     accuracy_sigmas: float = 2.0  # uncertain when this many 1-sigma (largest axis) exceed the claim (right poses: errors 1-4 sigma)
+    resolve_deg: float = 10.0  # degrees: an "ambiguous" tie this close is refined from both candidates (runner.resolve_ties)
+    resolve_t: float = 0.3  # metres, same
+    resolve_agree_deg: float = 0.05  # both refinements ending this close: one pose, placed
+    resolve_agree_t: float = 0.002  # metres
     max_norm_residual: float = 0.5  # uncertain above this median |residual| / noise sigma (good poses: 0.18-0.24)
     # online (Eq. 7)
     online_samples: int = 600  # source pixels per camera and frame
@@ -376,7 +380,7 @@ RULES: dict[str, Rule] = {
     "calib.prior_sigma_rot_deg": POS, "calib.prior_sigma_t": POS, "calib.sigma_px": POS, "calib.dense_samples": POS,
     "calib.dense_frames": POS, "calib.dense_dist_start": POS, "calib.dense_dist_end": POS, "calib.outer_iters": POS,
     "calib.rig_outer_iters": POS, "calib.rig_dense_samples": POS, "calib.depth_sigma0": POS, "calib.robust_k": POS,
-    "calib.max_nfev": POS, "calib.min_valid_depth": UNIT, "calib.max_sigma_rot_deg": POS, "calib.max_sigma_t": POS, "calib.accuracy_rot_deg": POS, "calib.accuracy_t": POS, "calib.accuracy_sigmas": POS, "calib.max_norm_residual": POS,
+    "calib.max_nfev": POS, "calib.min_valid_depth": UNIT, "calib.max_sigma_rot_deg": POS, "calib.max_sigma_t": POS, "calib.accuracy_rot_deg": POS, "calib.accuracy_t": POS, "calib.accuracy_sigmas": POS, "calib.max_norm_residual": POS, "calib.resolve_deg": POS, "calib.resolve_t": POS, "calib.resolve_agree_deg": POS, "calib.resolve_agree_t": POS,
     "calib.online_samples": POS, "calib.online_iters": POS, "calib.online_dist": POS, "calib.temp_window": POS,
     "calib.verify_width": POS, "calib.verify_sigmas": POS, "calib.verify_tol": POS, "calib.verify_max_front": UNIT,
     "calib.verify_min_agree": UNIT, "calib.verify_min_normals": UNIT, "calib.verify_min_points": POS, "calib.verify_front_weight": Rule(lo=0.0),

@@ -139,8 +139,10 @@ def photo_failures(frame: Frame, T: np.ndarray, cams: list[int], ref: int, assoc
 
 
 def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: int, prior_poses: np.ndarray, prior_covs: list,
-                  matches: list[PairMatches], cfg: CalibConfig, variant: str, photo: bool = False) -> tuple[np.ndarray, dict, dict, dense.Associations]:
+                  matches: list[PairMatches], cfg: CalibConfig, variant: str, photo: bool = False,
+                  fixed: tuple = ()) -> tuple[np.ndarray, dict, dict, dense.Associations]:
     """Joint solve over `frames` (static rig). Returns poses, per-camera stats, failures {cam: reason}, final associations.
+    `fixed`: cameras that take part (associations) but keep their pose (like the reference).
 
     photo: color is registered to depth; a camera must also pass the photometric check (photo_failures)."""
     n = len(T)
@@ -164,7 +166,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
         more than converge_rot_deg / converge_t in a round (re-association is ICP-like: a fixed number of
         rounds stops early in a shallow valley, and where it stops depends on the start)."""
         nonlocal T
-        free = [k for k in cams if k != ref]
+        free = [k for k in cams if k != ref and k not in fixed]
         sol = None
         for r, gate in enumerate(list(gates) + [gates[-1]] * converge):
             assoc = associate_all(views, T, ordered_pairs(cams), gate, cfg)
@@ -183,7 +185,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
     sol = run_rounds(cams, gate_schedule(cfg.dense_dist_start, cfg.dense_dist_end, cfg.outer_iters), cfg.converge_rounds)
     # Failure checks at the final pose, with the final gate; failed cameras leave and the rest is solved again.
     for _ in range(2):
-        free = [k for k in cams if k != ref]
+        free = [k for k in cams if k != ref and k not in fixed]
         assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
         H = information(Problem(T, free, K, matches_of(cams, cfg.dense_dist_end), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
         bad = {}
@@ -202,7 +204,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
         cams = [k for k in cams if k not in bad]
         if variant != "prior":
             sol = run_rounds(cams, [cfg.dense_dist_end], cfg.converge_rounds)
-    free = [k for k in cams if k != ref]
+    free = [k for k in cams if k != ref and k not in fixed]
     assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
     H = information(Problem(T, free, K, matches_of(cams, cfg.dense_dist_end), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
     cov = sol.cov if sol is not None else np.zeros((n, 6, 6))

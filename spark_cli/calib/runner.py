@@ -189,6 +189,14 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
         guess[k] = T[k].copy()
     failed.update(bad)
     active = [k for k in active if k not in failed]
+    if variant != "prior":
+        for k, (Tk, sk, why) in resolve_ties(dense_frames, T, active, ref, failed, prior, rcfg, variant).items():
+            T[k], stats[k], prior_poses[k] = Tk, sk, Tk
+            prior.source[k] = _source_name(prior.decisions[k].source)
+            del failed[k]
+            guess.pop(k, None)
+            active.append(k)
+            notes.append(f"{ids[k]}: {why}")
     timing["refine_s"] = time.perf_counter() - t0
     # Final verification of each refined pose against all other calibrated cameras (the refinement may have
     # pulled a camera somewhere the depth does not support; a group of cameras cannot vouch for a wrong one
@@ -207,6 +215,47 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
     timing["verify_s"] = time.perf_counter() - t0
     uncertain = {k: why for k in active if k != ref and k in stats and (why := uncertainty(stats[k], cfg))} if variant != "prior" else {}
     return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks, uncertain)
+
+
+def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dict, prior: P.Prior, cfg: CalibConfig, variant: str) -> dict:
+    """Cameras the placement left "ambiguous" between two passing candidates close enough to share one basin
+    (< resolve_deg / resolve_t apart: e.g. two keypoint edges 3 deg / 16 cm apart on plain walls, where the
+    verification's tolerance cannot tell them apart) are refined from each candidate against the refined cameras
+    (held fixed, no prior pull). If both starts end at the same pose (within converge-level tolerance
+    resolve_agree_deg / resolve_agree_t) the tie was the verification's blind spot, not an ambiguity of the depth:
+    {camera: (pose, stats, note)}. Different ends stay failed. The final verification still scores the pose."""
+    out = {}
+    if not active:
+        return out
+    n = len(T)
+    for k, why in list(failed.items()):
+        d = prior.decisions.get(k)
+        if d is None or not why.startswith("ambiguous: two registrations") or not d.candidates:
+            continue
+        best = d.candidates[0]
+        rival = next((c for c in d.candidates[1:] if verify.distinct(c.T, best.T, cfg)), None)
+        if rival is None or not (best.score and best.score.passed and rival.score and rival.score.passed):
+            continue
+        deg, dist = se3.pose_error(best.T, rival.T)
+        if deg > cfg.resolve_deg or dist > cfg.resolve_t:
+            continue
+        ends, st = [], None
+        covs = [np.zeros((6, 6)) if j != k else 1e6 * np.eye(6) for j in range(n)]  # no pull towards either start
+        for c in (best, rival):
+            W = T.copy()
+            W[k] = c.T
+            Tr, stats, bad, _ = refine_static(frames, W, active + [k], ref, W.copy(), covs, prior.matches, cfg, variant, fixed=tuple(active))
+            if k in bad:
+                break
+            ends.append(Tr[k])
+            st = st or stats[k]
+        if len(ends) < 2:
+            continue
+        r, t = se3.pose_error(ends[0], ends[1])
+        if r <= cfg.resolve_agree_deg and t <= cfg.resolve_agree_t:
+            out[k] = (ends[0], st, f"the placement's tie ({deg:.1f} deg / {100 * dist:.0f} cm between {best.source} and {rival.source}) "
+                                   f"refines to one pose from both ({r:.3f} deg / {1000 * t:.1f} mm apart): placed")
+    return out
 
 
 def uncertainty(s, cfg: CalibConfig) -> str:
