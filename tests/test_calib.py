@@ -162,3 +162,35 @@ def test_wrong_keypoint_edge_does_not_freeze_the_refinement(rig):
     T, _, bad, _ = refine_static(frames, start, list(range(n)), 0, start.copy(), [np.zeros((6, 6))] * n, inl + [bogus], cfg, "full")
     r, d = se3.pose_error(T, gt)
     assert not bad and r.max() < 0.1 and d.max() < 0.005, (r, d)
+
+
+def test_close_tie_refined_from_both_candidates(rig):
+    """An 'ambiguous' camera whose two passing candidates are ~2 deg / 15-20 cm apart (the verification's blind spot)
+    is refined from each against the other cameras: both end at the truth, so it is placed (within 0.1 deg /
+    5 mm of gt); candidates 180 deg apart are not tried (stays failed)."""
+    from spark_cli.calib import priors as P
+    from spark_cli.calib import verify
+    from spark_cli.calib.runner import resolve_ties
+
+    frames = [RigReader(rig)[0]]
+    n = len(frames[0].cameras)
+    cfg = fast_cfg()
+    gt = se3.relative_to(GroundTruth(rig).poses()[0], 0)
+    ok = verify.Score(0.9, 0.95, 0.001, 0.9, 5000, 2, True)
+    k = 3
+    from scipy.spatial.transform import Rotation
+
+    local = lambda deg, t: gt[k] @ se3.make(Rotation.from_euler("x", deg, degrees=True).as_matrix(), np.array(t))
+    near = [verify.Candidate(local(1.0, [0.09, 0.0, 0.0]), "features", ok), verify.Candidate(local(-1.0, [-0.09, 0.0, 0.0]), "features", ok)]
+    assert verify.distinct(near[0].T, near[1].T, cfg)
+    turned = [near[0], verify.Candidate(gt[k] @ se3.make(np.diag([-1.0, 1.0, -1.0]), np.zeros(3)), "turned", ok)]
+    active = [j for j in range(n) if j != k]
+    failed = {k: "ambiguous: two registrations 2 deg / 0.08 m apart explain the depth equally well"}
+    for cands, placed in ((near, True), (turned, False)):
+        pr = P.Prior([None] * n, [None] * n, [None] * n)
+        pr.decisions = {k: verify.Decision(cands[0].T, False, "features", 0.0, ok, failed[k], cands)}
+        out = resolve_ties(frames, gt.copy(), active, 0, dict(failed), pr, cfg, "full")
+        assert (k in out) == placed
+        if placed:
+            r, d = se3.pose_error(out[k][0], gt[k])
+            assert r < 0.1 and d < 0.005, (r, d)
