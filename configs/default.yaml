@@ -127,6 +127,7 @@ calib:
   resolve_t: 0.3
   resolve_agree_deg: 0.05
   resolve_agree_t: 0.002
+  resolve_ncc_margin: 0.2
   max_norm_residual: 0.5
   online_samples: 600
   online_downsample: 0

@@ -179,6 +179,7 @@ class CalibConfig:
     resolve_t: float = 0.3  # metres, same
     resolve_agree_deg: float = 0.05  # both refinements ending this close: one pose, placed
     resolve_agree_t: float = 0.002  # metres
+    resolve_ncc_margin: float = 0.2  # a turned tie is settled by color when one pose's NCC leads every other by this
     max_norm_residual: float = 0.5  # uncertain above this median |residual| / noise sigma (good poses: 0.18-0.24)
     # online (Eq. 7)
     online_samples: int = 600  # source pixels per camera and frame
@@ -380,7 +381,7 @@ RULES: dict[str, Rule] = {
     "calib.prior_sigma_rot_deg": POS, "calib.prior_sigma_t": POS, "calib.sigma_px": POS, "calib.dense_samples": POS,
     "calib.dense_frames": POS, "calib.dense_dist_start": POS, "calib.dense_dist_end": POS, "calib.outer_iters": POS,
     "calib.rig_outer_iters": POS, "calib.rig_dense_samples": POS, "calib.depth_sigma0": POS, "calib.robust_k": POS,
-    "calib.max_nfev": POS, "calib.min_valid_depth": UNIT, "calib.max_sigma_rot_deg": POS, "calib.max_sigma_t": POS, "calib.accuracy_rot_deg": POS, "calib.accuracy_t": POS, "calib.accuracy_sigmas": POS, "calib.max_norm_residual": POS, "calib.resolve_deg": POS, "calib.resolve_t": POS, "calib.resolve_agree_deg": POS, "calib.resolve_agree_t": POS,
+    "calib.max_nfev": POS, "calib.min_valid_depth": UNIT, "calib.max_sigma_rot_deg": POS, "calib.max_sigma_t": POS, "calib.accuracy_rot_deg": POS, "calib.accuracy_t": POS, "calib.accuracy_sigmas": POS, "calib.max_norm_residual": POS, "calib.resolve_deg": POS, "calib.resolve_t": POS, "calib.resolve_agree_deg": POS, "calib.resolve_agree_t": POS, "calib.resolve_ncc_margin": POS,
     "calib.online_samples": POS, "calib.online_iters": POS, "calib.online_dist": POS, "calib.temp_window": POS,
     "calib.verify_width": POS, "calib.verify_sigmas": POS, "calib.verify_tol": POS, "calib.verify_max_front": UNIT,
     "calib.verify_min_agree": UNIT, "calib.verify_min_normals": UNIT, "calib.verify_min_points": POS, "calib.verify_front_weight": Rule(lo=0.0),

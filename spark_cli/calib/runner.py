@@ -190,7 +190,7 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
     failed.update(bad)
     active = [k for k in active if k not in failed]
     if variant != "prior":
-        for k, (Tk, sk, why) in resolve_ties(dense_frames, T, active, ref, failed, prior, rcfg, variant).items():
+        for k, (Tk, sk, why) in resolve_ties(dense_frames, T, active, ref, failed, prior, rcfg, variant, registered).items():
             T[k], stats[k], prior_poses[k] = Tk, sk, Tk
             prior.source[k] = _source_name(prior.decisions[k].source)
             del failed[k]
@@ -217,44 +217,73 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
     return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks, uncertain)
 
 
-def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dict, prior: P.Prior, cfg: CalibConfig, variant: str) -> dict:
-    """Cameras the placement left "ambiguous" between two passing candidates close enough to share one basin
-    (< resolve_deg / resolve_t apart: e.g. two keypoint edges 3 deg / 16 cm apart on plain walls, where the
-    verification's tolerance cannot tell them apart) are refined from each candidate against the refined cameras
-    (held fixed, no prior pull). If both starts end at the same pose (within converge-level tolerance
-    resolve_agree_deg / resolve_agree_t) the tie was the verification's blind spot, not an ambiguity of the depth:
-    {camera: (pose, stats, note)}. Different ends stay failed. The final verification still scores the pose."""
+def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dict, prior: P.Prior, cfg: CalibConfig, variant: str,
+                 registered: bool = False) -> dict:
+    """Cameras the placement left "ambiguous" between passing candidates, settled where other evidence can:
+    {camera: (pose, stats, note)}; the final verification still scores every pose placed here.
+
+    close tie: the best two distinct candidates are < resolve_deg / resolve_t apart (e.g. two keypoint edges 3 deg /
+      16 cm apart on plain walls: the verification's tolerance cannot tell them apart). The camera is refined from
+      each against the refined cameras (held fixed, no prior pull); if both ends agree within resolve_agree_deg /
+      resolve_agree_t the tie was the verification's blind spot, not an ambiguity of the depth. Different ends stay failed.
+    turned tie with registered color (a square bare room lines up under 90-deg turns; the texture does not): the
+      distinct candidates' gray-value NCC with the refined cameras (photometric.camera_scores); one that reaches
+      photo_min_ncc and beats every other by resolve_ncc_margin is refined (others fixed) and placed."""
+    from spark_cli.calib.photometric import camera_scores, step_for
+
     out = {}
     if not active:
         return out
     n = len(T)
+
+    def refine_from(k, Tk):
+        W = T.copy()
+        W[k] = Tk
+        cv = [np.zeros((6, 6)) if j != k else 1e6 * np.eye(6) for j in range(n)]  # no pull towards the start
+        Tr, stats, bad, _ = refine_static(frames, W, active + [k], ref, W.copy(), cv, prior.matches, cfg, variant, fixed=tuple(active))
+        return (None, None) if k in bad else (Tr[k], stats[k])
+
     for k, why in list(failed.items()):
         d = prior.decisions.get(k)
         if d is None or not why.startswith("ambiguous: two registrations") or not d.candidates:
             continue
-        best = d.candidates[0]
-        rival = next((c for c in d.candidates[1:] if verify.distinct(c.T, best.T, cfg)), None)
-        if rival is None or not (best.score and best.score.passed and rival.score and rival.score.passed):
+        groups = []  # the best passing candidate of each distinct pose
+        for c in d.candidates:
+            if c.score is not None and c.score.passed and all(verify.distinct(c.T, g.T, cfg) for g in groups):
+                groups.append(c)
+        if len(groups) < 2:
             continue
+        best, rival = groups[0], groups[1]
         deg, dist = se3.pose_error(best.T, rival.T)
-        if deg > cfg.resolve_deg or dist > cfg.resolve_t:
+        if deg <= cfg.resolve_deg and dist <= cfg.resolve_t:
+            (A, st), (B, _) = refine_from(k, best.T), refine_from(k, rival.T)
+            if A is None or B is None:
+                continue
+            r, t = se3.pose_error(A, B)
+            if r <= cfg.resolve_agree_deg and t <= cfg.resolve_agree_t:
+                out[k] = (A, st, f"the placement's tie ({deg:.1f} deg / {100 * dist:.0f} cm between {best.source} and {rival.source}) "
+                                 f"refines to one pose from both ({r:.3f} deg / {1000 * t:.1f} mm apart): placed")
             continue
-        ends, st = [], None
-        covs = [np.zeros((6, 6)) if j != k else 1e6 * np.eye(6) for j in range(n)]  # no pull towards either start
-        for c in (best, rival):
+        if not registered or cfg.photo_min_ncc <= 0:
+            continue
+        fr = frames[0]
+        ncc = []
+        for g in groups:
             W = T.copy()
-            W[k] = c.T
-            Tr, stats, bad, _ = refine_static(frames, W, active + [k], ref, W.copy(), covs, prior.matches, cfg, variant, fixed=tuple(active))
-            if k in bad:
-                break
-            ends.append(Tr[k])
-            st = st or stats[k]
-        if len(ends) < 2:
+            W[k] = g.T
+            vals = [s.ncc for s in camera_scores(fr, W, k, active, step=step_for(fr)).values() if np.isfinite(s.ncc)]
+            ncc.append(max(vals) if vals else float("nan"))
+        order = sorted(range(len(groups)), key=lambda i: -(ncc[i] if np.isfinite(ncc[i]) else -9))
+        top = order[0]
+        others = [ncc[i] for i in order[1:]]
+        if not np.isfinite(ncc[top]) or ncc[top] < cfg.photo_min_ncc or any(np.isfinite(v) and v > ncc[top] - cfg.resolve_ncc_margin for v in others):
             continue
-        r, t = se3.pose_error(ends[0], ends[1])
-        if r <= cfg.resolve_agree_deg and t <= cfg.resolve_agree_t:
-            out[k] = (ends[0], st, f"the placement's tie ({deg:.1f} deg / {100 * dist:.0f} cm between {best.source} and {rival.source}) "
-                                   f"refines to one pose from both ({r:.3f} deg / {1000 * t:.1f} mm apart): placed")
+        A, st = refine_from(k, groups[top].T)
+        if A is not None:
+            rest = ", ".join(f"{v:.2f}" for v in others)
+            out[k] = (A, st, f"the placement's tie between {len(groups)} poses up to {deg:.0f} deg apart is settled by the colors: "
+                             f"{groups[top].source} NCC {ncc[top]:.2f} vs {rest} (need >= {cfg.photo_min_ncc:g} and a lead of "
+                             f"{cfg.resolve_ncc_margin:g}): placed")
     return out
 
 
