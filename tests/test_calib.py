@@ -167,7 +167,8 @@ def test_wrong_keypoint_edge_does_not_freeze_the_refinement(rig):
 def test_close_tie_refined_from_both_candidates(rig):
     """An 'ambiguous' camera whose two passing candidates are ~2 deg / 15-20 cm apart (the verification's blind spot)
     is refined from each against the other cameras: both end at the truth, so it is placed (within 0.1 deg /
-    5 mm of gt); candidates 180 deg apart are not tried (stays failed)."""
+    5 mm of gt); candidates 180 deg apart are not refined (stays failed without color), but with registered color
+    the one whose colors agree wins and is placed within 0.1 deg / 5 mm."""
     from spark_cli.calib import priors as P
     from spark_cli.calib import verify
     from spark_cli.calib.runner import resolve_ties
@@ -186,10 +187,12 @@ def test_close_tie_refined_from_both_candidates(rig):
     turned = [near[0], verify.Candidate(gt[k] @ se3.make(np.diag([-1.0, 1.0, -1.0]), np.zeros(3)), "turned", ok)]
     active = [j for j in range(n) if j != k]
     failed = {k: "ambiguous: two registrations 2 deg / 0.08 m apart explain the depth equally well"}
-    for cands, placed in ((near, True), (turned, False)):
+    # turned tie: depth alone does not try it; the colors (registered) settle it for the textured room
+    colored = [verify.Candidate(gt[k].copy(), "features", ok), turned[1]]
+    for cands, placed, color in ((near, True, False), (turned, False, False), (colored, True, True)):
         pr = P.Prior([None] * n, [None] * n, [None] * n)
         pr.decisions = {k: verify.Decision(cands[0].T, False, "features", 0.0, ok, failed[k], cands)}
-        out = resolve_ties(frames, gt.copy(), active, 0, dict(failed), pr, cfg, "full")
+        out = resolve_ties(frames, gt.copy(), active, 0, dict(failed), pr, cfg, "full", registered=color)
         assert (k in out) == placed
         if placed:
             r, d = se3.pose_error(out[k][0], gt[k])
