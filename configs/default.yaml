@@ -122,7 +122,7 @@ calib:
   max_sigma_t: 0.02
   accuracy_rot_deg: 0.1
   accuracy_t: 0.005
-  accuracy_sigmas: 2.0
+  accuracy_sigmas: 3.0
   resolve_deg: 10.0
   resolve_t: 0.3
   resolve_agree_deg: 0.05

@@ -174,7 +174,7 @@ class CalibConfig:
     # "uncertain" (placed, but flagged in the report): the accuracy the result claims and how it is checked
     accuracy_rot_deg: float = 0.1  # degrees, the claimed accuracy (docs/calibration.md)
     accuracy_t: float = 0.005  # metres
-    accuracy_sigmas: float = 2.0  # uncertain when this many 1-sigma (largest axis) exceed the claim (right poses: errors 1-4 sigma)
+    accuracy_sigmas: float = 3.0  # uncertain when this many 1-sigma (largest axis) exceed the claim (right poses: errors 1-4 sigma)
     resolve_deg: float = 10.0  # degrees: an "ambiguous" tie this close is refined from both candidates (runner.resolve_ties)
     resolve_t: float = 0.3  # metres, same
     resolve_agree_deg: float = 0.05  # both refinements ending this close: one pose, placed

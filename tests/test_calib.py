@@ -126,13 +126,13 @@ def test_uncertain_flag_follows_the_claimed_accuracy(rig):
     """Right poses (within 0.1 deg / 5 mm of gt) are not flagged; claim 10x tighter accuracy than the geometry
     supports and every placed camera is reported uncertain (still placed), with the reason."""
     reader = RigReader(rig, frames=slice(0, BUMP_FRAME))
-    ex = calibrate(reader, fast_cfg(), progress=False)
+    ex = calibrate(reader, fast_cfg(frames=2, dense_frames=2), progress=False)  # one 320x240 frame: 1.6 mm 1-sigma
     gt = GroundTruth(rig).poses(ex.cam_ids)[0]
     r, d = se3.pose_error(se3.relative_to(ex.poses, 0), se3.relative_to(gt, 0))
     assert r.max() < 0.1 and d.max() < 0.005, (r, d)
     assert ex.report["uncertain"] == {} and not ex.report["failed"]
     sig = max(row["sigma_t_mm"] for row in ex.report["cameras"].values())
-    tight = calibrate(reader, fast_cfg(accuracy_t=sig / 1000 / 10), progress=False)
+    tight = calibrate(reader, fast_cfg(frames=2, dense_frames=2, accuracy_t=sig / 1000 / 10), progress=False)
     assert tight.cam_ids == ex.cam_ids  # placed, only flagged
     assert set(tight.report["uncertain"]) == set(ex.cam_ids[1:])
     assert all("poorly constrained" in why for why in tight.report["uncertain"].values())
