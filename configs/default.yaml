@@ -120,6 +120,15 @@ calib:
   min_dense_inliers: 300
   max_sigma_rot_deg: 0.5
   max_sigma_t: 0.02
+  accuracy_rot_deg: 0.1
+  accuracy_t: 0.005
+  accuracy_sigmas: 3.0
+  resolve_deg: 10.0
+  resolve_t: 0.3
+  resolve_agree_deg: 0.05
+  resolve_agree_t: 0.002
+  resolve_ncc_margin: 0.2
+  max_norm_residual: 0.5
   online_samples: 600
   online_downsample: 0
   online_iters: 1

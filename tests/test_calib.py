@@ -120,3 +120,80 @@ def test_camera_without_overlap_is_reported(rig, tmp_path):
     assert any(e["event"] == "failed" and e["camera"] == "cam05" for e in ex.report["events"])
     r, t = errors(ex, bad, 0)
     assert r < 0.15 and t < 0.008
+
+
+def test_uncertain_flag_follows_the_claimed_accuracy(rig):
+    """Right poses (within 0.1 deg / 5 mm of gt) are not flagged; claim 10x tighter accuracy than the geometry
+    supports and every placed camera is reported uncertain (still placed), with the reason."""
+    reader = RigReader(rig, frames=slice(0, BUMP_FRAME))
+    ex = calibrate(reader, fast_cfg(frames=2, dense_frames=2), progress=False)  # one 320x240 frame: 1.6 mm 1-sigma
+    gt = GroundTruth(rig).poses(ex.cam_ids)[0]
+    r, d = se3.pose_error(se3.relative_to(ex.poses, 0), se3.relative_to(gt, 0))
+    assert r.max() < 0.1 and d.max() < 0.005, (r, d)
+    assert ex.report["uncertain"] == {} and not ex.report["failed"]
+    sig = max(row["sigma_t_mm"] for row in ex.report["cameras"].values())
+    tight = calibrate(reader, fast_cfg(frames=2, dense_frames=2, accuracy_t=sig / 1000 / 10), progress=False)
+    assert tight.cam_ids == ex.cam_ids  # placed, only flagged
+    assert set(tight.report["uncertain"]) == set(ex.cam_ids[1:])
+    assert all("poorly constrained" in why for why in tight.report["uncertain"].values())
+    assert any(e["event"] == "uncertain" for e in tight.report["events"])
+
+
+def test_wrong_keypoint_edge_does_not_freeze_the_refinement(rig):
+    """Matches of a wrong pair fit (points that land behind the partner at the true poses) are gated out each round:
+    the refinement from a 0.5 deg / 1 cm start still reaches the truth (ungated, their ~1e8 px residuals stopped
+    every LM step: 0.3 deg / 11 mm left on an 8-camera room)."""
+    from spark_cli.calib import priors as P
+    from spark_cli.calib.features import PairMatches
+    from spark_cli.calib.refine import refine_static
+
+    frames = [RigReader(rig)[0]]
+    n = len(frames[0].cameras)
+    cfg = fast_cfg()
+    _, inl = P.feature_edges(P.feature_matches(frames, list(range(n)), cfg), cfg)
+    gt = se3.relative_to(GroundTruth(rig).poses()[0], 0)
+    rng = np.random.default_rng(5)
+    # A bogus edge 0-3: camera 0's points paired with points of camera 3 mirrored behind it.
+    p0 = rng.uniform([-1, -1, 1.5], [1, 1, 3.5], (200, 3))
+    p3 = se3.apply(np.linalg.inv(gt[3]) @ gt[0], p0) * np.array([1.0, 1.0, -1.0])
+    bogus = PairMatches(0, 3, rng.uniform(0, 320, (200, 2)), rng.uniform(0, 240, (200, 2)), p0, p3)
+    start = gt.copy()
+    start[1:] = np.stack([se3.perturb(g, 0.5, 0.01, rng) for g in gt[1:]])
+    T, _, bad, _ = refine_static(frames, start, list(range(n)), 0, start.copy(), [np.zeros((6, 6))] * n, inl + [bogus], cfg, "full")
+    r, d = se3.pose_error(T, gt)
+    assert not bad and r.max() < 0.1 and d.max() < 0.005, (r, d)
+
+
+def test_close_tie_refined_from_both_candidates(rig):
+    """An 'ambiguous' camera whose two passing candidates are ~2 deg / 15-20 cm apart (the verification's blind spot)
+    is refined from each against the other cameras: both end at the truth, so it is placed (within 0.1 deg /
+    5 mm of gt); candidates 180 deg apart are not refined (stays failed without color), but with registered color
+    the one whose colors agree wins and is placed within 0.1 deg / 5 mm."""
+    from spark_cli.calib import priors as P
+    from spark_cli.calib import verify
+    from spark_cli.calib.runner import resolve_ties
+
+    frames = [RigReader(rig)[0]]
+    n = len(frames[0].cameras)
+    cfg = fast_cfg()
+    gt = se3.relative_to(GroundTruth(rig).poses()[0], 0)
+    ok = verify.Score(0.9, 0.95, 0.001, 0.9, 5000, 2, True)
+    k = 3
+    from scipy.spatial.transform import Rotation
+
+    local = lambda deg, t: gt[k] @ se3.make(Rotation.from_euler("x", deg, degrees=True).as_matrix(), np.array(t))
+    near = [verify.Candidate(local(1.0, [0.09, 0.0, 0.0]), "features", ok), verify.Candidate(local(-1.0, [-0.09, 0.0, 0.0]), "features", ok)]
+    assert verify.distinct(near[0].T, near[1].T, cfg)
+    turned = [near[0], verify.Candidate(gt[k] @ se3.make(np.diag([-1.0, 1.0, -1.0]), np.zeros(3)), "turned", ok)]
+    active = [j for j in range(n) if j != k]
+    failed = {k: "ambiguous: two registrations 2 deg / 0.08 m apart explain the depth equally well"}
+    # turned tie: depth alone does not try it; the colors (registered) settle it for the textured room
+    colored = [verify.Candidate(gt[k].copy(), "features", ok), turned[1]]
+    for cands, placed, color in ((near, True, False), (turned, False, False), (colored, True, True)):
+        pr = P.Prior([None] * n, [None] * n, [None] * n)
+        pr.decisions = {k: verify.Decision(cands[0].T, False, "features", 0.0, ok, failed[k], cands)}
+        out = resolve_ties(frames, gt.copy(), active, 0, dict(failed), pr, cfg, "full", registered=color)
+        assert (k in out) == placed
+        if placed:
+            r, d = se3.pose_error(out[k][0], gt[k])
+            assert r < 0.1 and d < 0.005, (r, d)

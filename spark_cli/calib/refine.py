@@ -36,6 +36,19 @@ def associate_all(views: list[dense.DepthViews], T: np.ndarray, pairs, gate: flo
     return dense.Associations(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("i", "j", "p", "q", "n", "sigma")))
 
 
+def gate_matches(m: Matches, T: np.ndarray, gate: float, cfg: CalibConfig, gate_sigmas: float = 3.0) -> Matches:
+    """The keypoint matches that agree with the poses T: lifted points within max(gate, 3 sigma) of each other in
+    the reference frame, like the dense association's gate. A RANSAC edge can be wrong (a pair with little overlap
+    whose inliers fit a look-alike); its matches then project far off, or behind the camera, where the reprojection
+    residual is ~1e8 and its gradient swamped the whole solve (the poses stopped moving: 0.3 deg / 11 mm left)."""
+    Xi = np.einsum("mij,mj->mi", T[m.i, :3, :3], m.p_i) + T[m.i, :3, 3]
+    Xj = np.einsum("mij,mj->mi", T[m.j, :3, :3], m.p_j) + T[m.j, :3, 3]
+    sig = lambda z: cfg.depth_sigma0 + cfg.depth_sigma2 * np.maximum(z - 0.4, 0) ** 2
+    tol = np.maximum(gate, gate_sigmas * np.hypot(sig(m.p_i[:, 2]), sig(m.p_j[:, 2])))
+    k = np.linalg.norm(Xi - Xj, axis=1) < tol
+    return Matches(m.i[k], m.j[k], m.uv_i[k], m.uv_j[k], m.p_i[k], m.p_j[k])
+
+
 @dataclass
 class CameraStats:
     residual_mm: float  # median |point-to-plane| over its associations
@@ -46,6 +59,8 @@ class CameraStats:
     sigma_t_mm: float  # 1-sigma translation uncertainty (largest axis)
     geo_sigma_rot_deg: float  # same from the geometric terms alone (degeneracy check)
     geo_sigma_t_mm: float
+    norm_residual: float = float("nan")  # median |point-to-plane| / the pair's noise sigma (~0.5-1 where the model fits)
+    weak_axis: tuple = (0.0, 0.0, 0.0)  # reference-frame direction of the largest geometric translation uncertainty
 
 
 def _sigmas(C: np.ndarray) -> tuple[float, float]:
@@ -60,15 +75,19 @@ def camera_stats(k: int, assoc: dense.Associations, T: np.ndarray, n_matches: in
         nw = np.einsum("mij,mj->mi", T[assoc.j[sel], :3, :3], assoc.n[sel])
         r = np.abs((nw * (X - Q)).sum(1)) * 1000
         med, rms = float(np.median(r)), float(np.sqrt(np.mean(r**2)))
+        nres = float(np.median(r / (1000 * assoc.sigma[sel])))
     else:
-        med = rms = float("nan")
+        med = rms = nres = float("nan")
     sr, st = _sigmas(cov)
+    axis = (0.0, 0.0, 0.0)
     try:
         Cg = np.linalg.inv(H_geo + 1e-12 * np.eye(6))
         gr, gt = _sigmas(Cg)
+        w, V = np.linalg.eigh(Cg[3:, 3:])
+        axis = tuple(float(x) for x in np.round(V[:, -1] * np.sign(V[np.argmax(np.abs(V[:, -1])), -1]), 2))
     except np.linalg.LinAlgError:
         gr = gt = float("inf")
-    return CameraStats(med, rms, int(sel.sum()), n_matches, sr, st, gr, gt)
+    return CameraStats(med, rms, int(sel.sum()), n_matches, sr, st, gr, gt, nres, axis)
 
 
 def photo_failures(frame: Frame, T: np.ndarray, cams: list[int], ref: int, assoc: dense.Associations, cfg: CalibConfig) -> dict:
@@ -120,8 +139,10 @@ def photo_failures(frame: Frame, T: np.ndarray, cams: list[int], ref: int, assoc
 
 
 def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: int, prior_poses: np.ndarray, prior_covs: list,
-                  matches: list[PairMatches], cfg: CalibConfig, variant: str, photo: bool = False) -> tuple[np.ndarray, dict, dict, dense.Associations]:
+                  matches: list[PairMatches], cfg: CalibConfig, variant: str, photo: bool = False,
+                  fixed: tuple = ()) -> tuple[np.ndarray, dict, dict, dense.Associations]:
     """Joint solve over `frames` (static rig). Returns poses, per-camera stats, failures {cam: reason}, final associations.
+    `fixed`: cameras that take part (associations) but keep their pose (like the reference).
 
     photo: color is registered to depth; a camera must also pass the photometric check (photo_failures)."""
     n = len(T)
@@ -133,20 +154,23 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
     T = T.copy()
     lam = 0.0 if variant in ("no_geo", "prior") else cfg.lambda_geo
 
-    def matches_of(cams):
+    def matches_of(cams, gate=None):
         keep = [m for m in matches if m.i in cams and m.j in cams]
-        return Matches.from_pairs(keep) if (keep and cfg.sparse_weight > 0) else None
+        if not keep or cfg.sparse_weight <= 0:
+            return None
+        m = Matches.from_pairs(keep)
+        return m if gate is None else gate_matches(m, T, gate, cfg)
 
     def run_rounds(cams, gates, converge=0):
         """Association + solve per gate, then up to `converge` more rounds at the last gate until no camera moves
         more than converge_rot_deg / converge_t in a round (re-association is ICP-like: a fixed number of
         rounds stops early in a shallow valley, and where it stops depends on the start)."""
         nonlocal T
-        free = [k for k in cams if k != ref]
+        free = [k for k in cams if k != ref and k not in fixed]
         sol = None
         for r, gate in enumerate(list(gates) + [gates[-1]] * converge):
             assoc = associate_all(views, T, ordered_pairs(cams), gate, cfg)
-            pb = Problem(T, free, K, matches_of(cams), assoc, prior_poses, L_prior, lam=lam, sigma_px=cfg.sigma_px / max(cfg.sparse_weight, 1e-9),
+            pb = Problem(T, free, K, matches_of(cams, gate), assoc, prior_poses, L_prior, lam=lam, sigma_px=cfg.sigma_px / max(cfg.sparse_weight, 1e-9),
                          robust_k=cfg.robust_k)
             if variant == "prior":
                 break
@@ -161,9 +185,9 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
     sol = run_rounds(cams, gate_schedule(cfg.dense_dist_start, cfg.dense_dist_end, cfg.outer_iters), cfg.converge_rounds)
     # Failure checks at the final pose, with the final gate; failed cameras leave and the rest is solved again.
     for _ in range(2):
-        free = [k for k in cams if k != ref]
+        free = [k for k in cams if k != ref and k not in fixed]
         assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
-        H = information(Problem(T, free, K, matches_of(cams), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
+        H = information(Problem(T, free, K, matches_of(cams, cfg.dense_dist_end), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
         bad = {}
         for k in free:
             st = camera_stats(k, assoc, T, 0, np.zeros((6, 6)), H[k])
@@ -180,13 +204,14 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
         cams = [k for k in cams if k not in bad]
         if variant != "prior":
             sol = run_rounds(cams, [cfg.dense_dist_end], cfg.converge_rounds)
-    free = [k for k in cams if k != ref]
+    free = [k for k in cams if k != ref and k not in fixed]
     assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
-    H = information(Problem(T, free, K, matches_of(cams), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
+    H = information(Problem(T, free, K, matches_of(cams, cfg.dense_dist_end), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
     cov = sol.cov if sol is not None else np.zeros((n, 6, 6))
     if sol is None:  # prior only: the prior's own uncertainty
         for k in free:
             cov[k] = np.linalg.inv(L_prior[k].T @ L_prior[k])
-    nm = {k: sum(len(m) for m in matches if k in (m.i, m.j)) for k in cams}
+    mf = matches_of(cams, cfg.dense_dist_end)  # the matches the final pose agrees with (those the solve used)
+    nm = {k: 0 if mf is None else int(((mf.i == k) | (mf.j == k)).sum()) for k in cams}
     stats = {k: camera_stats(k, assoc, T, nm[k], cov[k], H[k]) for k in cams}
     return T, stats, failed, assoc

@@ -129,6 +129,7 @@ class Start:
     notes: list[str]
     timing: dict
     checks: dict  # camera -> final verify.Score at the refined pose
+    uncertain: dict = dataclasses.field(default_factory=dict)  # placed camera -> why its accuracy is not supported
 
 
 def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: str | None = None, variant: str = "full",
@@ -188,6 +189,14 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
         guess[k] = T[k].copy()
     failed.update(bad)
     active = [k for k in active if k not in failed]
+    if variant != "prior":
+        for k, (Tk, sk, why) in resolve_ties(dense_frames, T, active, ref, failed, prior, rcfg, variant, registered).items():
+            T[k], stats[k], prior_poses[k] = Tk, sk, Tk
+            prior.source[k] = _source_name(prior.decisions[k].source)
+            del failed[k]
+            guess.pop(k, None)
+            active.append(k)
+            notes.append(f"{ids[k]}: {why}")
     timing["refine_s"] = time.perf_counter() - t0
     # Final verification of each refined pose against all other calibrated cameras (the refinement may have
     # pulled a camera somewhere the depth does not support; a group of cameras cannot vouch for a wrong one
@@ -204,7 +213,101 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
                 guess[k] = T[k].copy()
         active = [k for k in active if k not in failed]
     timing["verify_s"] = time.perf_counter() - t0
-    return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks)
+    uncertain = {k: why for k in active if k != ref and k in stats and (why := uncertainty(stats[k], cfg))} if variant != "prior" else {}
+    return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks, uncertain)
+
+
+def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dict, prior: P.Prior, cfg: CalibConfig, variant: str,
+                 registered: bool = False) -> dict:
+    """Cameras the placement left "ambiguous" between passing candidates, settled where other evidence can:
+    {camera: (pose, stats, note)}; the final verification still scores every pose placed here.
+
+    close tie: the best two distinct candidates are < resolve_deg / resolve_t apart (e.g. two keypoint edges 3 deg /
+      16 cm apart on plain walls: the verification's tolerance cannot tell them apart). The camera is refined from
+      each against the refined cameras (held fixed, no prior pull); if both ends agree within resolve_agree_deg /
+      resolve_agree_t the tie was the verification's blind spot, not an ambiguity of the depth. Different ends stay failed.
+    turned tie with registered color (a square bare room lines up under 90-deg turns; the texture does not): the
+      distinct candidates' gray-value NCC with the refined cameras (photometric.camera_scores); one that reaches
+      photo_min_ncc and beats every other by resolve_ncc_margin is refined (others fixed) and placed."""
+    from spark_cli.calib.photometric import camera_scores, step_for
+
+    out = {}
+    if not active:
+        return out
+    n = len(T)
+
+    def refine_from(k, Tk):
+        W = T.copy()
+        W[k] = Tk
+        cv = [np.zeros((6, 6)) if j != k else 1e6 * np.eye(6) for j in range(n)]  # no pull towards the start
+        Tr, stats, bad, _ = refine_static(frames, W, active + [k], ref, W.copy(), cv, prior.matches, cfg, variant, fixed=tuple(active))
+        return (None, None) if k in bad else (Tr[k], stats[k])
+
+    for k, why in list(failed.items()):
+        d = prior.decisions.get(k)
+        if d is None or not why.startswith("ambiguous: two registrations") or not d.candidates:
+            continue
+        groups = []  # the best passing candidate of each distinct pose
+        for c in d.candidates:
+            if c.score is not None and c.score.passed and all(verify.distinct(c.T, g.T, cfg) for g in groups):
+                groups.append(c)
+        if len(groups) < 2:
+            continue
+        best, rival = groups[0], groups[1]
+        deg, dist = se3.pose_error(best.T, rival.T)
+        if deg <= cfg.resolve_deg and dist <= cfg.resolve_t:
+            (A, st), (B, _) = refine_from(k, best.T), refine_from(k, rival.T)
+            if A is None or B is None:
+                continue
+            r, t = se3.pose_error(A, B)
+            if r <= cfg.resolve_agree_deg and t <= cfg.resolve_agree_t:
+                out[k] = (A, st, f"the placement's tie ({deg:.1f} deg / {100 * dist:.0f} cm between {best.source} and {rival.source}) "
+                                 f"refines to one pose from both ({r:.3f} deg / {1000 * t:.1f} mm apart): placed")
+            continue
+        if not registered or cfg.photo_min_ncc <= 0:
+            continue
+        fr = frames[0]
+        ncc = []
+        for g in groups:
+            W = T.copy()
+            W[k] = g.T
+            vals = [s.ncc for s in camera_scores(fr, W, k, active, step=step_for(fr)).values() if np.isfinite(s.ncc)]
+            ncc.append(max(vals) if vals else float("nan"))
+        order = sorted(range(len(groups)), key=lambda i: -(ncc[i] if np.isfinite(ncc[i]) else -9))
+        top = order[0]
+        others = [ncc[i] for i in order[1:]]
+        if not np.isfinite(ncc[top]) or ncc[top] < cfg.photo_min_ncc or any(np.isfinite(v) and v > ncc[top] - cfg.resolve_ncc_margin for v in others):
+            continue
+        A, st = refine_from(k, groups[top].T)
+        if A is not None:
+            rest = ", ".join(f"{v:.2f}" for v in others)
+            out[k] = (A, st, f"the placement's tie between {len(groups)} poses up to {deg:.0f} deg apart is settled by the colors: "
+                             f"{groups[top].source} NCC {ncc[top]:.2f} vs {rest} (need >= {cfg.photo_min_ncc:g} and a lead of "
+                             f"{cfg.resolve_ncc_margin:g}): placed")
+    return out
+
+
+def uncertainty(s, cfg: CalibConfig) -> str:
+    """Why a placed camera's refined pose is not supported to the claimed accuracy ('' when it is): the solver's
+    1-sigma (largest axis, joint or geometric-only, whichever is larger) times accuracy_sigmas above
+    accuracy_rot_deg / accuracy_t (degenerate geometry, little overlap: the verification still passes it), or its
+    depth fitting the others worse than the noise model (median |residual| / sigma above max_norm_residual: a pose
+    the solve did not settle, or a depth the model does not describe). Measured on right poses: 8 x VGA textured
+    rooms 0.4-1.0 mm / 0.01-0.02 deg 1-sigma, 6 x 320x240 on one frame 1.3-1.6 mm / 0.02-0.04 deg; median 0.18-0.25
+    sigma. The errors were 1-4 sigma, so sigma is a scale, not a bound: the flag is for geometry that leaves a camera
+    several mm loose, not a guarantee for the others."""
+    why = []
+    sr, st = max(s.sigma_rot_deg, s.geo_sigma_rot_deg), max(s.sigma_t_mm, s.geo_sigma_t_mm) / 1000
+    k = cfg.accuracy_sigmas
+    if k * sr > cfg.accuracy_rot_deg or k * st > cfg.accuracy_t:
+        ax = ", ".join(f"{a:+.2f}" for a in s.weak_axis)
+        why.append(f"poorly constrained: 1-sigma {sr:.3f} deg / {1000 * st:.1f} mm (weakest along ({ax}) in the reference frame), "
+                   f"{k:g} sigma exceed the {cfg.accuracy_rot_deg:g} deg / {1000 * cfg.accuracy_t:g} mm claimed: little or "
+                   "one-sided overlap (e.g. one wall); add a camera or texture-rich geometry between it and its partners")
+    if np.isfinite(s.norm_residual) and s.norm_residual > cfg.max_norm_residual:
+        why.append(f"its depth fits the other cameras' worse than the noise model (median residual {s.norm_residual:.2f} sigma > "
+                   f"{cfg.max_norm_residual:g}): the pose may be off by more than the claimed accuracy")
+    return "; ".join(why)
 
 
 def calibrate(reader: RigReader, cfg: CalibConfig, online: bool = False, variant: str = "full", progress: bool = True,
@@ -236,7 +339,7 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         raise SparkError(f"reference camera '{cfg.ref}' not in the rig ({', '.join(ids)})", reader.root / "rig.yaml")
     ref = ids.index(cfg.ref) if cfg.ref else 0
     timing = {}
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
 
     # Frames for the static prior and refinement: spread over the range offline; the first ones online.
     pos = list(range(min(cfg.frames, len(reader)))) if online else _spread(len(reader), cfg.frames)
@@ -285,6 +388,8 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         if reinit:  # frames where a camera moved: fresh prior (keypoints or depth-only) and a full solve
             timing["online_reinit_ms"] = 1000 * float(np.mean(reinit))
     timing["total_s"] = time.perf_counter() - t_start
+    # CPU seconds of this process (all its threads): on a shared machine the wall clock mostly measures the others.
+    timing["cpu_s"] = time.process_time() - c_start
 
     # World: the reference camera's frame, or rig.yaml's world anchored at the reference camera's pose.
     anchor = rig.cameras[ref].T_world_cam
@@ -294,6 +399,8 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
     ser = None if series is None else A[None, None] @ series[:, keep]
     for k, reason in sorted(failed.items()):
         events.append({"frame": None, "camera": ids[k], "event": "failed", "detail": f"camera {ids[k]} not calibrated: {reason}"})
+    for k, reason in sorted(st.uncertain.items()):
+        events.append({"frame": None, "camera": ids[k], "event": "uncertain", "detail": f"camera {ids[k]} placed but uncertain: {reason}"})
     cams_rep = {ids[k]: camera_row(st, k, ref) for k in keep}
     report = {
         "reference": ids[ref],
@@ -305,6 +412,7 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         "cameras": cams_rep,
         "events": events,
         "failed": {ids[k]: r for k, r in failed.items()},
+        "uncertain": {ids[k]: r for k, r in st.uncertain.items()},
         "placement": placement_report(st, ids),
         "notes": notes,
         "timing": timing,
@@ -321,10 +429,11 @@ def camera_row(st: Start, k: int, ref: int) -> dict:
     row = {"prior": st.prior.source[k] or "", "residual_mm": None, "rms_mm": None, "inliers": 0, "matches": 0,
            "sigma_rot_deg": 0.0, "sigma_t_mm": 0.0, "candidate": "reference" if k == ref else (d.source if d else ""),
            "candidates": len(d.candidates) if d else 0, "margin": _finite(d.margin) if d else None, "verify": c.score if c else None,
-           "free_space": c.front if c else None}
+           "free_space": c.front if c else None, "uncertain": st.uncertain.get(k), "norm_residual": None}
     if s is not None:
         row.update(residual_mm=s.residual_mm, rms_mm=s.rms_mm, inliers=s.inliers, matches=s.matches,
-                   sigma_rot_deg=0.0 if k == ref else s.sigma_rot_deg, sigma_t_mm=0.0 if k == ref else s.sigma_t_mm)
+                   sigma_rot_deg=0.0 if k == ref else s.sigma_rot_deg, sigma_t_mm=0.0 if k == ref else s.sigma_t_mm,
+                   norm_residual=_finite(s.norm_residual))
     return row
 
 
