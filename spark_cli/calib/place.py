@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from spark_cli.calib import people
 from spark_cli.calib import priors as P
 from spark_cli.calib import verify
 from spark_cli.calib.posegraph import Edge
@@ -44,6 +45,7 @@ class Placer:
         self._clouds: dict[int, P.Cloud] = {}
         self._pairs: dict[tuple[int, int], list[np.ndarray]] = {}
         self._turns: dict = {}
+        self.tracks = people.Tracks(self.views, cfg, self.cloud)
 
     def cloud(self, k: int) -> P.Cloud:
         if k not in self._clouds:
@@ -87,10 +89,22 @@ class Placer:
             top = verify.choose(self.views, T, k, partners, cands, self.cfg).candidates[:1]
             alts = [a for c in top if c.score.passed for a in self.turns(k, c.T, T, partners)]
             cands += [verify.Candidate(a, "turned") for a in alts if all(verify.distinct(a, c.T, self.cfg) for c in cands)]
+            cands += self.people(k, T, partners, p, cands)
             d = self._check(k, T, partners, cands)
             if d.accepted or d.planar:  # planes only: no other partner changes that
                 break
         return d if d is not None else self._check(k, T, partners, cands)
+
+    def people(self, k: int, T: np.ndarray, partners: list[int], p: int, cands: list[verify.Candidate]) -> list[verify.Candidate]:
+        """Candidates from the people k and p both see (calib/people.py): the track hypotheses, and the passing
+        depth-only / turned candidates pulled by the same-frame silhouettes (a slide along a plain wall)."""
+        if not self.cfg.people_frames or self.tracks.moving(k) < self.cfg.people_min_frames:
+            return []
+        out = [verify.Candidate(X, f"people:{p}") for X in self.tracks.propose(k, T, partners, p)]
+        verify.choose(self.views, T, k, partners, cands, self.cfg)  # scores
+        for c in sorted([c for c in cands if c.score is not None and c.score.passed], key=lambda c: -c.score.score)[:2]:
+            out.append(verify.Candidate(self.tracks.track_icp(k, c.T, T, partners), f"people+{c.source}"))
+        return [c for c in out if all(verify.distinct(c.T, o.T, self.cfg) for o in cands)]
 
     def _better(self, k: int, T: np.ndarray, partners: list[int], T0: np.ndarray, src: str) -> verify.Candidate:
         """The proposed pose if the verification passes it as it is (a right pose stays exact: the coarse ICP would

@@ -36,7 +36,8 @@ def _spread(n_total: int, n: int) -> list[int]:
     return sorted(set(np.linspace(0, n_total - 1, max(1, min(n, n_total))).round().astype(int).tolist()))
 
 
-def start(frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool, prior_file: str | None, notes: list[str]) -> P.Prior:
+def start(frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool, prior_file: str | None, notes: list[str],
+          motion: list | None = None) -> P.Prior:
     """The start of a calibration (shared with the live tracker): candidates from the priors of cfg.prior, each
     camera placed only where the verification accepts one (calib/place.py); the rest carry a reason.
 
@@ -68,7 +69,7 @@ def start(frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool,
         if k != ref and src_poses[k] is not None:
             fixed[k] = [verify.Candidate(src_poses[k], fixed_src)]
     depth = {"features": "never", "geometric": "always"}.get(kind, "fallback")
-    placer = Placer([f.depth for f in frames], frames[0].K, cfg)
+    placer = Placer([f.depth for f in frames] + list(motion or []), frames[0].K, cfg)  # motion: depth of more frames (people)
     pl = place(placer, ref, cams, cfg, fixed, edges, depth)
     ids = [c.id for c in frames[0].cameras]
     src = [None] * n
@@ -132,7 +133,7 @@ class Start:
 
 
 def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: str | None = None, variant: str = "full",
-            online: bool = False, start_poses: np.ndarray | None = None, start_source: str = "", root=None) -> Start:
+            online: bool = False, start_poses: np.ndarray | None = None, start_source: str = "", root=None, motion: list | None = None) -> Start:
     """Depth check, verified placement (`start`, or the given `start_poses` -- verified the same way), the joint
     refinement and a final verification of every refined pose (a camera it rejects is failed, with its pose kept
     as the best guess). Shared by `calibrate` and the live tracker."""
@@ -150,7 +151,7 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
     notes: list[str] = []
     t0 = time.perf_counter()
     if start_poses is None:
-        prior = start(frames, ref, cams, cfg, registered, prior_file, notes)
+        prior = start(frames, ref, cams, cfg, registered, prior_file, notes, motion)
     else:  # poses from a file (live --extrinsics): candidates like rig.yaml's, verified, no fallback
         rel = se3.inverse(start_poses[ref])[None] @ start_poses
         placer = Placer([f.depth for f in frames], frames[0].K, cfg)
@@ -246,9 +247,12 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         frames.append(reader[p])
         bar.update(1)
     bar.close()
+    # Depth of more frames for the people tracks (calib/people.py): depth only, not used by the refinement.
+    depth_reader = copy.copy(reader)
+    depth_reader.load_color = False
+    motion = [] if online or not cfg.people_frames else [depth_reader[p].depth for p in _spread(len(reader), cfg.people_frames) if p not in pos]
     timing["read_s"] = time.perf_counter() - t_start
-
-    st = initial(frames, ref, cfg, rig.color_registered, prior_file, variant, online, root=reader.root)
+    st = initial(frames, ref, cfg, rig.color_registered, prior_file, variant, online, root=reader.root, motion=motion)
     T, active, failed, prior, prior_poses, stats, assoc, notes = st.T, st.active, st.failed, st.prior, st.prior_poses, st.stats, st.assoc, st.notes
     kind = cfg.prior
     timing.update(st.timing)

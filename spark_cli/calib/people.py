@@ -1,0 +1,249 @@
+"""Moving people as correspondences that need no texture: pose proposals from their 3-D tracks.
+
+Plain walls line up under slides along them and under the room's turns, so a depth-only registration cannot
+tell the truth from its look-alikes; a person walking through a synchronized rig is seen by two cameras at the
+same place in the same frame. Per camera and frame the foreground (verify.Views.dyn: nearer than the pixel's
+farthest reading over the frames) is split into blobs (connected components on the ~160 px grid); each blob
+gives its 3-D centroid and a point 0.5 m up its principal axis (a person is tall and narrow: the axis is the
+vertical, oriented towards the image's top), two points that a single straight walk does not leave collinear.
+
+`propose` (camera k against a placed partner p):
+  1. every same-frame blob pair (f, a in k, b in p) is a putative correspondence (1-2 people: all assignments);
+  2. RANSAC over pairs of them from different frames (each hypothesis: Kabsch on 4 points, batched in torch),
+     counted by the correspondences whose centroids land within `people_gate` (a person seen from two sides:
+     the centroids differ by 10-20 cm), refitted on the consensus;
+  3. each coarse hypothesis is refined by `track_icp`: point-to-plane on the static depth of the placed cameras
+     plus point-to-point on the foreground points matched *within the same frame only* (time-constrained ICP):
+     the walls pin what they can, the people pin the slide along them.
+The candidates go to the same verification and margin rule as every other proposal (calib/place.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from spark_cli.calib.verify import Views
+from spark_cli.config import CalibConfig
+from spark_cli.geometry import se3
+
+_UP = 0.5  # metres along a blob's principal axis: its second track point
+
+
+def blobs(V: Views, k: int, min_px: int) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+    """Per frame: (centroid, point _UP up the principal axis) of each foreground blob of camera k that does not
+    touch the grid's border (a person cut by the image edge has a shifted centroid)."""
+    F, N, H, W = V.dyn.shape
+    out = []
+    for f in range(F):
+        m = V.dyn[f, k].numpy()
+        lab, n = ndimage.label(m)
+        fr = []
+        if n:
+            pts = V.all_pts[f, k].numpy()
+            sl = ndimage.find_objects(lab)
+            for i, s in enumerate(sl):
+                if s[0].start <= 3 or s[1].start <= 3 or s[0].stop >= H - 3 or s[1].stop >= W - 3:
+                    continue
+                p = pts[lab == i + 1]
+                if len(p) < min_px:
+                    continue
+                c = p.mean(0)
+                _, _, Vt = np.linalg.svd(p - c, full_matrices=False)
+                a = Vt[0] if Vt[0][1] < 0 else -Vt[0]  # towards the image's top (camera -y)
+                fr.append((c, c + _UP * a))
+        out.append(fr)
+    return out
+
+
+def _kabsch(p: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batched R, t with q ~ R p + t; p, q (B,M,3)."""
+    pm, qm = p.mean(1, keepdim=True), q.mean(1, keepdim=True)
+    U, _, Vt = torch.linalg.svd((p - pm).transpose(1, 2) @ (q - qm))
+    d = torch.sign(torch.linalg.det(Vt.transpose(1, 2) @ U.transpose(1, 2)))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1))
+    R = Vt.transpose(1, 2) @ D @ U.transpose(1, 2)
+    return R, qm[:, 0] - (R @ pm[:, 0, :, None])[..., 0]
+
+
+def track_hypotheses(bk: list, bp: list, cfg: CalibConfig) -> list[np.ndarray]:
+    """Coarse T_pk from same-frame blob correspondences (RANSAC over pairs of them in different frames), best
+    supported first, distinct (> verify_distinct_deg / _t apart)."""
+    corr = [(f, a, b) for f in range(len(bk)) for a in bk[f] for b in bp[f]]
+    if len(corr) < 2:
+        return []
+    fr = np.array([c[0] for c in corr])
+    A = torch.as_tensor(np.array([[c[1][0], c[1][1]] for c in corr]), dtype=torch.float64)  # (C,2,3) in k
+    B = torch.as_tensor(np.array([[c[2][0], c[2][1]] for c in corr]), dtype=torch.float64)  # (C,2,3) in p
+    i, j = np.triu_indices(len(corr), 1)
+    keep = fr[i] != fr[j]
+    i, j = i[keep], j[keep]
+    if len(i) == 0:
+        return []
+    # At most a few thousand hypotheses: every pair for 1-2 people over <= 10 frames.
+    if len(i) > 4000:
+        sel = np.random.default_rng(cfg.seed).choice(len(i), 4000, replace=False)
+        i, j = i[sel], j[sel]
+    p = torch.cat([A[i], A[j]], 1)  # (H,4,3)
+    q = torch.cat([B[i], B[j]], 1)
+    far = (p[:, 0] - p[:, 2]).norm(dim=-1) > cfg.people_min_spread  # the two frames' centroids apart
+    p, q = p[far], q[far]
+    if len(p) == 0:
+        return []
+    R, t = _kabsch(p, q)
+    ca = A[:, 0]  # (C,3)
+    res = (ca[None] @ R.transpose(1, 2) + t[:, None] - B[None, :, 0]).norm(dim=-1)  # (H,C)
+    inl = res < cfg.people_gate
+    # Support: frames with at least one consistent correspondence, then the count (one person per frame is
+    # as good as two: frames, not pairs, are the independent evidence).
+    fr_t = torch.as_tensor(fr)
+    nframes = torch.zeros(len(R), dtype=torch.long)
+    for f in np.unique(fr):
+        nframes += inl[:, fr_t == int(f)].any(1).long()
+    rank = nframes * 1000 + inl.sum(1)
+    order = torch.argsort(rank, descending=True).tolist()
+    out: list[np.ndarray] = []
+    for h in order[:200]:
+        if nframes[h] < cfg.people_min_frames:
+            break
+        m = inl[h]
+        R2, t2 = _kabsch(A[m].reshape(1, -1, 3), B[m].reshape(1, -1, 3))
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R2[0].numpy(), t2[0].numpy()
+        if all(se3.pose_error(T, o)[0] > cfg.verify_distinct_deg or se3.pose_error(T, o)[1] > cfg.verify_distinct_t for o in out):
+            out.append(T)
+        if len(out) >= cfg.people_hypotheses:
+            break
+    return out
+
+
+def _fg(V: Views, k: int) -> np.ndarray:
+    """Camera k's foreground points of every frame, (M,4): x, y, z and the frame index."""
+    F = V.dyn.shape[0]
+    parts = []
+    for f in range(F):
+        p = V.all_pts[f, k][V.dyn[f, k]].numpy().astype(np.float64)
+        parts.append(np.c_[p, np.full(len(p), f, np.float64)])
+    return np.concatenate(parts) if parts else np.zeros((0, 4))
+
+
+class Tracks:
+    """What proposals for camera k share: blobs and foreground points per camera (built on demand)."""
+
+    def __init__(self, V: Views, cfg: CalibConfig, cloud):
+        self.V, self.cfg, self.cloud = V, cfg, cloud  # cloud(k): priors.Cloud of camera k (points, smooth normals)
+        self._blobs: dict[int, list] = {}
+        self._fg: dict[int, np.ndarray] = {}
+        self._dt: dict = {}
+
+    def blobs(self, k: int) -> list:
+        if k not in self._blobs:
+            self._blobs[k] = blobs(self.V, k, self.cfg.people_min_px)
+        return self._blobs[k]
+
+    def fg(self, k: int) -> np.ndarray:
+        if k not in self._fg:
+            self._fg[k] = _fg(self.V, k)
+        return self._fg[k]
+
+    def moving(self, k: int) -> int:
+        """Frames in which camera k sees at least one blob."""
+        return sum(1 for fr in self.blobs(k) if fr)
+
+    def propose(self, k: int, T: np.ndarray, partners: list[int], p: int) -> list[np.ndarray]:
+        """Candidate poses of camera k (common frame of T) from the tracks it shares with partner p, refined by
+        track_icp against all placed `partners`."""
+        hyps = track_hypotheses(self.blobs(k), self.blobs(p), self.cfg)
+        return [self.track_icp(k, T[p] @ H, T, partners) for H in hyps]
+
+    def _silhouette(self, j: int, f: int):
+        """Nearest foreground pixel (row, col index maps) of camera j in frame f, or None without foreground."""
+        key = (j, f)
+        if key not in self._dt:
+            m = self.V.dyn[f, j].numpy()
+            self._dt[key] = None if not m.any() else ndimage.distance_transform_edt(~m, return_indices=True)[1]
+        return self._dt[key]
+
+    def track_icp(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int]) -> np.ndarray:
+        """ICP of camera k from T0 onto the placed `partners` (poses T): point-to-plane on their depth (voxel clouds
+        with smooth normals: the verification grid's normals are too noisy at 3 m and bias it) plus a
+        silhouette term per frame: k's foreground points of frame f projected into partner j must land on j's
+        foreground of the same frame; one landing beside it is pulled, in j's image plane only, to the nearest
+        foreground pixel (a person seen from two sides has its surfaces 10-20 cm apart in depth, not across the
+        image: matching the surfaces in 3-D would pull the pose by that much). Points j sees hidden behind
+        something nearer say nothing. Gates shrink from people_icp_gate."""
+        cfg, V = self.cfg, self.V
+        S = self.cloud(k).pts
+        Fk = self.fg(k)
+        Q, Nq = [], []
+        for j in partners:
+            c = self.cloud(j)
+            R, t = T[j][:3, :3], T[j][:3, 3]
+            Q.append(c.pts @ R.T + t)
+            Nq.append(np.asarray(c.pc.normals) @ R.T)
+        Q, Nq = np.concatenate(Q), np.concatenate(Nq)
+        if len(Q) < 50:
+            return T0
+        ts = cKDTree(Q)
+        F, _, H, W = V.dyn.shape
+        frames = [(f, Fk[Fk[:, 3] == f, :3]) for f in range(F)]
+        X = np.asarray(T0, np.float64).copy()
+        w_dyn = (cfg.people_icp_static_sigma / cfg.people_icp_sigma) ** 2
+        for it in range(cfg.people_icp_iters):
+            gate = max(cfg.people_icp_gate * (0.7 ** it), cfg.people_icp_min_static_gate)
+            R, t = X[:3, :3], X[:3, 3]
+            xs = S @ R.T + t
+            d, idx = ts.query(xs, distance_upper_bound=gate)
+            ok = np.isfinite(d)
+            if ok.sum() < 50:
+                break
+            xs_, q_, n_ = xs[ok], Q[idx[ok]], Nq[idx[ok]]
+            r_s = ((xs_ - q_) * n_).sum(1)
+            J_s = np.c_[np.cross(xs_, n_), n_]
+            Hm = J_s.T @ J_s
+            g = J_s.T @ r_s
+            for f, pf in frames:
+                if not len(pf):
+                    continue
+                xw = pf @ R.T + t
+                for j in partners:
+                    near = self._silhouette(j, f)
+                    if near is None:
+                        continue
+                    Rj, tj = T[j][:3, :3], T[j][:3, 3]
+                    pj = (xw - tj) @ Rj
+                    Kj = V.K[j].numpy().astype(np.float64)
+                    z = pj[:, 2]
+                    zc = np.maximum(z, 1e-6)
+                    uf, vf = Kj[0, 0] * pj[:, 0] / zc + Kj[0, 2], Kj[1, 1] * pj[:, 1] / zc + Kj[1, 2]
+                    u, v = np.round(uf).astype(int), np.round(vf).astype(int)
+                    inside = (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+                    if not inside.any():
+                        continue
+                    ii = np.flatnonzero(inside)
+                    u, v = u[ii], v[ii]
+                    dj = V.depths[f, j].numpy()[v, u]
+                    hidden = (dj > 0) & (dj < z[ii] - 0.1) & ~V.dyn[f, j].numpy()[v, u]
+                    vi, ui = near[0][v, u], near[1][v, u]
+                    # metric offset in j's image plane, to the nearest foreground pixel (0 on the silhouette)
+                    rx = (uf[ii] - ui) * z[ii] / Kj[0, 0]
+                    ry = (vf[ii] - vi) * z[ii] / Kj[1, 1]
+                    on = V.dyn[f, j].numpy()[v, u]
+                    rx[on], ry[on] = 0.0, 0.0
+                    use = ~hidden & (np.hypot(rx, ry) < max(gate, cfg.people_icp_min_gate))
+                    if use.sum() == 0:
+                        continue
+                    x_ = xw[ii[use]]
+                    hub = np.minimum(1.0, cfg.people_icp_sigma / np.maximum(np.hypot(rx[use], ry[use]), 1e-9))
+                    wd = w_dyn * hub
+                    for e, r in ((Rj[:, 0], rx[use]), (Rj[:, 1], ry[use])):
+                        Jd = np.c_[np.cross(x_, e), np.tile(e, (len(x_), 1))]
+                        Hm += (Jd * wd[:, None]).T @ Jd
+                        g += (Jd * wd[:, None]).T @ r
+            delta = -np.linalg.solve(Hm + 1e-6 * np.eye(6), g)
+            X = se3.from_rotvec_t(delta) @ X
+            if np.linalg.norm(delta) < 1e-6:
+                break
+        return X
