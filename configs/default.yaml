@@ -103,12 +103,14 @@ calib:
   people_min_spread: 0.3
   people_min_frames: 3
   people_hypotheses: 3
-  people_icp_iters: 20
+  people_icp_iters: 15
   people_icp_gate: 0.3
   people_icp_min_gate: 0.3
   people_icp_min_static_gate: 0.08
   people_icp_sigma: 0.05
   people_icp_static_sigma: 0.01
+  pin_shift: 0.3
+  pin_tol: 0.03
   prior_sigma_rot_deg: 1.0
   prior_sigma_t: 0.02
   sigma_px: 3.0

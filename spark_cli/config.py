@@ -152,12 +152,14 @@ class CalibConfig:
     people_min_spread: float = 0.3  # metres a hypothesis' two frames' centroids must be apart (else no rotation)
     people_min_frames: int = 3  # frames with a consistent blob correspondence a track hypothesis needs
     people_hypotheses: int = 3  # distinct track hypotheses per camera pair handed to the verification
-    people_icp_iters: int = 20  # time-constrained ICP iterations
+    people_icp_iters: int = 15  # time-constrained ICP iterations
     people_icp_gate: float = 0.3  # metres: first ICP gate (shrinks by 0.7 per iteration to 2 static sigmas)
     people_icp_min_gate: float = 0.3  # metres: silhouette matches keep at least this gate
     people_icp_min_static_gate: float = 0.08  # metres: the static gate never shrinks below (3 Kinect sigmas at 4 m)
     people_icp_sigma: float = 0.05  # metres: foreground point-to-point sigma (Huber scale)
     people_icp_static_sigma: float = 0.01  # metres: static point-to-plane sigma
+    pin_shift: float = 0.3  # metres: a depth-only / people placement is re-refined from this far around it along the camera's x, z
+    pin_tol: float = 0.03  # metres: ... and must end within this of itself (else "not pinned down": plain walls slide)
     # prior uncertainty floors: L_net never trusts the prior more than this
     prior_sigma_rot_deg: float = 1.0  # degrees
     prior_sigma_t: float = 0.02  # metres
@@ -391,7 +393,7 @@ RULES: dict[str, Rule] = {
     "calib.verify_margin": UNIT, "calib.verify_dyn_weight": Rule(lo=0.0), "calib.verify_max_dyn_front": UNIT, "calib.verify_min_dyn_points": POS, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
     "calib.people_frames": Rule(lo=0), "calib.people_min_px": POS, "calib.people_gate": POS, "calib.people_min_spread": POS,
     "calib.people_min_frames": POS, "calib.people_hypotheses": POS, "calib.people_icp_iters": POS, "calib.people_icp_gate": POS,
-    "calib.people_icp_min_gate": POS, "calib.people_icp_min_static_gate": POS, "calib.people_icp_sigma": POS, "calib.people_icp_static_sigma": POS,
+    "calib.people_icp_min_gate": POS, "calib.people_icp_min_static_gate": POS, "calib.people_icp_sigma": POS, "calib.people_icp_static_sigma": POS, "calib.pin_shift": POS, "calib.pin_tol": POS,
     "calib.bump_inlier": POS, "calib.bump_drop": UNIT, "calib.bump_share": UNIT,
     "eval.assoc_radius": POS, "eval.temp_radius": POS, "eval.outlier_dist": POS, "eval.completeness_dist": POS,
     "eval.visible_tol": POS, "eval.gt_samples": POS, "eval.baseline_voxel": POS, "eval.sweep_frames": POS,

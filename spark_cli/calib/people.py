@@ -58,6 +58,11 @@ def blobs(V: Views, k: int, min_px: int) -> list[list[tuple[np.ndarray, np.ndarr
     return out
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b of (M,3) arrays (np.cross has a large per-call overhead for the many small calls here)."""
+    return np.c_[a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2], a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]]
+
+
 def _kabsch(p: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Batched R, t with q ~ R p + t; p, q (B,M,3)."""
     pm, qm = p.mean(1, keepdim=True), q.mean(1, keepdim=True)
@@ -137,6 +142,7 @@ class Tracks:
         self._blobs: dict[int, list] = {}
         self._fg: dict[int, np.ndarray] = {}
         self._dt: dict = {}
+        self._depth, self._dyn, self._K = V.depths.numpy(), V.dyn.numpy(), V.K.numpy().astype(np.float64)
 
     def blobs(self, k: int) -> list:
         if k not in self._blobs:
@@ -158,25 +164,51 @@ class Tracks:
         hyps = track_hypotheses(self.blobs(k), self.blobs(p), self.cfg)
         return [self.track_icp(k, T[p] @ H, T, partners) for H in hyps]
 
-    def _silhouette(self, j: int, f: int):
-        """Nearest foreground pixel (row, col index maps) of camera j in frame f, or None without foreground."""
-        key = (j, f)
-        if key not in self._dt:
-            m = self.V.dyn[f, j].numpy()
-            self._dt[key] = None if not m.any() else ndimage.distance_transform_edt(~m, return_indices=True)[1]
-        return self._dt[key]
+    def _nearest(self, j: int) -> np.ndarray:
+        """(F,2,H,W): row and column of camera j's nearest foreground pixel in each frame (-1: none that frame)."""
+        if j not in self._dt:
+            F, _, H, W = self.V.dyn.shape
+            out = np.full((F, 2, H, W), -1, np.int64)
+            for f in range(F):
+                m = self._dyn[f, j]
+                if m.any():
+                    out[f] = ndimage.distance_transform_edt(~m, return_indices=True)[1]
+            self._dt[j] = out
+        return self._dt[j]
+
+    def _pull(self, x: np.ndarray, fr: np.ndarray, Tj: np.ndarray, j: int, gate: float):
+        """Moving points x (M,3, common frame) of frames fr (M,) seen in camera j at pose Tj: those in space j saw
+        empty (nearer than j's depth by > 10 cm, off j's foreground) with their offset in j's image plane to j's
+        nearest foreground pixel of the same frame, metric at their depth. Returns (index, rx, ry)."""
+        near = self._nearest(j)
+        _, _, H, W = self._dyn.shape
+        pj = (x - Tj[:3, 3]) @ Tj[:3, :3]
+        Kj = self._K[j]
+        z = pj[:, 2]
+        zc = np.maximum(z, 1e-6)
+        uf, vf = Kj[0, 0] * pj[:, 0] / zc + Kj[0, 2], Kj[1, 1] * pj[:, 1] / zc + Kj[1, 2]
+        u, v = np.round(uf).astype(np.int64), np.round(vf).astype(np.int64)
+        ii = np.flatnonzero((z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
+        u, v, f = u[ii], v[ii], fr[ii]
+        dj = self._depth[f, j, v, u]
+        # Only points in seen-empty space pull: j's silhouette misses parts of a person (mixed pixels, feet at the
+        # floor's depth), and a point behind j's surface may be hidden there -- neither says anything.
+        free = (dj > 0) & (z[ii] < dj - 0.1) & ~self._dyn[f, j, v, u] & (near[f, 0, v, u] >= 0)
+        ii, u, v, f = ii[free], u[free], v[free], f[free]
+        rx = (uf[ii] - near[f, 1, v, u]) * z[ii] / Kj[0, 0]
+        ry = (vf[ii] - near[f, 0, v, u]) * z[ii] / Kj[1, 1]
+        keep = np.hypot(rx, ry) < gate
+        return ii[keep], rx[keep], ry[keep]
 
     def track_icp(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int]) -> np.ndarray:
         """ICP of camera k from T0 onto the placed `partners` (poses T): point-to-plane on their depth (voxel clouds
-        with smooth normals: the verification grid's normals are too noisy at 3 m and bias it) plus a
-        silhouette term per frame: k's foreground points of frame f projected into partner j must land on j's
-        foreground of the same frame; one landing beside it is pulled, in j's image plane only, to the nearest
-        foreground pixel (a person seen from two sides has its surfaces 10-20 cm apart in depth, not across the
-        image: matching the surfaces in 3-D would pull the pose by that much). Points j sees hidden behind
-        something nearer say nothing. Gates shrink from people_icp_gate."""
-        cfg, V = self.cfg, self.V
+        with smooth normals: the verification grid's normals are too noisy at 3 m and bias it) plus a free-space
+        term per frame, both ways: a moving point of k landing in space partner j saw empty in the same frame is
+        pulled, in j's image plane only, to j's nearest foreground pixel, and j's moving points into k likewise (a
+        person seen from two sides has its surfaces 10-20 cm apart in depth, not across the image: matching the
+        surfaces in 3-D pulled the pose by that much). The static gate shrinks from people_icp_gate."""
+        cfg = self.cfg
         S = self.cloud(k).pts
-        Fk = self.fg(k)
         Q, Nq = [], []
         for j in partners:
             c = self.cloud(j)
@@ -187,8 +219,12 @@ class Tracks:
         if len(Q) < 50:
             return T0
         ts = cKDTree(Q)
-        F, _, H, W = V.dyn.shape
-        frames = [(f, Fk[Fk[:, 3] == f, :3]) for f in range(F)]
+        Fk = self.fg(k)
+        fk = Fk[:, 3].astype(np.int64)
+        theirs = {}
+        for j in partners:
+            g = self.fg(j)
+            theirs[j] = (g[:, :3] @ T[j][:3, :3].T + T[j][:3, 3], g[:, 3].astype(np.int64))
         X = np.asarray(T0, np.float64).copy()
         w_dyn = (cfg.people_icp_static_sigma / cfg.people_icp_sigma) ** 2
         for it in range(cfg.people_icp_iters):
@@ -200,49 +236,27 @@ class Tracks:
             if ok.sum() < 50:
                 break
             xs_, q_, n_ = xs[ok], Q[idx[ok]], Nq[idx[ok]]
-            r_s = ((xs_ - q_) * n_).sum(1)
-            J_s = np.c_[np.cross(xs_, n_), n_]
-            Hm = J_s.T @ J_s
-            g = J_s.T @ r_s
-            for f, pf in frames:
-                if not len(pf):
-                    continue
-                xw = pf @ R.T + t
-                for j in partners:
-                    near = self._silhouette(j, f)
-                    if near is None:
+            # rows (point, axis, residual, sign): residual = sign * (axis . point') + const, Jacobian sign * (p x a, a)
+            P, A, r, sg = [xs_], [n_], [((xs_ - q_) * n_).sum(1)], [np.ones(len(xs_))]
+            xw = Fk[:, :3] @ R.T + t
+            for j in partners:
+                # k's points into j (r along j's image axes); j's points into k (the moved frame is k's: sign -1)
+                for (pts, fr), Tc, c, sign in (((xw, fk), T[j], j, 1.0), (theirs[j], X, k, -1.0)):
+                    if not len(pts):
                         continue
-                    Rj, tj = T[j][:3, :3], T[j][:3, 3]
-                    pj = (xw - tj) @ Rj
-                    Kj = V.K[j].numpy().astype(np.float64)
-                    z = pj[:, 2]
-                    zc = np.maximum(z, 1e-6)
-                    uf, vf = Kj[0, 0] * pj[:, 0] / zc + Kj[0, 2], Kj[1, 1] * pj[:, 1] / zc + Kj[1, 2]
-                    u, v = np.round(uf).astype(int), np.round(vf).astype(int)
-                    inside = (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-                    if not inside.any():
-                        continue
-                    ii = np.flatnonzero(inside)
-                    u, v = u[ii], v[ii]
-                    dj = V.depths[f, j].numpy()[v, u]
-                    hidden = (dj > 0) & (dj < z[ii] - 0.1) & ~V.dyn[f, j].numpy()[v, u]
-                    vi, ui = near[0][v, u], near[1][v, u]
-                    # metric offset in j's image plane, to the nearest foreground pixel (0 on the silhouette)
-                    rx = (uf[ii] - ui) * z[ii] / Kj[0, 0]
-                    ry = (vf[ii] - vi) * z[ii] / Kj[1, 1]
-                    on = V.dyn[f, j].numpy()[v, u]
-                    rx[on], ry[on] = 0.0, 0.0
-                    use = ~hidden & (np.hypot(rx, ry) < max(gate, cfg.people_icp_min_gate))
-                    if use.sum() == 0:
-                        continue
-                    x_ = xw[ii[use]]
-                    hub = np.minimum(1.0, cfg.people_icp_sigma / np.maximum(np.hypot(rx[use], ry[use]), 1e-9))
-                    wd = w_dyn * hub
-                    for e, r in ((Rj[:, 0], rx[use]), (Rj[:, 1], ry[use])):
-                        Jd = np.c_[np.cross(x_, e), np.tile(e, (len(x_), 1))]
-                        Hm += (Jd * wd[:, None]).T @ Jd
-                        g += (Jd * wd[:, None]).T @ r
-            delta = -np.linalg.solve(Hm + 1e-6 * np.eye(6), g)
+                    idx_, rx, ry = self._pull(pts, fr, Tc, c, cfg.people_icp_min_gate)
+                    for e, rr in ((Tc[:3, 0], rx), (Tc[:3, 1], ry)):
+                        P.append(pts[idx_])
+                        A.append(np.broadcast_to(e, (len(rr), 3)))
+                        r.append(rr)
+                        sg.append(np.full(len(rr), sign))
+            P, A, sg = np.concatenate(P), np.concatenate(A), np.concatenate(sg)
+            J = sg[:, None] * np.c_[_cross(P, A), A]
+            w = np.full(len(P), w_dyn)
+            w[: len(xs_)] = 1.0
+            r = np.concatenate(r)
+            w[len(xs_):] *= np.minimum(1.0, cfg.people_icp_sigma / np.maximum(np.abs(r[len(xs_):]), 1e-9))  # Huber
+            delta = -np.linalg.solve((J * w[:, None]).T @ J + 1e-6 * np.eye(6), (J * w[:, None]).T @ r)
             X = se3.from_rotvec_t(delta) @ X
             if np.linalg.norm(delta) < 1e-6:
                 break

@@ -40,17 +40,28 @@ class Placer:
     """Holds what the rounds share: verification views, clouds (built on demand), pair registrations."""
 
     def __init__(self, depths: list[list[np.ndarray]], K: np.ndarray, cfg: CalibConfig):
-        self.cfg, self.K, self.depth = cfg, K, depths[0]
+        self.cfg, self.K, self.depth, self.depths = cfg, K, depths[0], depths
         self.views = verify.prepare(depths, K, cfg.verify_width)
         self._clouds: dict[int, P.Cloud] = {}
         self._pairs: dict[tuple[int, int], list[np.ndarray]] = {}
         self._turns: dict = {}
-        self.tracks = people.Tracks(self.views, cfg, self.cloud)
+        self.tracks = people.Tracks(self.views, cfg, self.background)
+        self._bg: dict[int, P.Cloud] = {}
+        self._pins: dict = {}
+        self._people: dict = {}
 
     def cloud(self, k: int) -> P.Cloud:
         if k not in self._clouds:
             self._clouds[k] = P.cloud(self.depth[k], self.K[k], self.cfg.geo_voxel)
         return self._clouds[k]
+
+    def background(self, k: int) -> P.Cloud:
+        """Camera k's cloud of the per-pixel median depth over the frames: the room without the people (a person
+        in both clouds, seen from two sides, pulls an ICP by its thickness)."""
+        if k not in self._bg:
+            d = np.median(np.stack([fr[k] for fr in self.depths]), axis=0) if len(self.depths) >= 3 else self.depth[k]
+            self._bg[k] = P.cloud(d.astype(self.depth[k].dtype), self.K[k], self.cfg.geo_voxel)
+        return self._bg[k]
 
     def registrations(self, p: int, k: int) -> list[np.ndarray]:
         """T_pk hypotheses (depth only), cached per pair."""
@@ -91,7 +102,7 @@ class Placer:
             cands += [verify.Candidate(a, "turned") for a in alts if all(verify.distinct(a, c.T, self.cfg) for c in cands)]
             cands += self.people(k, T, partners, p, cands)
             d = self._check(k, T, partners, cands)
-            if d.accepted or d.planar:  # planes only: no other partner changes that
+            if d.accepted or d.planar:  # planes only / not pinned: no other partner changes that
                 break
         return d if d is not None else self._check(k, T, partners, cands)
 
@@ -100,11 +111,14 @@ class Placer:
         depth-only / turned candidates pulled by the same-frame silhouettes (a slide along a plain wall)."""
         if not self.cfg.people_frames or self.tracks.moving(k) < self.cfg.people_min_frames:
             return []
-        out = [verify.Candidate(X, f"people:{p}") for X in self.tracks.propose(k, T, partners, p)]
-        verify.choose(self.views, T, k, partners, cands, self.cfg)  # scores
-        for c in sorted([c for c in cands if c.score is not None and c.score.passed], key=lambda c: -c.score.score)[:2]:
-            out.append(verify.Candidate(self.tracks.track_icp(k, c.T, T, partners), f"people+{c.source}"))
-        return [c for c in out if all(verify.distinct(c.T, o.T, self.cfg) for o in cands)]
+        key = (k, p, tuple(partners))
+        if key not in self._people:  # a camera left pending is decided again next round: same partners, same answer
+            out = [verify.Candidate(X, f"people:{p}") for X in self.tracks.propose(k, T, partners, p)]
+            verify.choose(self.views, T, k, partners, cands, self.cfg)  # scores
+            for c in sorted([c for c in cands if c.score is not None and c.score.passed], key=lambda c: -c.score.score)[:2]:
+                out.append(verify.Candidate(self.tracks.track_icp(k, c.T, T, partners), f"people+{c.source}"))
+            self._people[key] = out
+        return [verify.Candidate(c.T, c.source) for c in self._people[key] if all(verify.distinct(c.T, o.T, self.cfg) for o in cands)]
 
     def _better(self, k: int, T: np.ndarray, partners: list[int], T0: np.ndarray, src: str) -> verify.Candidate:
         """The proposed pose if the verification passes it as it is (a right pose stays exact: the coarse ICP would
@@ -127,21 +141,47 @@ class Placer:
     def _check(self, k: int, T: np.ndarray, partners: list[int], cands: list[verify.Candidate]) -> verify.Decision:
         """verify.choose, and the planes guard for a depth-only winner."""
         d = verify.choose(self.views, T, k, partners, cands, self.cfg)
-        if d.accepted and (d.source.startswith("depth:") or d.source == "turned"):
+        if d.accepted and (d.source.startswith(("depth:", "people")) or d.source == "turned"):
             share = self.off_planes(k)
             if share < self.cfg.min_off_plane:
                 d.accepted, d.planar = False, True
-                d.reason = (f"ambiguous: its depth is {100 * (1 - share):.0f}% large planes (walls, floor), which line up under "
+                d.reason = (f"ambiguous: its static depth is {100 * (1 - share):.0f}% large planes (walls, floor), which line up under "
                             "other poses as well; a depth-only registration cannot be trusted here: give a rough pose in rig.yaml")
+            else:
+                spread = self.pinned(k, d.T, T, partners)
+                if spread > self.cfg.pin_tol:
+                    d.accepted, d.planar = False, True
+                    d.reason = (f"not pinned down: refined from {100 * self.cfg.pin_shift:.0f} cm around its pose it ends up to "
+                                f"{100 * spread:.1f} cm apart (allowed {100 * self.cfg.pin_tol:g}): plain walls do not fix a slide along "
+                                "them, and the people seen do not either; give a rough pose in rig.yaml")
         return d
 
+    def pinned(self, k: int, X: np.ndarray, T: np.ndarray, partners: list[int]) -> float:
+        """How far apart the time-constrained ICP (people.Tracks.track_icp: static depth + the people) ends when
+        started pin_shift along camera k's x and z axes around X instead of at X (metres): a few mm where the depth
+        fixes the pose; 2-40 cm for a camera whose overlap is plain walls seen face-on, which slide under it while
+        the verification scores them alike (it resolves ~5 cm). Depth-only / people winners must be pinned."""
+        key = (k, X.round(4).tobytes(), tuple(partners))
+        if key not in self._pins:
+            X0 = self.tracks.track_icp(k, X, T, partners)
+            far = 0.0
+            for ax in (0, 2):
+                for s in (-self.cfg.pin_shift, self.cfg.pin_shift):
+                    Y = X.copy()
+                    Y[:3, 3] += s * X[:3, ax]
+                    far = max(far, float(se3.pose_error(self.tracks.track_icp(k, Y, T, partners), X0)[1]))
+            self._pins[key] = far
+        return self._pins[key]
+
     def off_planes(self, k: int) -> float:
-        """Share of camera k's points off its 6 largest planes (4 cm: Kinect noise at 4 m): ~0 for a bare room's
-        walls, floor and ceiling, 12-45% in furnished synth rooms."""
+        """Share of camera k's static points (the people-free background) off its 6 largest planes (4 cm: Kinect
+        noise at 4 m): ~0 for a bare room's walls, floor and ceiling, 12-45% in furnished synth rooms. A person
+        walking is no static geometry: counted, it let a bare box pass (13% off-plane) and a camera group slid
+        45 cm along its walls was placed."""
         import open3d as o3d
 
         o3d.utility.random.seed(self.cfg.seed)  # segment_plane samples: the same cloud, the same answer
-        pc = self.cloud(k).pc
+        pc = self.background(k).pc
         n0 = len(pc.points)
         for i in range(6):
             if len(pc.points) < 0.02 * n0:
