@@ -151,7 +151,7 @@ class CalibConfig:
     people_gate: float = 0.3  # metres: blob centroids of one person seen by two cameras (10-20 cm apart from two sides)
     people_min_spread: float = 0.3  # metres a hypothesis' two frames' centroids must be apart (else no rotation)
     people_min_frames: int = 3  # frames with a consistent blob correspondence a track hypothesis needs
-    people_hypotheses: int = 3  # distinct track hypotheses per camera pair handed to the verification
+    people_hypotheses: int = 2  # distinct track hypotheses per camera pair handed to the verification
     people_icp_iters: int = 15  # time-constrained ICP iterations
     people_icp_gate: float = 0.3  # metres: first ICP gate (shrinks by 0.7 per iteration to 2 static sigmas)
     people_icp_min_gate: float = 0.3  # metres: silhouette matches keep at least this gate

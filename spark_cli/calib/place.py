@@ -115,7 +115,8 @@ class Placer:
         if key not in self._people:  # a camera left pending is decided again next round: same partners, same answer
             out = [verify.Candidate(X, f"people:{p}") for X in self.tracks.propose(k, T, partners, p)]
             verify.choose(self.views, T, k, partners, cands, self.cfg)  # scores
-            for c in sorted([c for c in cands if c.score is not None and c.score.passed], key=lambda c: -c.score.score)[:2]:
+            passing = [c for c in cands if c.score is not None and c.score.passed and not c.source.startswith("people")]
+            for c in sorted(passing, key=lambda c: -c.score.score)[:1]:
                 out.append(verify.Candidate(self.tracks.track_icp(k, c.T, T, partners), f"people+{c.source}"))
             self._people[key] = out
         return [verify.Candidate(c.T, c.source) for c in self._people[key] if all(verify.distinct(c.T, o.T, self.cfg) for o in cands)]
