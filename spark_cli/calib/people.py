@@ -25,6 +25,7 @@ import torch
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from spark_cli.calib.priors import kabsch
 from spark_cli.calib.verify import Views
 from spark_cli.config import CalibConfig
 from spark_cli.geometry import se3
@@ -63,16 +64,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.c_[a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2], a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]]
 
 
-def _kabsch(p: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Batched R, t with q ~ R p + t; p, q (B,M,3)."""
-    pm, qm = p.mean(1, keepdim=True), q.mean(1, keepdim=True)
-    U, _, Vt = torch.linalg.svd((p - pm).transpose(1, 2) @ (q - qm))
-    d = torch.sign(torch.linalg.det(Vt.transpose(1, 2) @ U.transpose(1, 2)))
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1))
-    R = Vt.transpose(1, 2) @ D @ U.transpose(1, 2)
-    return R, qm[:, 0] - (R @ pm[:, 0, :, None])[..., 0]
-
-
 def track_hypotheses(bk: list, bp: list, cfg: CalibConfig) -> list[np.ndarray]:
     """Coarse T_pk from same-frame blob correspondences (RANSAC over pairs of them in different frames), best
     supported first, distinct (> verify_distinct_deg / _t apart)."""
@@ -97,7 +88,7 @@ def track_hypotheses(bk: list, bp: list, cfg: CalibConfig) -> list[np.ndarray]:
     p, q = p[far], q[far]
     if len(p) == 0:
         return []
-    R, t = _kabsch(p, q)
+    R, t = kabsch(p, q)
     ca = A[:, 0]  # (C,3)
     res = (ca[None] @ R.transpose(1, 2) + t[:, None] - B[None, :, 0]).norm(dim=-1)  # (H,C)
     inl = res < cfg.people_gate
@@ -114,7 +105,7 @@ def track_hypotheses(bk: list, bp: list, cfg: CalibConfig) -> list[np.ndarray]:
         if nframes[h] < cfg.people_min_frames:
             break
         m = inl[h]
-        R2, t2 = _kabsch(A[m].reshape(1, -1, 3), B[m].reshape(1, -1, 3))
+        R2, t2 = kabsch(A[m].reshape(1, -1, 3), B[m].reshape(1, -1, 3))
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R2[0].numpy(), t2[0].numpy()
         if all(se3.pose_error(T, o)[0] > cfg.verify_distinct_deg or se3.pose_error(T, o)[1] > cfg.verify_distinct_t for o in out):

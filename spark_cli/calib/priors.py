@@ -139,12 +139,7 @@ def register_pair(ci: Cloud, cj: Cloud, cfg: CalibConfig, seed: int = 0) -> list
     p, q = p[ok], q[ok]
     if len(p) == 0:
         return []
-    pm, qm = p.mean(1, keepdim=True), q.mean(1, keepdim=True)
-    U, _, Vt = torch.linalg.svd((p - pm).transpose(1, 2) @ (q - qm))
-    d = torch.sign(torch.linalg.det(Vt.transpose(1, 2) @ U.transpose(1, 2)))
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1))
-    R = Vt.transpose(1, 2) @ D @ U.transpose(1, 2)
-    t = qm[:, 0] - (R @ pm[:, 0, :, None])[..., 0]
+    R, t = kabsch(p, q)
     thr = 1.5 * cfg.geo_voxel
     # Hypotheses are ranked on at most 500 correspondences (the ranking, not the count, matters).
     sub = torch.randperm(len(P), generator=g)[:500]
@@ -171,6 +166,18 @@ def register_pair(ci: Cloud, cj: Cloud, cfg: CalibConfig, seed: int = 0) -> list
         if all(_distinct(T, o) for o in out):
             out.append(T)
     return out
+
+
+def kabsch(p, q):
+    """Batched rigid fit (torch): R (B,3,3), t (B,3) with q ~ R p + t for point sets p, q (B,M,3)."""
+    import torch
+
+    pm, qm = p.mean(1, keepdim=True), q.mean(1, keepdim=True)
+    U, _, Vt = torch.linalg.svd((p - pm).transpose(1, 2) @ (q - qm))
+    d = torch.sign(torch.linalg.det(Vt.transpose(1, 2) @ U.transpose(1, 2)))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], 1))
+    R = Vt.transpose(1, 2) @ D @ U.transpose(1, 2)
+    return R, qm[:, 0] - (R @ pm[:, 0, :, None])[..., 0]
 
 
 def icp(src: Cloud, dst, T0: np.ndarray, cfg: CalibConfig, first_gate: float | None = None) -> np.ndarray:
