@@ -148,7 +148,9 @@ class Placer:
                 d.accepted, d.planar = False, True
                 d.reason = (f"ambiguous: its static depth is {100 * (1 - share):.0f}% large planes (walls, floor), which line up under "
                             "other poses as well; a depth-only registration cannot be trusted here: give a rough pose in rig.yaml")
-            else:
+            elif self.tracks.moving(k) >= self.cfg.people_min_frames:
+                # Only where the camera sees people: the test's ICP is pinned by them or not at all; on a static rig
+                # it measures the static ICP's basin instead (7-Scenes cam04, right to 10 cm: 24.7 cm apart).
                 spread = self.pinned(k, d.T, T, partners)
                 if spread > self.cfg.pin_tol:
                     d.accepted, d.planar = False, True
@@ -161,7 +163,8 @@ class Placer:
         """How far apart the time-constrained ICP (people.Tracks.track_icp: static depth + the people) ends when
         started pin_shift along camera k's x and z axes around X instead of at X (metres): a few mm where the depth
         fixes the pose; 2-40 cm for a camera whose overlap is plain walls seen face-on, which slide under it while
-        the verification scores them alike (it resolves ~5 cm). Depth-only / people winners must be pinned."""
+        the verification scores them alike (it resolves ~5 cm). Depth-only / people winners of a camera that sees
+        people must be pinned."""
         key = (k, X.round(4).tobytes(), tuple(partners))
         if key not in self._pins:
             X0 = self.tracks.track_icp(k, X, T, partners)
