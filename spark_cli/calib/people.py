@@ -13,8 +13,11 @@ vertical, oriented towards the image's top), two points that a single straight w
      counted by the correspondences whose centroids land within `people_gate` (a person seen from two sides:
      the centroids differ by 10-20 cm), refitted on the consensus;
   3. each coarse hypothesis is refined by `track_icp`: point-to-plane on the static depth of the placed cameras
-     plus point-to-point on the foreground points matched *within the same frame only* (time-constrained ICP):
-     the walls pin what they can, the people pin the slide along them.
+     (people-free background clouds) plus a free-space term of the people *within the same frame only*: a moving
+     point landing in space the other camera saw empty is pulled, in that camera's image plane, to its nearest
+     foreground pixel (both ways). Matching the people's surfaces in 3-D instead pulled the pose by a person's
+     thickness (seen front and back: 18 cm measured).
+The same ICP is the pin test of calib/place.py (refined from 30 cm around a winner, does it end where it was?).
 The candidates go to the same verification and margin rule as every other proposal (calib/place.py).
 """
 
