@@ -356,7 +356,7 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
     motion = [] if online or not cfg.people_frames else [depth_reader[p].depth for p in _spread(len(reader), cfg.people_frames) if p not in pos]
     timing["read_s"] = time.perf_counter() - t_start
     st = initial(frames, ref, cfg, rig.color_registered, prior_file, variant, online, root=reader.root, motion=motion)
-    T, active, failed, prior, prior_poses, stats, assoc, notes = st.T, st.active, st.failed, st.prior, st.prior_poses, st.stats, st.assoc, st.notes
+    T, active, failed, prior, prior_poses, assoc, notes = st.T, st.active, st.failed, st.prior, st.prior_poses, st.assoc, st.notes
     kind = cfg.prior
     timing.update(st.timing)
 
