@@ -99,11 +99,15 @@ def classify(ex: dict, gt: np.ndarray, ids: list[str]) -> dict:
         outcome = "ok" if (r <= OK_DEG and t <= OK_M) else ("wrong" if (r > WRONG_DEG or t > WRONG_M) else "off")
         cams[c] = {"outcome": outcome, "rot_deg": round(r, 4), "trans_mm": round(1000 * t, 2), "prior": rep.get("cameras", {}).get(c, {}).get("prior", ""),
                    "uncertain": c in rep.get("uncertain", {})}
-    count = {k: sum(v["outcome"] == k for v in cams.values()) for k in ("ok", "off", "failed", "wrong")}
+    # a wrong camera that calibrate flags 'uncertain' (report + event + spark fuse warning) is reported, not silent
+    for v in cams.values():
+        if v["outcome"] == "wrong" and v.get("uncertain"):
+            v["outcome"] = "wrong-flagged"
+    count = {k: sum(v["outcome"] == k for v in cams.values()) for k in ("ok", "off", "failed", "wrong", "wrong-flagged")}
     errs = [v for v in cams.values() if "rot_deg" in v and v is not cams.get(ref)]
     return {
         "success": count["ok"] == len(ids),
-        **{f"n_{k}": n for k, n in count.items()},
+        **{f"n_{k.replace('-', '_')}": n for k, n in count.items()},
         "n_uncertain": sum(bool(v.get("uncertain")) for v in cams.values()),
         "max_rot_deg": max((v["rot_deg"] for v in errs), default=None),
         "max_trans_mm": max((v["trans_mm"] for v in errs), default=None),
@@ -174,6 +178,8 @@ def _outcome(r: dict) -> str:
         return "error"
     if r["n_wrong"]:
         return "silently wrong"
+    if r.get("n_wrong_flagged"):
+        return "wrong, flagged"
     if r["success"]:
         return "success"
     return "reported failed" if r["n_failed"] and not r["n_off"] else "inaccurate"
@@ -194,6 +200,7 @@ def summarize(rows: list[dict]) -> dict:
             "time_median_s": round(float(np.median(times)), 2) if times else None, "time_max_s": round(max(times), 2) if times else None,
             "seeds_over_15s": sum(t > 15 for t in times),
             "cams_uncertain": sum(r.get("n_uncertain", 0) for r in done),
+            "cams_wrong_flagged": sum(r.get("n_wrong_flagged", 0) for r in done),
             "cpu_median_s": round(float(np.median(cpus)), 2) if cpus else None, "cpu_max_s": round(max(cpus), 2) if cpus else None,
         }
     return out
@@ -204,12 +211,12 @@ def _secs(v) -> str:
 
 
 def markdown(rows: list[dict], summary: dict, command: str) -> str:
-    lines = [f"`{command}`", "", "| family | seeds | success | seeds silently wrong | cams silently wrong | cams reported failed | cams off | errors (timeouts) | median s | max s | > 15 s | cams flagged uncertain | CPU s median / max |",
+    lines = [f"`{command}`", "", "| family | seeds | success | seeds silently wrong | cams silently wrong | cams reported failed | cams off | errors (timeouts) | median s | max s | > 15 s | cams flagged uncertain (of them wrong) | CPU s median / max |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for fam, s in summary.items():
         lines.append(f"| {fam} | {s['seeds']} | {s['success']} ({s['success_pct']:g}%) | {s['seeds_silently_wrong']} | {s['cams_silently_wrong']} | "
                      f"{s['cams_reported_failed']} | {s['cams_off']} | {s['errors']} ({s['timeouts']}) | {s['time_median_s']} | {s['time_max_s']} | {s['seeds_over_15s']} | "
-                     f"{s.get('cams_uncertain', 0)} | {s.get('cpu_median_s')} / {s.get('cpu_max_s')} |")
+                     f"{s.get('cams_uncertain', 0)} ({s.get('cams_wrong_flagged', 0)}) | {s.get('cpu_median_s')} / {s.get('cpu_max_s')} |")
     lines += ["", "| family | seed | scene | outcome | ok/off/failed/wrong | max err deg / mm | calibrate s | synth s | detail |", "|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["family"], r["seed"])):
         sc = r.get("scene", {})
@@ -218,8 +225,10 @@ def markdown(rows: list[dict], summary: dict, command: str) -> str:
             lines.append(f"| {r['family']} | {r['seed']} | {desc} | error | | | | {_secs(r.get('synth_s'))} | {r['error'][:120]} |")
             continue
         wrong = [f"{c} {v['rot_deg']:.1f}deg/{v['trans_mm']:.0f}mm" for c, v in r["cameras"].items() if v["outcome"] == "wrong"]
+        flagged = [f"{c} {v['rot_deg']:.1f}deg/{v['trans_mm']:.0f}mm" for c, v in r["cameras"].items() if v["outcome"] == "wrong-flagged"]
         failed = [c for c, v in r["cameras"].items() if v["outcome"] == "failed"]
-        detail = "; ".join(([f"wrong: {', '.join(wrong)}"] if wrong else []) + ([f"failed: {', '.join(failed)}"] if failed else []))
+        detail = "; ".join(([f"wrong: {', '.join(wrong)}"] if wrong else []) + ([f"wrong, flagged uncertain: {', '.join(flagged)}"] if flagged else [])
+                           + ([f"failed: {', '.join(failed)}"] if failed else []))
         me = f"{r['max_rot_deg']:.3f} / {r['max_trans_mm']:.1f}" if r["max_rot_deg"] is not None else "-"
         lines.append(f"| {r['family']} | {r['seed']} | {desc} | {_outcome(r)} | {r['n_ok']}/{r['n_off']}/{r['n_failed']}/{r['n_wrong']} | {me} | "
                      f"{_secs(r.get('time_s'))} | {_secs(r.get('synth_s'))} | {detail} |")
@@ -232,7 +241,7 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colors = {"success": "tab:green", "reported failed": "tab:blue", "inaccurate": "tab:orange", "silently wrong": "tab:red", "error": "black"}
+    colors = {"success": "tab:green", "reported failed": "tab:blue", "inaccurate": "tab:orange", "silently wrong": "tab:red", "wrong, flagged": "tab:purple", "error": "black"}
     fams = sorted({r["family"] for r in rows})
     fig, axes = plt.subplots(len(fams), 1, figsize=(max(6, 0.3 * max(len(rows), 20)), 2.8 * len(fams)), squeeze=False)
     for ax, fam in zip(axes[:, 0], fams):

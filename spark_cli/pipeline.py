@@ -118,9 +118,11 @@ class FusePipeline:
         self.include_failed = include_failed
         self.left_out: dict[str, str] = {}  # camera -> why it is not fused (calibration failed)
         self.included_failed: dict[str, str] = {}  # failed cameras fused anyway (include_failed), at their best guess
+        self.uncertain: dict[str, str] = {}  # fused, but calibrate flagged their accuracy as not supported (report.uncertain)
         if extrinsics_path is not None:
             ex = load_extrinsics(extrinsics_path)
             ex, ids = self._failed_cameras(ex, ids, cams)
+            self.uncertain = {c: str(why) for c, why in (ex.report.get("uncertain") or {}).items() if c in ids}
             try:
                 ex.at(0, ids)
             except SparkError as e:
@@ -409,6 +411,7 @@ class FusePipeline:
             "extrinsics": self.extrinsics_source,
             "left_out": dict(self.left_out),  # failed calibration: not fused
             "included_failed": dict(self.included_failed),  # failed calibration, fused anyway (--include-failed)
+            "uncertain": dict(self.uncertain),  # fused, calibration flagged uncertain
             "rig": str(self.reader.root),
             "first_frame": int(self.reader.indices[0]),
             "last_frame": int(self.reader.indices[-1]),

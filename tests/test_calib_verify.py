@@ -164,7 +164,7 @@ def test_plain_walls_walking_person_from_nothing(tmp_path):
 def test_fuse_leaves_failed_cameras_out(rig, tmp_path):
     ids = [f"cam{i:02d}" for i in range(4)]
     G = GroundTruth(rig).poses(ids)[0]
-    ex = Extrinsics(["cam00", "cam01", "cam03"], G[[0, 1, 3]], report={"failed": {"cam02": "ambiguous: test"}},
+    ex = Extrinsics(["cam00", "cam01", "cam03"], G[[0, 1, 3]], report={"failed": {"cam02": "ambiguous: test"}, "uncertain": {"cam03": "poorly constrained: test"}},
                     failed={"cam02": ("ambiguous: test", G[2])})
     f = tmp_path / "ex.json"
     save_extrinsics(ex, f)
@@ -176,6 +176,9 @@ def test_fuse_leaves_failed_cameras_out(rig, tmp_path):
     assert "left out: cam02 (calibration failed: ambiguous: test)" in res.output
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["cameras"] == 3 and s["left_out"] == {"cam02": "ambiguous: test"} and s["camera_ids"] == ["cam00", "cam01", "cam03"]
+    # an uncertain camera is fused, and said so (never silently)
+    assert "warning: cam03 is fused but its calibration is uncertain: poorly constrained: test" in res.output
+    assert s["uncertain"] == {"cam03": "poorly constrained: test"}
     res = CliRunner().invoke(cli, ["fuse", str(rig), "--extrinsics", str(f), "--out", str(tmp_path / "o2"), "--include-failed", "--no-progress"])
     assert res.exit_code == 0, res.output
     assert "included although calibration failed" in res.output

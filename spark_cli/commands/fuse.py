@@ -44,6 +44,8 @@ def command(rig, cams, extrinsics, include_failed, frames, out, resume, overwrit
         click.echo(f"left out: {c} (calibration failed: {why}); --include-failed fuses it at its best-guess pose")
     for c, why in pipe.included_failed.items():
         click.echo(f"included although calibration failed (--include-failed, best-guess pose): {c} ({why})")
+    for c, why in pipe.uncertain.items():
+        click.echo(f"warning: {c} is fused but its calibration is uncertain: {why}")
     with eng or contextlib.nullcontext():  # a Ray engine connects here and shuts down what it started
         s = pipe.run(progress=not no_progress, resume=resume, overwrite=overwrite, engine=eng)
     resumed = f" ({s['resumed_frames']} kept from the earlier run)" if s["resumed_frames"] else ""
@@ -51,4 +53,5 @@ def command(rig, cams, extrinsics, include_failed, frames, out, resume, overwrit
         f"fused {s['frames']} frames{resumed} x {s['cameras']} cameras on {s['device']} ({s['engine']}, {s['workers']} worker(s)): "
         f"{s['mean_points_per_frame']:.0f} points/frame, compute {s['compute_fps']:.2f} FPS, end-to-end {s['end_to_end_fps']:.2f} FPS -> {out_dir}"
         + (f"; left out (calibration failed): {', '.join(s['left_out'])}" if s.get("left_out") else "")
+        + (f"; calibration uncertain: {', '.join(s['uncertain'])}" if s.get("uncertain") else "")
     )
