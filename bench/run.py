@@ -128,9 +128,10 @@ def process_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def fuse_row(rig: Path, ex: Path, frames: int, out: Path, threads: int) -> dict:
+def fuse_row(rig: Path, ex: Path, frames: int, out: Path, threads: int, overlap: str = "auto") -> dict:
     cfg = SparkConfig()
     cfg.fuse.compile, cfg.fuse.threads = "on", threads
+    cfg.live.overlap = overlap  # the temporal stage on its own thread (code without the knob: nothing reads it)
     l0, c0 = load(), process_cpu()
     pipe = FusePipeline(rig, cfg, frames=slice(0, frames), extrinsics_path=ex, out_dir=out)
     s = pipe.run(progress=False)
@@ -181,6 +182,7 @@ def plan_rows(png: Path, npy: Path, ex: Path, frames: int, rerun: bool) -> dict:
             "fuse-npy": ("spark fuse", ".npy", "auto", lambda o: fuse_row(npy, ex, frames, o, 0)),
             "fuse-npy-t1": ("spark fuse", ".npy", "fuse.threads 1", lambda o: fuse_row(npy, ex, frames, o, 1)),
             "fuse-npy-t2": ("spark fuse", ".npy", "fuse.threads 2", lambda o: fuse_row(npy, ex, frames, o, 2)),
+            "fuse-npy-nooverlap": ("spark fuse", ".npy", "auto, live.overlap off", lambda o: fuse_row(npy, ex, frames, o, 0, overlap="off")),
             "run-png": ("spark run", "PNG", "auto", lambda o: run_row(png, ex, frames, o)),
             "run-npy": ("spark run", ".npy", "auto", lambda o: run_row(npy, ex, frames, o)),
             "run-npy-t1": ("spark run", ".npy", "fuse.threads 1", lambda o: run_row(npy, ex, frames, o, threads=1)),
@@ -211,7 +213,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--skip-png", action="store_true", help="only the .npy rows")
     ap.add_argument("--skip-isolated", action="store_true", help="no per-stage timings, only the end-to-end rows")
     ap.add_argument("--rows", default="", help="comma-separated row keys (fuse-png, fuse-npy, fuse-npy-t2, run-png, run-npy, "
-                                               "run-npy-noquiet, run-npy-nooverlap, run-npy-rerun, fuse-npy-t1, run-npy-t1); default: all but nooverlap and t1")
+                                               "run-npy-noquiet, run-npy-nooverlap, fuse-npy-nooverlap, run-npy-rerun, fuse-npy-t1, run-npy-t1); default: all but nooverlap and t1")
     ap.add_argument("--rerun", action="store_true", help="add a `spark run --rerun` row")
     ap.add_argument("--repeats", type=int, default=1, help="run the rows this many times, interleaved; the best FPS of each is kept")
     ap.add_argument("--baseline", default="", help="a checkout of other code (e.g. /work/main): every row runs with its code and "
@@ -241,7 +243,7 @@ def main(argv=None) -> dict:
         print("| command | container | CPU ms / frame | FPS bound (2 cores) | vs target |\n|---|---|---|---|---|")
         for k, v in res["cpu_bound"].items():
             print(f"| {k} | {v['cpu_ms']} | {v['fps_bound']} | {v['fps_bound'] / TARGETS[k.split(' | ')[0]]:.2f}x |")
-    keys = [k.strip() for k in a.rows.split(",") if k.strip()] or [k for k in plan if k not in ("run-npy-nooverlap", "fuse-npy-t1", "run-npy-t1")]
+    keys = [k.strip() for k in a.rows.split(",") if k.strip()] or [k for k in plan if k not in ("run-npy-nooverlap", "fuse-npy-nooverlap", "fuse-npy-t1", "run-npy-t1")]
     keys = [k for k in keys if not (a.skip_png and k.endswith("png"))]
     versions = [("baseline", a.baseline), ("this", None)] if a.baseline else [("this", None)]
     rows = {}

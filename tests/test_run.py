@@ -319,7 +319,7 @@ def test_thread_governor_follows_the_measured_times():
         c = g.pick()
         picks.append(c)
         g.record(c, cost[c])
-    assert picks[:2] == [2, 1] and picks[2:20].count(2) >= 14
+    assert picks[:4] == [2, 2, 1, 1] and picks[4:20].count(2) >= 12  # each count's first frame: a warm-up, not timed
     after = picks[22:]
     assert after.count(1) >= 15 and after.count(2) <= 2  # back off: re-tried rarely while it stays slower
 
@@ -361,6 +361,21 @@ def test_a_second_run_into_the_same_out_needs_overwrite(tiny, tmp_path, capsys):
     assert (out / "notes.txt").read_text() == "mine" and json.loads((out / "summary.json").read_text())["frames"] == 1
 
 
+def test_thread_governor_does_not_time_the_first_frame_at_a_thread_count():
+    from spark_cli.live.threads import ThreadGovernor
+
+    g = ThreadGovernor([1, 2], explore=4, first=1)
+    seen: set[int] = set()
+    picks = []
+    for _ in range(30):
+        c = g.pick()
+        picks.append(c)
+        g.record(c, (4.6 if c not in seen else {1: 0.18, 2: 0.14}[c]))  # the first frame per count builds its kernels
+        seen.add(c)
+    assert picks[-20:].count(2) >= 16  # the faster count wins although its first frame took 30x longer
+    assert g.mean[2] == 0.14
+
+
 def test_thread_governor_never_tries_more_threads_than_the_free_cores():
     from spark_cli.live.threads import ThreadGovernor
 
@@ -374,7 +389,7 @@ def test_thread_governor_never_tries_more_threads_than_the_free_cores():
         c = g.pick()
         picks.append(c)
         g.record(c, cost[c])
-    assert picks[:2] == [1, 2] and picks[2:10].count(2) >= 6  # both free: the faster 2 threads
+    assert picks[:4] == [1, 1, 2, 2] and picks[4:10].count(2) >= 5  # both free: the faster 2 threads
     assert set(picks[10:]) == {1}  # not even explored while a core is taken, although 2 was measured faster
 
 

@@ -123,6 +123,10 @@ class ThreadGovernor:
         self.explore = {c: explore for c in self.cands}
         self.base = explore
         self.since = {c: 0 for c in self.cands}
+        # The first frame at a thread count is not timed: compiled kernels are built per count and OpenMP starts its
+        # team (measured 4.6 s for the first 2-thread frame at 8 x VGA, then 0.14 s against 0.16-0.20 s on one
+        # thread); counted, it made an idle machine settle on 1 thread for good (docs/live.md run 7).
+        self.warm: set[int] = set()
 
     def best(self) -> int:
         known = {c: m for c, m in self.mean.items() if m is not None}
@@ -144,6 +148,9 @@ class ThreadGovernor:
         return b
 
     def record(self, c: int, seconds: float) -> None:
+        if c not in self.warm:
+            self.warm.add(c)
+            return
         b = self.best()
         m = self.mean[c]
         self.mean[c] = seconds if m is None else 0.6 * m + 0.4 * seconds
