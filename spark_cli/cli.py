@@ -58,6 +58,13 @@ def _install_signal_handlers() -> dict:
                 old[sig] = signal.signal(sig, _stop)
             except ValueError:  # not the main thread (an embedding program): leave its handlers alone
                 pass
+    # A process started with SIGINT ignored (a background job of a shell script, a child of a runner that ignores
+    # it) gets no KeyboardInterrupt from Python; SIGINT is documented to stop a run like the others.
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        try:
+            old[signal.SIGINT] = signal.signal(signal.SIGINT, signal.default_int_handler)
+        except ValueError:
+            pass
     return old
 
 

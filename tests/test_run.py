@@ -400,12 +400,14 @@ def test_free_cores_discounts_this_process_own_load(monkeypatch):
 
     monkeypatch.setattr(threads, "cores", lambda: 2)
     monkeypatch.setattr(os, "getloadavg", lambda: (1.9, 1.9, 1.9))
-    f = threads.FreeCores()
-    f.samples = [(0.0, 0.0)]  # as if 100 s ago at CPU 0: then this process has used ~0 CPU per second since
-    assert abs(f() - 0.1) < 0.01  # the load is someone else's: 0.1 cores free
     import resource
     import time
 
+    f = threads.FreeCores()
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    # 100 s ago at this process's CPU now: it has used ~no CPU since (whatever it used before: a long test session)
+    f.samples = [(time.monotonic() - 100.0, r.ru_utime + r.ru_stime)]
+    assert abs(f() - 0.1) < 0.01  # the load is someone else's: 0.1 cores free
     r = resource.getrusage(resource.RUSAGE_SELF)
     f.samples = [(time.monotonic() - 10.0, r.ru_utime + r.ru_stime - 18.0)]  # 1.8 cores of our own over 10 s
     assert abs(f() - 1.9) < 0.05  # our own threads make most of the load: 1.9 free
