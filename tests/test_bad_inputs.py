@@ -357,6 +357,18 @@ def test_signals_stop_cleanly(long_rig, tmp_path, sig):
     assert f"{len(done)} of 300 frames complete" in lines[0]
 
 
+def test_sigint_stops_a_run_started_with_sigint_ignored(long_rig, tmp_path):
+    # a background job of a shell script (or a child of a runner) inherits SIGINT ignored: Python then raises nothing
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "spark_cli.cli", "fuse", str(long_rig), "--out", str(out), "--no-progress"], env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    wait_for(out / "frame_000003.ply", proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "spark: interrupted (SIGINT)" in err, err
+    assert json.loads((out / "summary.json").read_text())["complete"] is False
+
+
 def test_rerun_removes_stale_temp_files_of_its_own_naming(rig, tmp_path, capsys):
     out = tmp_path / "o"
     out.mkdir()
