@@ -140,7 +140,6 @@ class FusePipeline:
         self._temporal: TemporalStage | None = None
         self.governor: ThreadGovernor | None = None  # fuse.threads = 0 on the CPU: the measured-fastest thread count
         self.overlapped = False  # the temporal stage runs on its own thread (clouds(), live.overlap)
-        self._fused = 0  # frames fused by this pipeline (the first pays for compiling / allocation: not timed for the governor)
         self.expected_frames = len(self.reader)  # what fuse.compile = auto weighs (run() sets the frames to do)
 
     def _failed_cameras(self, ex, ids: list[str], cams):
@@ -231,9 +230,8 @@ class FusePipeline:
         t0 = time.perf_counter()
         cloud = fuser.fuse_frame(frame, self.poses_at(frame.index))  # returns host arrays: the device is synchronized
         dt = time.perf_counter() - t0
-        if self.governor is not None and self._fused:
+        if self.governor is not None:  # it leaves each thread count's first frame (compiling, allocation) untimed
             self.governor.record(fuser.threads, dt)
-        self._fused += 1
         return cloud, dt
 
     def clouds(self, positions=None) -> Iterator[tuple[int, FusedCloud, float]]:

@@ -29,7 +29,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from spark_cli.calib.priors import kabsch
-from spark_cli.calib.verify import Views
+from spark_cli.calib.verify import Views, distinct
 from spark_cli.config import CalibConfig
 from spark_cli.geometry import se3
 
@@ -111,7 +111,7 @@ def track_hypotheses(bk: list, bp: list, cfg: CalibConfig) -> list[np.ndarray]:
         R2, t2 = kabsch(A[m].reshape(1, -1, 3), B[m].reshape(1, -1, 3))
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R2[0].numpy(), t2[0].numpy()
-        if all(se3.pose_error(T, o)[0] > cfg.verify_distinct_deg or se3.pose_error(T, o)[1] > cfg.verify_distinct_t for o in out):
+        if all(distinct(T, o, cfg) for o in out):
             out.append(T)
         if len(out) >= cfg.people_hypotheses:
             break

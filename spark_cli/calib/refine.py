@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from spark_cli.calib import dense
 from spark_cli.calib.features import PairMatches
@@ -43,7 +44,7 @@ def gate_matches(m: Matches, T: np.ndarray, gate: float, cfg: CalibConfig, gate_
     residual is ~1e8 and its gradient swamped the whole solve (the poses stopped moving: 0.3 deg / 11 mm left)."""
     Xi = np.einsum("mij,mj->mi", T[m.i, :3, :3], m.p_i) + T[m.i, :3, 3]
     Xj = np.einsum("mij,mj->mi", T[m.j, :3, :3], m.p_j) + T[m.j, :3, 3]
-    sig = lambda z: cfg.depth_sigma0 + cfg.depth_sigma2 * np.maximum(z - 0.4, 0) ** 2
+    sig = lambda z: dense.depth_sigma(torch.from_numpy(np.asarray(z, np.float64)), cfg.depth_sigma0, cfg.depth_sigma2).numpy()
     tol = np.maximum(gate, gate_sigmas * np.hypot(sig(m.p_i[:, 2]), sig(m.p_j[:, 2])))
     k = np.linalg.norm(Xi - Xj, axis=1) < tol
     return Matches(m.i[k], m.j[k], m.uv_i[k], m.uv_j[k], m.p_i[k], m.p_j[k])

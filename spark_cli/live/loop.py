@@ -143,7 +143,7 @@ class LiveLoop:
         with self.quiet.closed(threads > 1 and self.cfg.live.quiet_fuse):
             cloud = self.fuser.fuse_frame(x.frame, x.poses)
         t3 = time.perf_counter()
-        if self.governor is not None and self.fused:  # the first frame pays for compiling / allocation
+        if self.governor is not None:  # it leaves each thread count's first frame (compiling, allocation) untimed
             self.governor.record(threads, t3 - (self._last_fused if self.overlapped else t2))
         self._last_fused = t3
         self.fused += 1
