@@ -94,9 +94,18 @@ calib:
   verify_dyn_weight: 1.0
   verify_max_dyn_front: 0.3
   verify_min_dyn_points: 100
+  verify_floor_deg: 3.0
+  verify_floor_dist: 0.05
   verify_distinct_deg: 5.0
   verify_distinct_t: 0.1
   min_off_plane: 0.05
+  place_max_partners: 3
+  plane_max: 6
+  plane_dist: 0.04
+  plane_min_share: 0.03
+  plane_min_angle: 30.0
+  plane_angle_tol: 5.0
+  plane_hypotheses: 8
   people_frames: 6
   people_min_px: 30
   people_gate: 0.3

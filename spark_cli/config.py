@@ -142,9 +142,18 @@ class CalibConfig:
     verify_dyn_weight: float = 1.0  # score -= weight * share of moving points (people) in front of a partner's same-frame depth
     verify_max_dyn_front: float = 0.3  # a pose putting more of the moving points into seen-empty space fails (right poses: 0.4-20 %, turned look-alikes 76-99 %)
     verify_min_dyn_points: int = 100  # moving points landed on partners' depth needed for that evidence to count
+    verify_floor_deg: float = 3.0  # a pose must put the floor under the people within this of a partner's (floors: ~0.2 deg)
+    verify_floor_dist: float = 0.05  # metres, ... and within this of its height
     verify_distinct_deg: float = 5.0  # candidates farther apart than this (or verify_distinct_t) are distinct
     verify_distinct_t: float = 0.1  # metres
-    min_off_plane: float = 0.05  # depth-only placement needs this share of the camera's points off its 6 largest planes (4 cm)
+    min_off_plane: float = 0.05  # below this share of its points off its 6 largest planes (4 cm), a depth-only / planes placement must pass the pin test
+    place_max_partners: int = 3  # depth-only / planes / people proposals per camera and round: from this many placed partners (latest first)
+    plane_max: int = 6  # planes per camera's background cloud for the plane proposals (calib/planes.py)
+    plane_dist: float = 0.04  # metres: plane inlier distance (Kinect noise at 4 m)
+    plane_min_share: float = 0.03  # of a camera's static points: smaller planes are not used
+    plane_min_angle: float = 30.0  # degrees: a plane pair fixes a rotation only this far from parallel
+    plane_angle_tol: float = 5.0  # degrees: matched plane pairs' angles, matched normals
+    plane_hypotheses: int = 8  # distinct plane hypotheses per camera pair handed to the verification
     # moving people as texture-free correspondences (calib/people.py; docs/calibration.md "People as correspondences")
     people_frames: int = 6  # depth-only frames (spread over the range) whose moving foreground is tracked (0 = off)
     people_min_px: int = 30  # grid pixels (~160 px wide) a foreground blob needs to count as a person
@@ -402,7 +411,8 @@ RULES: dict[str, Rule] = {
     "calib.online_samples": POS, "calib.online_iters": POS, "calib.online_dist": POS, "calib.temp_window": POS,
     "calib.verify_width": POS, "calib.verify_sigmas": POS, "calib.verify_tol": POS, "calib.verify_max_front": UNIT,
     "calib.verify_min_agree": UNIT, "calib.verify_min_normals": UNIT, "calib.verify_min_points": POS, "calib.verify_front_weight": Rule(lo=0.0),
-    "calib.verify_margin": UNIT, "calib.verify_dyn_weight": Rule(lo=0.0), "calib.verify_max_dyn_front": UNIT, "calib.verify_min_dyn_points": POS, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
+    "calib.verify_margin": UNIT, "calib.verify_dyn_weight": Rule(lo=0.0), "calib.verify_max_dyn_front": UNIT, "calib.verify_min_dyn_points": POS, "calib.verify_floor_deg": POS, "calib.verify_floor_dist": POS, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
+    "calib.place_max_partners": POS, "calib.plane_max": POS, "calib.plane_dist": POS, "calib.plane_min_share": UNIT, "calib.plane_min_angle": Rule(lo=1.0, hi=89.0), "calib.plane_angle_tol": POS, "calib.plane_hypotheses": POS,
     "calib.people_frames": Rule(lo=0), "calib.people_min_px": POS, "calib.people_gate": POS, "calib.people_min_spread": POS,
     "calib.people_min_frames": POS, "calib.people_hypotheses": POS, "calib.people_icp_iters": POS, "calib.people_icp_gate": POS,
     "calib.people_icp_min_gate": POS, "calib.people_icp_min_static_gate": POS, "calib.people_icp_sigma": POS, "calib.people_icp_static_sigma": POS, "calib.pin_shift": POS, "calib.pin_tol": POS,

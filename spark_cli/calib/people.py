@@ -136,6 +136,7 @@ class Tracks:
         self._blobs: dict[int, list] = {}
         self._fg: dict[int, np.ndarray] = {}
         self._dt: dict = {}
+        self._tgt: dict = {}
         self._depth, self._dyn, self._K = V.depths.numpy(), V.dyn.numpy(), V.K.numpy().astype(np.float64)
 
     def blobs(self, k: int) -> list:
@@ -194,6 +195,24 @@ class Tracks:
         keep = np.hypot(rx, ry) < gate
         return ii[keep], rx[keep], ry[keep]
 
+    def _targets(self, T: np.ndarray, partners: list[int]):
+        """The partners' static clouds and normals in the common frame, their k-d tree, and their moving points with
+        frame indices: the same for every ICP against the same placed partners (their poses do not change while
+        a placement runs), so built once."""
+        key = (tuple(partners), np.stack([T[j] for j in partners]).tobytes())
+        if key not in self._tgt:
+            Q, Nq, theirs = [], [], {}
+            for j in partners:
+                c = self.cloud(j)
+                R, t = T[j][:3, :3], T[j][:3, 3]
+                Q.append(c.pts @ R.T + t)
+                Nq.append(np.asarray(c.pc.normals) @ R.T)
+                g = self.fg(j)
+                theirs[j] = (g[:, :3] @ R.T + t, g[:, 3].astype(np.int64))
+            Q, Nq = np.concatenate(Q), np.concatenate(Nq)
+            self._tgt = {key: (Q, Nq, cKDTree(Q) if len(Q) >= 50 else None, theirs)}  # one entry: the latest partners
+        return self._tgt[key]
+
     def track_icp(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int]) -> np.ndarray:
         """ICP of camera k from T0 onto the placed `partners` (poses T): point-to-plane on their depth (voxel clouds
         with smooth normals: the verification grid's normals are too noisy at 3 m and bias it) plus a free-space
@@ -203,22 +222,11 @@ class Tracks:
         surfaces in 3-D pulled the pose by that much). The static gate shrinks from people_icp_gate."""
         cfg = self.cfg
         S = self.cloud(k).pts
-        Q, Nq = [], []
-        for j in partners:
-            c = self.cloud(j)
-            R, t = T[j][:3, :3], T[j][:3, 3]
-            Q.append(c.pts @ R.T + t)
-            Nq.append(np.asarray(c.pc.normals) @ R.T)
-        Q, Nq = np.concatenate(Q), np.concatenate(Nq)
+        Q, Nq, ts, theirs = self._targets(T, partners)
         if len(Q) < 50:
             return T0
-        ts = cKDTree(Q)
         Fk = self.fg(k)
         fk = Fk[:, 3].astype(np.int64)
-        theirs = {}
-        for j in partners:
-            g = self.fg(j)
-            theirs[j] = (g[:, :3] @ T[j][:3, :3].T + T[j][:3, 3], g[:, 3].astype(np.int64))
         X = np.asarray(T0, np.float64).copy()
         w_dyn = (cfg.people_icp_static_sigma / cfg.people_icp_sigma) ** 2
         for it in range(cfg.people_icp_iters):
@@ -252,6 +260,6 @@ class Tracks:
             w[len(xs_):] *= np.minimum(1.0, cfg.people_icp_sigma / np.maximum(np.abs(r[len(xs_):]), 1e-9))  # Huber
             delta = -np.linalg.solve((J * w[:, None]).T @ J + 1e-6 * np.eye(6), (J * w[:, None]).T @ r)
             X = se3.from_rotvec_t(delta) @ X
-            if np.linalg.norm(delta) < 1e-6:
+            if np.linalg.norm(delta) < 1e-4:  # 0.006 deg / 0.1 mm a step: a candidate needs no more (the refinement follows)
                 break
         return X

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spark_cli.calib import people
+from spark_cli.calib import planes as PL
 from spark_cli.calib import priors as P
 from spark_cli.calib import verify
 from spark_cli.calib.posegraph import Edge
@@ -49,6 +50,13 @@ class Placer:
         self._bg: dict[int, P.Cloud] = {}
         self._pins: dict = {}
         self._people: dict = {}
+        self._pulled: dict = {}  # people ICP of a candidate, by (camera, pose, partners)
+        self._planes: dict[int, list[PL.Plane]] = {}
+        self._floors: dict[int, PL.Plane | None] = {}
+        self._plane_pairs: dict[tuple[int, int], list[np.ndarray]] = {}
+        self._scores: dict = {}  # verify.choose's cache: placed cameras never move during a placement
+        for k in range(len(self.depth)):  # the floors the verification checks every candidate against
+            self.floor(k)
 
     def cloud(self, k: int) -> P.Cloud:
         if k not in self._clouds:
@@ -68,6 +76,35 @@ class Placer:
         if (p, k) not in self._pairs:
             self._pairs[(p, k)] = P.register_pair(self.cloud(p), self.cloud(k), self.cfg, seed=31 * p + k)
         return self._pairs[(p, k)]
+
+    def planes(self, k: int) -> list[PL.Plane]:
+        if k not in self._planes:
+            self._planes[k] = PL.extract(self.background(k), self.cfg)
+        return self._planes[k]
+
+    def floor(self, k: int) -> PL.Plane | None:
+        """The floor under the people camera k sees (None: fewer than two blobs); handed to the verification too."""
+        if k not in self._floors:
+            seen = sum(len(fr) for fr in self.tracks.blobs(k)) if self.cfg.people_frames else 0
+            self._floors[k] = PL.floor(self.planes(k), self.tracks.blobs(k), self.cfg) if seen >= 2 else None
+            f = self._floors[k]
+            self.views.floor[k] = None if f is None else (f.n, f.d)
+        return self._floors[k]
+
+    def on_floor(self, k: int, X: np.ndarray, T: np.ndarray, partners: list[int]) -> np.ndarray:
+        """Candidate X of camera k snapped to the floor of the first partner that sees one (planes.snap), when k
+        sees its own; else X."""
+        fk = self.floor(k)
+        j = next((j for j in partners if self.floor(j) is not None), None) if fk is not None else None
+        return X if j is None else PL.snap(X, fk, T[j], self.floor(j))
+
+    def plane_registrations(self, p: int, k: int) -> list[np.ndarray]:
+        """T_pk hypotheses from the planes both background clouds hold (calib/planes.py), the slide a wall and the
+        floor leave free set from the people both see; cached per pair."""
+        if (p, k) not in self._plane_pairs:
+            hyps = PL.hypotheses(self.planes(p), self.planes(k), self.cfg, self.floor(p), self.floor(k))
+            self._plane_pairs[(p, k)] = [PL.slide(h, self.tracks.blobs(p), self.tracks.blobs(k), self.cfg) for h in hyps]
+        return self._plane_pairs[(p, k)]
 
     def polish(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int]) -> np.ndarray:
         return P.icp(self.cloud(k), P.merged({p: self.cloud(p) for p in partners}, T, partners), T0, self.cfg)
@@ -91,20 +128,33 @@ class Placer:
         if not depth:
             return self._check(k, T, partners, cands)
         # Depth-only registrations one partner at a time, the most recently placed first (a ring's neighbour), until
-        # a candidate is accepted: O(N) pair registrations for a rig instead of all O(N^2) pairs.
+        # a candidate is accepted, at most place_max_partners of them per round (a camera left over is decided again
+        # next round, against the cameras placed meanwhile): O(N) pair registrations for a rig, not all O(N^2).
         d = None
-        for p in reversed(partners if depth is True else depth):
+        for p in list(reversed(partners if depth is True else depth))[: self.cfg.place_max_partners]:
             cands += [verify.Candidate(T[p] @ H, f"depth:{p}") for H in self.registrations(p, k)]
-            # A room also lines up under quarter / half turns: the best candidate's turns are scored too, so a tie
-            # is reported instead of whichever the registration happened to find.
-            top = verify.choose(self.views, T, k, partners, cands, self.cfg).candidates[:1]
-            alts = [a for c in top if c.score.passed for a in self.turns(k, c.T, T, partners)]
-            cands += [verify.Candidate(a, "turned") for a in alts if all(verify.distinct(a, c.T, self.cfg) for c in cands)]
-            cands += self.people(k, T, partners, p, cands)
-            d = self._check(k, T, partners, cands)
+            d = self._turns_and_people(k, T, partners, p, cands)
             if d.accepted or d.planar:  # planes only / not pinned: no other partner changes that
                 break
+            # The plane fits only where the registrations did not place it (where they do, as before: in a furnished
+            # room the plane fits add look-alikes of its walls, not evidence).
+            planes = [H for H in self.plane_registrations(p, k) if all(verify.distinct(T[p] @ H, c.T, self.cfg) for c in cands)]
+            if planes:
+                cands += [self._better(k, T, partners, T[p] @ H, f"planes:{p}") for H in planes]
+                d = self._turns_and_people(k, T, partners, p, cands)
+                if d.accepted or d.planar:
+                    break
         return d if d is not None else self._check(k, T, partners, cands)
+
+    def _turns_and_people(self, k: int, T: np.ndarray, partners: list[int], p: int, cands: list[verify.Candidate]) -> verify.Decision:
+        """Adds to `cands` the best candidate's turns and the people candidates, and decides."""
+        # A room also lines up under quarter / half turns: the best candidate's turns are scored too, so a tie is
+        # reported instead of whichever the registration happened to find.
+        top = verify.choose(self.views, T, k, partners, cands, self.cfg, self._scores).candidates[:1]
+        alts = [a for c in top if c.score.passed for a in self.turns(k, c.T, T, partners)]
+        cands += [verify.Candidate(a, "turned") for a in alts if all(verify.distinct(a, c.T, self.cfg) for c in cands)]
+        cands += self.people(k, T, partners, p, cands)
+        return self._check(k, T, partners, cands)
 
     def people(self, k: int, T: np.ndarray, partners: list[int], p: int, cands: list[verify.Candidate]) -> list[verify.Candidate]:
         """Candidates from the people k and p both see (calib/people.py): the track hypotheses, and the passing
@@ -113,21 +163,39 @@ class Placer:
             return []
         key = (k, p, tuple(partners))
         if key not in self._people:  # a camera left pending is decided again next round: same partners, same answer
-            out = [verify.Candidate(X, f"people:{p}") for X in self.tracks.propose(k, T, partners, p)]
-            verify.choose(self.views, T, k, partners, cands, self.cfg)  # scores
-            passing = [c for c in cands if c.score is not None and c.score.passed and not c.source.startswith("people")]
-            for c in sorted(passing, key=lambda c: -c.score.score)[:1]:
-                out.append(verify.Candidate(self.tracks.track_icp(k, c.T, T, partners), f"people+{c.source}"))
-            self._people[key] = out
-        return [verify.Candidate(c.T, c.source) for c in self._people[key] if all(verify.distinct(c.T, o.T, self.cfg) for o in cands)]
+            self._people[key] = [verify.Candidate(self.on_floor(k, X, T, partners), f"people:{p}") for X in self.tracks.propose(k, T, partners, p)]
+        out = list(self._people[key])
+        verify.choose(self.views, T, k, partners, cands, self.cfg, self._scores)  # scores
+        # Passing, or failing only by where the people land (a right turn slid along a wall): what the people fix.
+        cfg = self.cfg
+        static_ok = [c for c in cands if c.score is not None and not c.source.startswith("people") and c.score.landed >= cfg.verify_min_points
+                     and c.score.agree >= cfg.verify_min_agree and c.score.front <= cfg.verify_max_front and c.score.normals >= cfg.verify_min_normals
+                     and c.score.floor_deg <= cfg.verify_floor_deg]
+        for c in sorted(static_ok, key=lambda c: (not c.score.passed, -c.score.score))[:1]:
+            pk = (k, c.T.tobytes(), tuple(partners))
+            if pk not in self._pulled:
+                self._pulled[pk] = self.on_floor(k, self.tracks.track_icp(k, c.T, T, partners), T, partners)
+            out.append(verify.Candidate(self._pulled[pk], f"people+{c.source}"))
+        # Not only the distinct ones: a refinement a few cm from where it started is the point (the margin rule
+        # compares distinct candidates only, so a near copy does not make its origin ambiguous).
+        return [verify.Candidate(c.T, c.source) for c in out
+                if all(max(se3.pose_error(c.T, o.T)[0] / 0.01, se3.pose_error(c.T, o.T)[1] / 1e-3) > 1 for o in cands)]
 
     def _better(self, k: int, T: np.ndarray, partners: list[int], T0: np.ndarray, src: str) -> verify.Candidate:
         """The proposed pose if the verification passes it as it is (a right pose stays exact: the coarse ICP would
         move it by ~0.2 deg / 2 cm), else its ICP polish."""
+        if src.startswith(("depth:", "planes:")) or src == "turned":  # a given pose or a keypoint edge stays as proposed
+            T0 = self.on_floor(k, T0, T, partners)
         W = T.copy()
         W[k] = T0
         raw = verify.Candidate(T0, src, verify.score(self.views, W, k, partners, self.cfg), T0=T0)
-        if raw.score.passed:
+        cfg = self.cfg
+        sc = raw.score
+        # No ICP turns a floor back from a wall. A plane fit is polished only where its static depth fails: without
+        # overlap the ICP has nothing to hold on, and it does not fix a slide along the planes (the people ICP of
+        # Placer.people does).
+        static_fails = sc.landed >= cfg.verify_min_points and (sc.front > cfg.verify_max_front or sc.agree < cfg.verify_min_agree or sc.normals < cfg.verify_min_normals)
+        if sc.passed or sc.floor_deg > 2 * cfg.verify_distinct_deg or (src.startswith("planes:") and not static_fails):
             return raw
         c = verify.Candidate(self.polish(k, T0, T, partners), src, T0=T0)
         deg, dist = se3.pose_error(c.T, T0)
@@ -140,28 +208,36 @@ class Placer:
         return c
 
     def _check(self, k: int, T: np.ndarray, partners: list[int], cands: list[verify.Candidate]) -> verify.Decision:
-        """verify.choose, and the planes guard for a depth-only winner."""
-        d = verify.choose(self.views, T, k, partners, cands, self.cfg)
-        if d.accepted and (d.source.startswith(("depth:", "people")) or d.source == "turned"):
+        """verify.choose, and the guards of a depth-only / planes / people winner: planes alone, or not pinned down."""
+        d = verify.choose(self.views, T, k, partners, cands, self.cfg, self._scores)
+        if d.accepted and (d.source.startswith(("depth:", "people", "planes:")) or d.source == "turned"):
             share = self.off_planes(k)
-            if share < self.cfg.min_off_plane:
+            planar = share < self.cfg.min_off_plane
+            people_seen = self.tracks.moving(k) >= self.cfg.people_min_frames
+            if planar and not people_seen:
+                # Walls, floor and ceiling alone line up under the room's turns as well, and nothing here tells them
+                # apart (a bare box's 180-deg turn scores as the truth: when its turned candidate misses the basin,
+                # the wrong one would win unopposed).
                 d.accepted, d.planar = False, True
                 d.reason = (f"ambiguous: its static depth is {100 * (1 - share):.0f}% large planes (walls, floor), which line up under "
-                            "other poses as well; a depth-only registration cannot be trusted here: give a rough pose in rig.yaml")
-            elif self.tracks.moving(k) >= self.cfg.people_min_frames:
-                # Only where the camera sees people: the test's ICP is pinned by them or not at all; on a static rig
-                # it measures the static ICP's basin instead (7-Scenes cam04, right to 10 cm: 24.7 cm apart).
+                            "other poses as well, and no people walk in its view to tell them apart; give a rough pose in rig.yaml")
+            elif planar or people_seen:
+                # Planes can fix a pose (a corner: three independent normals) or leave a slide along a wall free, and
+                # the people pin it or not: refined from around the winner, does it end where it was? Not on a
+                # furnished static rig: there it measures the static ICP's basin (7-Scenes cam04, right to 10 cm: 24.7
+                # cm apart).
                 spread = self.pinned(k, d.T, T, partners)
                 if spread > self.cfg.pin_tol:
                     d.accepted, d.planar = False, True
+                    what = (f"its static depth is {100 * (1 - share):.0f}% large planes (walls, floor), " if planar else "") + "plain walls do not fix a slide along them"
                     d.reason = (f"not pinned down: refined from {100 * self.cfg.pin_shift:.0f} cm around its pose it ends up to "
-                                f"{100 * spread:.1f} cm apart (allowed {100 * self.cfg.pin_tol:g}): plain walls do not fix a slide along "
-                                "them, and the people seen do not either; give a rough pose in rig.yaml")
+                                f"{100 * spread:.1f} cm apart (allowed {100 * self.cfg.pin_tol:g}): {what}, and the people seen do not either; "
+                                "give a rough pose in rig.yaml")
         return d
 
     def pinned(self, k: int, X: np.ndarray, T: np.ndarray, partners: list[int]) -> float:
         """How far apart the time-constrained ICP (people.Tracks.track_icp: static depth + the people) ends when
-        started pin_shift along camera k's x and z axes around X instead of at X (metres): a few mm where the depth
+        started pin_shift away from X along the two diagonals of camera k's x-z plane instead of at X (metres): a few mm where the depth
         fixes the pose; 2-40 cm for a camera whose overlap is plain walls seen face-on, which slide under it while
         the verification scores them alike (it resolves ~5 cm). Depth-only / people winners of a camera that sees
         people must be pinned."""
@@ -169,11 +245,12 @@ class Placer:
         if key not in self._pins:
             X0 = self.tracks.track_icp(k, X, T, partners)
             far = 0.0
-            for ax in (0, 2):
-                for s in (-self.cfg.pin_shift, self.cfg.pin_shift):
-                    Y = X.copy()
-                    Y[:3, 3] += s * X[:3, ax]
-                    far = max(far, float(se3.pose_error(self.tracks.track_icp(k, Y, T, partners), X0)[1]))
+            # Two diagonal starts: a slide in any direction of the camera's x-z plane shows in at least one of them
+            # (by >= 0.7 x pin_shift), at 3 ICPs instead of 5 for x and z separately.
+            for sz in (1.0, -1.0):
+                Y = X.copy()
+                Y[:3, 3] += self.cfg.pin_shift * (X[:3, 0] + sz * X[:3, 2]) / np.sqrt(2.0)
+                far = max(far, float(se3.pose_error(self.tracks.track_icp(k, Y, T, partners), X0)[1]))
             self._pins[key] = far
         return self._pins[key]
 

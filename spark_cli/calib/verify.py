@@ -22,6 +22,7 @@ A wrong pose puts points into free space (front) or on nothing; a symmetric alte
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +45,8 @@ class Views:
     K: torch.Tensor  # (N,3,3)
     depths: torch.Tensor  # (F,N,H,W)
     dyn: torch.Tensor  # (F,N,H,W) each frame's foreground (nearer than that pixel's farthest reading), no depth edge
+    floor: dict = field(default_factory=dict)  # camera -> (n, d) of the floor its people walk on (None: unknown)
+    moving: dict = field(default_factory=dict, repr=False)  # camera -> its moving points and their frames (_moving)
 
     @property
     def pts(self) -> torch.Tensor:  # (N,H,W,3), the scored frame
@@ -66,6 +69,7 @@ class Score:
     reason: str = ""
     dyn_front: float = 0.0  # share of landed moving points in front of the partner's depth of the same frame
     dyn_landed: int = 0
+    floor_deg: float = 0.0  # angle between k's floor and a partner's under the pose (0: unknown)
 
     def short(self) -> str:
         return f"score {self.score:.2f} (agree {self.agree:.2f}, free-space violations {self.front:.3f}, normals {self.normals:.2f}, {self.landed} pts)"
@@ -128,22 +132,25 @@ def _tolerance(z: torch.Tensor, dj: torch.Tensor, cfg: CalibConfig) -> torch.Ten
     return torch.clamp(cfg.verify_sigmas * sig, min=cfg.verify_tol)
 
 
+def _moving(V: Views, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera k's moving points of every frame (M,3) and their frame indices (M,), built once per camera."""
+    if k not in V.moving:
+        m = V.dyn[:, k]
+        V.moving[k] = (V.all_pts[:, k][m], m.nonzero()[:, 0])
+    return V.moving[k]
+
+
 def _dyn_pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig) -> tuple[int, int]:
     """(landed, front) of k's moving points of every frame moved into j, against j's depth of the same frame."""
     F, N, H, W = V.dyn.shape
-    land = front = 0
-    for f in range(F):
-        m = V.dyn[f, k]
-        if not bool(m.any()):
-            continue
-        p = V.all_pts[f, k][m] @ T_jk[:3, :3].T + T_jk[:3, 3]
-        u, v, z, _ = _project(V.K[j], p, H, W)
-        dj = V.depths[f, j][v, u]
-        on = dj > 0
-        z, dj = z[on], dj[on]
-        land += int(on.sum())
-        front += int((z < dj - _tolerance(z, dj, cfg)).sum())
-    return land, front
+    pts, fr = _moving(V, k)
+    if not len(pts):
+        return 0, 0
+    u, v, z, inside = _project(V.K[j], pts @ T_jk[:3, :3].T + T_jk[:3, 3], H, W)
+    dj = V.depths[fr[inside], j, v, u]
+    on = dj > 0
+    z, dj = z[on], dj[on]
+    return int(on.sum()), int((z < dj - _tolerance(z, dj, cfg)).sum())
 
 
 def _pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
@@ -183,11 +190,14 @@ def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig
     if land < cfg.verify_min_points:
         return Score(-1.0, 0.0, 0.0, 0.0, land, used, False,
                      f"too little overlap with the placed cameras to verify it ({land} points land on their depth, need {cfg.verify_min_points})")
+    bad_floor, floor_deg = _floor_error(V, T, k, partners, cfg)
     ag, fr = agree / land, front / land
     nm = nok / max(agree, 1)
     dfr = dfront / dland if dland >= cfg.verify_min_dyn_points else 0.0  # too few moving points: no evidence
     s = ag - cfg.verify_front_weight * fr - cfg.verify_dyn_weight * dfr
-    if dfr > cfg.verify_max_dyn_front:
+    if bad_floor:
+        why = bad_floor
+    elif dfr > cfg.verify_max_dyn_front:
         why = (f"{100 * dfr:.0f}% of the moving points (people) it sees land in space the other cameras saw empty in the same "
                f"frame (allowed {100 * cfg.verify_max_dyn_front:.0f}%)")
     elif fr > cfg.verify_max_front:
@@ -199,7 +209,30 @@ def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig
         why = f"only {100 * nm:.0f}% of the agreeing points have agreeing normals (need {100 * cfg.verify_min_normals:.0f}%)"
     else:
         why = ""
-    return Score(s, ag, fr, nm, land, used, not why, why, dfr, dland)
+    return Score(s, ag, fr, nm, land, used, not why, why, dfr, dland, floor_deg)
+
+
+def _floor_error(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig) -> tuple[str, float]:
+    """Why the pose puts the floor camera k sees people walk on elsewhere than a partner's floor ('' when it
+    does not) and the largest angle between the floors: a room's walls and floor line up under turns that lay the
+    floor onto a wall, and where the people do not land on a partner's depth nothing else tells."""
+    worst = 0.0
+    if V.floor.get(k) is None:
+        return "", worst
+    nk, dk = V.floor[k]
+    for j in partners:
+        if j == k or V.floor.get(j) is None:
+            continue
+        nj, dj = V.floor[j]
+        Tjk = se3.inverse(T[j]) @ T[k]
+        n = Tjk[:3, :3] @ nk  # k's floor in j's frame: n . x + dk - n . t = 0
+        deg = float(np.degrees(np.arccos(np.clip(n @ nj, -1.0, 1.0))))
+        dist = abs(dk - n @ Tjk[:3, 3] - dj)
+        worst = max(worst, deg)
+        if deg > cfg.verify_floor_deg or dist > cfg.verify_floor_dist:
+            return (f"it puts the floor the people walk on {deg:.1f} deg / {100 * dist:.0f} cm away from where camera {j} sees it "
+                    f"(allowed {cfg.verify_floor_deg:g} deg / {100 * cfg.verify_floor_dist:g} cm)"), worst
+    return "", worst
 
 
 @dataclass
@@ -233,15 +266,24 @@ def distinct(A: np.ndarray, B: np.ndarray, cfg: CalibConfig) -> bool:
     return bool(rot > cfg.verify_distinct_deg or tr > cfg.verify_distinct_t)
 
 
-def choose(V: Views, T: np.ndarray, k: int, partners: list[int], cands: list[Candidate], cfg: CalibConfig) -> Decision:
+def choose(V: Views, T: np.ndarray, k: int, partners: list[int], cands: list[Candidate], cfg: CalibConfig,
+           cache: dict | None = None) -> Decision:
     """Score every candidate pose of camera k; accept the best only if it passes and beats the best *distinct*
-    runner-up by verify_margin. Two distinct candidates within the margin: ambiguous (reported, not placed)."""
+    runner-up by verify_margin. Two distinct candidates within the margin: ambiguous (reported, not placed).
+    `cache`: scores by (k, pose, partners) for a caller whose placed partners' poses do not change."""
     if not cands:
         return Decision(None, False, "", float("nan"), None, "no prior proposed a pose for it")
     Tk = T.copy()
     for c in cands:
-        Tk[k] = c.T
-        c.score = score(V, Tk, k, partners, cfg)
+        key = (k, np.asarray(c.T).tobytes(), tuple(partners))
+        if cache is None or key not in cache:
+            Tk[k] = c.T
+            s = score(V, Tk, k, partners, cfg)
+            if cache is None:
+                c.score = s
+                continue
+            cache[key] = s
+        c.score = dataclasses.replace(cache[key])  # a copy: callers edit the reason
     order = sorted(cands, key=lambda c: -c.score.score)
     # A given pose (rig.yaml, a prior file) that passes and is not distinct from the best, within the margin, is kept:
     # the verification cannot tell poses a few cm apart, so a keypoint edge must not replace it by a hair of score.
