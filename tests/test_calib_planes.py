@@ -142,3 +142,34 @@ def test_snap_lays_a_tilted_pose_onto_the_partners_floor(seed):
     assert np.linalg.norm(n_world - [0, 0, 1.0]) < 1e-9
     height = fj.d - n_world @ Y[:3, 3]  # k's floor in the world: n . x + height = 0, the world floor is z = 0
     assert abs(height) < 1e-9
+
+
+def test_plain_walls_and_a_walker_from_nothing_small_rigs(tmp_path):
+    """Four small random rigs (4 cameras on an arc, 320x240, plain walls, 1-2 walkers, no rig poses): every camera
+    placed is within 0.2 deg / 1 cm, every other one is reported with its reason, and at least 3 of the 4 rigs are
+    placed whole (measured: seeds 1-3 all within 0.084 deg / 5.2 mm; seed 0 cam02-03 "not pinned down"; the code
+    before the plane proposals and the floor placed 2 of the 4 whole)."""
+    from spark_cli.calib.runner import calibrate
+    from spark_cli.config import SynthConfig
+    from spark_cli.rig.format import load_rig, save_rig
+    from spark_cli.rig.groundtruth import GroundTruth
+    from spark_cli.rig.reader import RigReader
+    from spark_cli.synth import generate
+
+    whole = 0
+    for seed in range(4):
+        out = tmp_path / f"rig{seed}"
+        generate(out, SynthConfig(scene="random", cams=4, frames=10, fps=10, width=320, height=240, seed=seed, random_cams=4, random_texture="plain",
+                                  random_people="walking", random_layout="arc", random_symmetric="no"), progress=False)
+        spec = load_rig(out)
+        for c in spec.cameras:
+            c.T_world_cam = None
+        save_rig(spec, out)
+        ex = calibrate(RigReader(out), CalibConfig(), progress=False)
+        gt = GroundTruth(out).poses(ex.cam_ids)[0]
+        r, d = se3.pose_error(se3.relative_to(ex.poses, 0), se3.relative_to(gt, 0))
+        assert (r < 0.2).all() and (d < 0.01).all(), (seed, ex.cam_ids, r, d)
+        assert sorted(ex.cam_ids + list(ex.report["failed"])) == [f"cam{i:02d}" for i in range(4)]
+        assert all(why for why in ex.report["failed"].values())
+        whole += not ex.report["failed"]
+    assert whole >= 3, whole
