@@ -213,13 +213,32 @@ class Tracks:
             self._tgt = {key: (Q, Nq, cKDTree(Q) if len(Q) >= 50 else None, theirs)}  # one entry: the latest partners
         return self._tgt[key]
 
-    def track_icp(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int]) -> np.ndarray:
+    def opposed(self, k: int, X: np.ndarray, T: np.ndarray, partners: list[int]) -> bool:
+        """Whether every person camera k (at X) and a partner see in the same frame (blob centroids within
+        people_gate) is seen from opposite sides (rays > 120 deg apart), or none is shared: a person seen front and
+        back bounds the distance between the two cameras along their rays from one side only (the person could be
+        thicker), so such people do not pin that distance down, whatever an ICP converges to."""
+        for f, mine in enumerate(self.blobs(k)):
+            for ck, _ in mine:
+                wk = X[:3, :3] @ ck + X[:3, 3]
+                for j in partners:
+                    for cj, _ in self.blobs(j)[f]:
+                        wj = T[j][:3, :3] @ cj + T[j][:3, 3]
+                        if np.linalg.norm(wk - wj) > self.cfg.people_gate:
+                            continue
+                        a, b = wk - X[:3, 3], wj - T[j][:3, 3]
+                        if a @ b > np.cos(np.radians(120.0)) * np.linalg.norm(a) * np.linalg.norm(b):
+                            return False
+        return True
+
+    def track_icp(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int], use_people: bool = True) -> np.ndarray:
         """ICP of camera k from T0 onto the placed `partners` (poses T): point-to-plane on their depth (voxel clouds
         with smooth normals: the verification grid's normals are too noisy at 3 m and bias it) plus a free-space
         term per frame, both ways: a moving point of k landing in space partner j saw empty in the same frame is
         pulled, in j's image plane only, to j's nearest foreground pixel, and j's moving points into k likewise (a
         person seen from two sides has its surfaces 10-20 cm apart in depth, not across the image: matching the
-        surfaces in 3-D pulled the pose by that much). The static gate shrinks from people_icp_gate."""
+        surfaces in 3-D pulled the pose by that much). The static gate shrinks from people_icp_gate. use_people=False:
+        the static term alone (what the walls pin without the people)."""
         cfg = self.cfg
         S = self.cloud(k).pts
         Q, Nq, ts, theirs = self._targets(T, partners)
@@ -241,7 +260,7 @@ class Tracks:
             # rows (point, axis, residual, sign): residual = sign * (axis . point') + const, Jacobian sign * (p x a, a)
             P, A, r, sg = [xs_], [n_], [((xs_ - q_) * n_).sum(1)], [np.ones(len(xs_))]
             xw = Fk[:, :3] @ R.T + t
-            for j in partners:
+            for j in partners if use_people else []:
                 # k's points into j (r along j's image axes); j's points into k (the moved frame is k's: sign -1)
                 for (pts, fr), Tc, c, sign in (((xw, fk), T[j], j, 1.0), (theirs[j], X, k, -1.0)):
                     if not len(pts):

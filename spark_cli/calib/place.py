@@ -134,16 +134,17 @@ class Placer:
         for p in list(reversed(partners if depth is True else depth))[: self.cfg.place_max_partners]:
             cands += [verify.Candidate(T[p] @ H, f"depth:{p}") for H in self.registrations(p, k)]
             d = self._turns_and_people(k, T, partners, p, cands)
-            if d.accepted or d.planar:  # planes only / not pinned: no other partner changes that
+            if d.accepted:
                 break
             # The plane fits only where the registrations did not place it (where they do, as before: in a furnished
-            # room the plane fits add look-alikes of its walls, not evidence).
+            # room the plane fits add look-alikes of its walls, not evidence), also where their winner was not pinned
+            # down (a plane fit with the people may be).
             planes = [H for H in self.plane_registrations(p, k) if all(verify.distinct(T[p] @ H, c.T, self.cfg) for c in cands)]
             if planes:
                 cands += [self._better(k, T, partners, T[p] @ H, f"planes:{p}") for H in planes]
                 d = self._turns_and_people(k, T, partners, p, cands)
-                if d.accepted or d.planar:
-                    break
+            if d.accepted or d.planar:  # planes only / not pinned: no other partner changes that
+                break
         return d if d is not None else self._check(k, T, partners, cands)
 
     def _turns_and_people(self, k: int, T: np.ndarray, partners: list[int], p: int, cands: list[verify.Candidate]) -> verify.Decision:
@@ -166,16 +167,21 @@ class Placer:
             self._people[key] = [verify.Candidate(self.on_floor(k, X, T, partners), f"people:{p}") for X in self.tracks.propose(k, T, partners, p)]
         out = list(self._people[key])
         verify.choose(self.views, T, k, partners, cands, self.cfg, self._scores)  # scores
-        # Passing, or failing only by where the people land (a right turn slid along a wall): what the people fix.
+        # The best passing candidate, pulled by the people (a slide along a plain wall). Not one that fails by where
+        # the people land: the ICP minimizes that very term, and pulled into passing it, wrong turns were placed
+        # (plain-people seed 29: three cameras 90 deg off, only flagged uncertain).
         cfg = self.cfg
-        static_ok = [c for c in cands if c.score is not None and not c.source.startswith("people") and c.score.landed >= cfg.verify_min_points
-                     and c.score.agree >= cfg.verify_min_agree and c.score.front <= cfg.verify_max_front and c.score.normals >= cfg.verify_min_normals
-                     and c.score.floor_deg <= cfg.verify_floor_deg]
-        for c in sorted(static_ok, key=lambda c: (not c.score.passed, -c.score.score))[:1]:
+        passing = [c for c in cands if c.score is not None and c.score.passed and not c.source.startswith("people")]
+        for c in sorted(passing, key=lambda c: -c.score.score)[:1]:
             pk = (k, c.T.tobytes(), tuple(partners))
             if pk not in self._pulled:
-                self._pulled[pk] = self.on_floor(k, self.tracks.track_icp(k, c.T, T, partners), T, partners)
-            out.append(verify.Candidate(self._pulled[pk], f"people+{c.source}"))
+                X = self.on_floor(k, self.tracks.track_icp(k, c.T, T, partners), T, partners)
+                # A correction, not a new pose: the ICP minimizes the very people term the verification then checks,
+                # so a pull farther than the distinct threshold could carry a wrong pose into passing it (seen: a
+                # 180-deg turn failing at 53 % moved 22 cm to pass at 21 %); proposals are the track hypotheses'.
+                self._pulled[pk] = None if verify.distinct(X, c.T, cfg) else X
+            if self._pulled[pk] is not None:
+                out.append(verify.Candidate(self._pulled[pk], f"people+{c.source}"))
         # Not only the distinct ones: a refinement a few cm from where it started is the point (the margin rule
         # compares distinct candidates only, so a near copy does not make its origin ambiguous).
         return [verify.Candidate(c.T, c.source) for c in out
@@ -227,6 +233,17 @@ class Placer:
                 # furnished static rig: there it measures the static ICP's basin (7-Scenes cam04, right to 10 cm: 24.7
                 # cm apart).
                 spread = self.pinned(k, d.T, T, partners)
+                if spread <= self.cfg.pin_tol and people_seen and self.tracks.opposed(k, d.T, T, partners):
+                    # Pinned by people seen only front and back (two facing walls of cameras): the ICP ends where
+                    # their free-space bound is, not necessarily at the truth; the static depth must pin it then.
+                    still = self.pinned(k, d.T, T, partners, use_people=False)
+                    if still > self.cfg.pin_tol:
+                        d.accepted, d.planar = False, True
+                        d.reason = (f"not pinned down: the people it shares with the placed cameras are seen from opposite sides only (front "
+                                    f"and back: they do not fix the distance between facing cameras), and the walls leave {100 * still:.1f} cm "
+                                    f"of slide (allowed {100 * self.cfg.pin_tol:g}); give a rough pose in rig.yaml or add a camera that sees "
+                                    "the people from the side")
+                        return d
                 if spread > self.cfg.pin_tol:
                     d.accepted, d.planar = False, True
                     what = (f"its static depth is {100 * (1 - share):.0f}% large planes (walls, floor), " if planar else "") + "plain walls do not fix a slide along them"
@@ -235,22 +252,22 @@ class Placer:
                                 "give a rough pose in rig.yaml")
         return d
 
-    def pinned(self, k: int, X: np.ndarray, T: np.ndarray, partners: list[int]) -> float:
+    def pinned(self, k: int, X: np.ndarray, T: np.ndarray, partners: list[int], use_people: bool = True) -> float:
         """How far apart the time-constrained ICP (people.Tracks.track_icp: static depth + the people) ends when
         started pin_shift away from X along the two diagonals of camera k's x-z plane instead of at X (metres): a few mm where the depth
         fixes the pose; 2-40 cm for a camera whose overlap is plain walls seen face-on, which slide under it while
         the verification scores them alike (it resolves ~5 cm). Depth-only / people winners of a camera that sees
         people must be pinned."""
-        key = (k, X.round(4).tobytes(), tuple(partners))
+        key = (k, X.round(4).tobytes(), tuple(partners), use_people)
         if key not in self._pins:
-            X0 = self.tracks.track_icp(k, X, T, partners)
+            X0 = self.tracks.track_icp(k, X, T, partners, use_people)
             far = 0.0
             # Two diagonal starts: a slide in any direction of the camera's x-z plane shows in at least one of them
             # (by >= 0.7 x pin_shift), at 3 ICPs instead of 5 for x and z separately.
             for sz in (1.0, -1.0):
                 Y = X.copy()
                 Y[:3, 3] += self.cfg.pin_shift * (X[:3, 0] + sz * X[:3, 2]) / np.sqrt(2.0)
-                far = max(far, float(se3.pose_error(self.tracks.track_icp(k, Y, T, partners), X0)[1]))
+                far = max(far, float(se3.pose_error(self.tracks.track_icp(k, Y, T, partners, use_people), X0)[1]))
             self._pins[key] = far
         return self._pins[key]
 
