@@ -227,7 +227,7 @@ def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dic
       16 cm apart on plain walls: the verification's tolerance cannot tell them apart). The camera is refined from
       each against the refined cameras (held fixed, no prior pull); if both ends agree within resolve_agree_deg /
       resolve_agree_t the tie was the verification's blind spot, not an ambiguity of the depth. Different ends stay failed.
-    turned tie (>= verify_distinct_deg apart) with registered color (a square bare room lines up under 90-deg turns; the texture does not): the
+    turned tie (>= verify_distinct_deg apart) of a camera with keypoint edges, with registered color (a square bare room lines up under 90-deg turns; the texture does not): the
       distinct candidates' gray-value NCC with the refined cameras (photometric.camera_scores); one that reaches
       photo_min_ncc and beats every other by resolve_ncc_margin is refined (others fixed) and placed."""
     from spark_cli.calib.photometric import camera_scores, step_for
@@ -265,9 +265,11 @@ def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dic
                 out[k] = (A, st, f"the placement's tie ({deg:.1f} deg / {100 * dist:.0f} cm between {best.source} and {rival.source}) "
                                  f"refines to one pose from both ({r:.3f} deg / {1000 * t:.1f} mm apart): placed")
             continue
-        if not registered or cfg.photo_min_ncc <= 0 or deg < cfg.verify_distinct_deg:
-            # Turns only: a slide along a plain wall keeps its smooth colors correlated (plain-people seed 5: a pose
-            # 1.2 m along the wall won at NCC 0.90 vs 0.48).
+        textured = any(k in (e.i, e.j) for e in prior.edges)  # keypoint edges: texture the colors can be compared on
+        if not registered or cfg.photo_min_ncc <= 0 or deg < cfg.verify_distinct_deg or not textured:
+            # Turns of a camera with keypoints only: a slide along a plain wall keeps its smooth colors correlated
+            # (plain-people seed 5: a pose 1.2 m along the wall won at NCC 0.90 vs 0.48), and so do a plain room's turns
+            # (seed 29: a 120-deg turn won at NCC 0.97 vs -0.98).
             continue
         fr = frames[0]
         ncc = []
