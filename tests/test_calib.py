@@ -168,7 +168,7 @@ def test_close_tie_refined_from_both_candidates(rig):
     """An 'ambiguous' camera whose two passing candidates are ~2 deg / 15-20 cm apart (the verification's blind spot)
     is refined from each against the other cameras: both end at the truth, so it is placed (within 0.1 deg /
     5 mm of gt); candidates 180 deg apart are not refined (stays failed without color), but with registered color
-    the one whose colors agree wins and is placed within 0.1 deg / 5 mm."""
+    the one whose colors agree wins and is placed within 0.1 deg / 5 mm -- for a camera with keypoint edges only."""
     from spark_cli.calib import priors as P
     from spark_cli.calib import verify
     from spark_cli.calib.runner import resolve_ties
@@ -189,10 +189,15 @@ def test_close_tie_refined_from_both_candidates(rig):
     failed = {k: "ambiguous: two registrations 2 deg / 0.08 m apart explain the depth equally well"}
     # turned tie: depth alone does not try it; the colors (registered) settle it for the textured room
     colored = [verify.Candidate(gt[k].copy(), "features", ok), turned[1]]
-    for cands, placed, color in ((near, True, False), (turned, False, False), (colored, True, True)):
-        pr = P.Prior([None] * n, [None] * n, [None] * n)
+    from spark_cli.calib.posegraph import Edge
+
+    for cands, placed, color in ((near, True, False), (turned, False, False), (colored, True, True), (colored, False, None)):
+        # a camera with keypoint edges (a textured room); color=None: the same tie without any (a plain camera,
+        # whose smooth colours correlate under a turn too) is not settled by the colours
+        edges = [] if color is None else [Edge(0, k, gt[k], 50.0, np.eye(6))]
+        pr = P.Prior([None] * n, [None] * n, [None] * n, edges=edges)
         pr.decisions = {k: verify.Decision(cands[0].T, False, "features", 0.0, ok, failed[k], cands)}
-        out = resolve_ties(frames, gt.copy(), active, 0, dict(failed), pr, cfg, "full", registered=color)
+        out = resolve_ties(frames, gt.copy(), active, 0, dict(failed), pr, cfg, "full", registered=color is not False)
         assert (k in out) == placed
         if placed:
             r, d = se3.pose_error(out[k][0], gt[k])
