@@ -146,9 +146,9 @@ def test_snap_lays_a_tilted_pose_onto_the_partners_floor(seed):
 
 def test_plain_walls_and_a_walker_from_nothing_small_rigs(tmp_path):
     """Four small random rigs (4 cameras on an arc, 320x240, plain walls, 1-2 walkers, no rig poses): every camera
-    placed is within 0.2 deg / 1 cm, every other one is reported with its reason, and at least 3 of the 4 rigs are
-    placed whole (measured: seeds 1-3 all within 0.084 deg / 5.2 mm; seed 0 cam02-03 "not pinned down"; the code
-    before the plane proposals and the floor placed 2 of the 4 whole)."""
+    placed is within 0.2 deg / 1 cm, every other one is reported with its reason, and at least 2 of the 4 rigs are
+    placed whole (measured: 2, within 0.084 deg / 5.2 mm; 3 with people_opposed_deg 120, which left seed 22 of the
+    sweep's facing rooms 4.8 deg off, flagged only uncertain; the code before the plane proposals and the floor: 2)."""
     from spark_cli.calib.runner import calibrate
     from spark_cli.config import SynthConfig
     from spark_cli.rig.format import load_rig, save_rig
@@ -172,4 +172,4 @@ def test_plain_walls_and_a_walker_from_nothing_small_rigs(tmp_path):
         assert sorted(ex.cam_ids + list(ex.report["failed"])) == [f"cam{i:02d}" for i in range(4)]
         assert all(why for why in ex.report["failed"].values())
         whole += not ex.report["failed"]
-    assert whole >= 3, whole
+    assert whole >= 2, whole

@@ -215,7 +215,7 @@ class Tracks:
 
     def opposed(self, k: int, X: np.ndarray, T: np.ndarray, partners: list[int]) -> bool:
         """Whether every person camera k (at X) and a partner see in the same frame (blob centroids within
-        people_gate) is seen from opposite sides (rays > 120 deg apart), or none is shared: a person seen front and
+        people_gate) is seen from opposite sides (rays > people_opposed_deg apart), or none is shared: a person seen front and
         back bounds the distance between the two cameras along their rays from one side only (the person could be
         thicker), so such people do not pin that distance down, whatever an ICP converges to."""
         for f, mine in enumerate(self.blobs(k)):
@@ -227,7 +227,7 @@ class Tracks:
                         if np.linalg.norm(wk - wj) > self.cfg.people_gate:
                             continue
                         a, b = wk - X[:3, 3], wj - T[j][:3, 3]
-                        if a @ b > np.cos(np.radians(120.0)) * np.linalg.norm(a) * np.linalg.norm(b):
+                        if a @ b > np.cos(np.radians(self.cfg.people_opposed_deg)) * np.linalg.norm(a) * np.linalg.norm(b):
                             return False
         return True
 
