@@ -35,7 +35,7 @@ def _planes(T: np.ndarray, which) -> list[PL.Plane]:
         # world plane n . x + off = 0 with the room inside (n . x + off > 0 there): in the camera, n_c = R^T n
         nc = T[:3, :3].T @ n
         dc = n @ T[:3, 3] + off
-        out.append(PL.Plane(nc, float(dc), 0.2, np.zeros(3)))
+        out.append(PL.Plane(nc, float(dc), 0.2))
     return out
 
 

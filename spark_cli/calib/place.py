@@ -184,8 +184,11 @@ class Placer:
                 out.append(verify.Candidate(self._pulled[pk], f"people+{c.source}"))
         # Not only the distinct ones: a refinement a few cm from where it started is the point (the margin rule
         # compares distinct candidates only, so a near copy does not make its origin ambiguous).
-        return [verify.Candidate(c.T, c.source) for c in out
-                if all(max(se3.pose_error(c.T, o.T)[0] / 0.01, se3.pose_error(c.T, o.T)[1] / 1e-3) > 1 for o in cands)]
+        def apart(A, B):  # more than 0.01 deg or 1 mm: not the same pose again
+            deg, dist = se3.pose_error(A, B)
+            return deg > 0.01 or dist > 1e-3
+
+        return [verify.Candidate(c.T, c.source) for c in out if all(apart(c.T, o.T) for o in cands)]
 
     def _better(self, k: int, T: np.ndarray, partners: list[int], T0: np.ndarray, src: str) -> verify.Candidate:
         """The proposed pose if the verification passes it as it is (a right pose stays exact: the coarse ICP would

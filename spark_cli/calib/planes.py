@@ -13,7 +13,7 @@ consensus. Translation: n_i . t = d_j - d_i per matched plane, least squares. Th
 it; two (a wall and the floor) leave the slide along their intersection free: that coordinate comes from the
 people both cameras see in the same frames (median offset of the blob centroids along the free direction, a
 person seen from two sides is 10-20 cm apart in depth, which a slide along a wall seen face-on is not), or, with
-nobody walking, from the centre of the free range (the pin test of calib/place.py then reports the camera as
+nobody walking, stays at the least-squares minimum-norm point (the pin test of calib/place.py then reports the camera as
 not pinned down rather than trusting that guess). A room lines up under many of these (a box under each quarter
 turn): all distinct hypotheses go to the verification (calib/verify.py), which decides.
 """
@@ -33,7 +33,6 @@ class Plane:
     n: np.ndarray  # (3,) unit normal towards the camera
     d: float  # metres: n . x + d = 0, d > 0 (the camera's distance to the plane)
     share: float  # of the cloud's points
-    centroid: np.ndarray  # (3,) of its inliers
 
 
 def extract(cloud: Cloud, cfg: CalibConfig) -> list[Plane]:
@@ -51,7 +50,7 @@ def extract(cloud: Cloud, cfg: CalibConfig) -> list[Plane]:
         n, d = np.asarray(m[:3], np.float64), float(m[3])
         s = np.linalg.norm(n)
         n, d = (n / s, d / s) if d / s > 0 else (-n / s, -d / s)
-        out.append(Plane(n, d, len(idx) / n0, np.asarray(pc.points)[idx].mean(0)))
+        out.append(Plane(n, d, len(idx) / n0))
         pc = pc.select_by_index(idx, invert=True)
     return out
 
