@@ -112,6 +112,7 @@ calib:
   people_min_spread: 0.3
   people_min_frames: 3
   people_opposed_deg: 90.0
+  slide_search: 1.0
   people_hypotheses: 2
   people_icp_iters: 15
   people_icp_gate: 0.3

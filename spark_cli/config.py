@@ -161,6 +161,7 @@ class CalibConfig:
     people_min_spread: float = 0.3  # metres a hypothesis' two frames' centroids must be apart (else no rotation)
     people_min_frames: int = 3  # frames with a consistent blob correspondence a track hypothesis needs
     people_opposed_deg: float = 90.0  # a person seen by two cameras with rays this far apart is seen from opposite sides (pins nothing along them)
+    slide_search: float = 1.0  # metres either way along a plane fit's free direction searched for where the people fit (0 = off)
     people_hypotheses: int = 2  # distinct track hypotheses per camera pair handed to the verification
     people_icp_iters: int = 15  # time-constrained ICP iterations
     people_icp_gate: float = 0.3  # metres: first ICP gate (shrinks by 0.7 per iteration to 2 static sigmas)
@@ -415,7 +416,7 @@ RULES: dict[str, Rule] = {
     "calib.verify_margin": UNIT, "calib.verify_dyn_weight": Rule(lo=0.0), "calib.verify_max_dyn_front": UNIT, "calib.verify_min_dyn_points": POS, "calib.verify_floor_deg": POS, "calib.verify_floor_dist": POS, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
     "calib.place_max_partners": POS, "calib.plane_max": POS, "calib.plane_dist": POS, "calib.plane_min_share": UNIT, "calib.plane_min_angle": Rule(lo=1.0, hi=89.0), "calib.plane_angle_tol": POS, "calib.plane_hypotheses": POS,
     "calib.people_frames": Rule(lo=0), "calib.people_min_px": POS, "calib.people_gate": POS, "calib.people_min_spread": POS,
-    "calib.people_min_frames": POS, "calib.people_opposed_deg": Rule(lo=0.0, hi=180.0), "calib.people_hypotheses": POS, "calib.people_icp_iters": POS, "calib.people_icp_gate": POS,
+    "calib.people_min_frames": POS, "calib.people_opposed_deg": Rule(lo=0.0, hi=180.0), "calib.slide_search": Rule(lo=0.0), "calib.people_hypotheses": POS, "calib.people_icp_iters": POS, "calib.people_icp_gate": POS,
     "calib.people_icp_min_gate": POS, "calib.people_icp_min_static_gate": POS, "calib.people_icp_sigma": POS, "calib.people_icp_static_sigma": POS, "calib.pin_shift": POS, "calib.pin_tol": POS,
     "calib.bump_inlier": POS, "calib.bump_drop": UNIT, "calib.bump_share": UNIT,
     "eval.assoc_radius": POS, "eval.temp_radius": POS, "eval.outlier_dist": POS, "eval.completeness_dist": POS,

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from spark_cli.calib import people, verify
-from spark_cli.calib.place import Placer
+from spark_cli.calib import planes as PL
+from spark_cli.calib.place import Placer, static_depth
 from spark_cli.config import CalibConfig, SynthConfig
 from spark_cli.geometry import se3
 from spark_cli.rig.groundtruth import GroundTruth
@@ -89,9 +91,76 @@ def test_people_reject_a_pose_slid_along_the_walls(facing):
 
 
 def test_pin_test_reports_what_the_walls_do_not_fix(facing):
-    """The pin test (place.Placer.pinned): refined from 30 cm around the true pose, the cameras of a bare box seen
-    face-on end 2-14 cm apart (measured 2.2, 12.4, 14.2 cm): more than pin_tol for at least one, so a depth-only or
-    people placement there is reported "not pinned down" instead of trusted to centimetres."""
+    """The pin test (place.Placer.pinned): refined from 30 cm around the true pose by the static depth alone, the
+    cameras of a bare box seen face-on end apart by more than pin_tol for at least one (measured 0.2, 4.2, 35 cm),
+    so a depth-only placement there is reported "not pinned down"; with the people seen in the same frames (these
+    pairs are not opposed) the ICP ends at one pose from every start, within 3 cm of the truth (measured 0.3-2.2 cm:
+    the people pin a slide to centimetres, not millimetres; the joint refinement follows)."""
     placer, G = facing
-    spreads = [placer.pinned(k, G[k], G, [j for j in range(4) if j != k]) for k in (1, 2, 3)]
-    assert max(spreads) > placer.cfg.pin_tol, spreads
+    cfg = placer.cfg
+    static = [placer.pinned(k, G[k], G, [j for j in range(4) if j != k], use_people=False) for k in (1, 2, 3)]
+    assert max(static) > cfg.pin_tol, static
+    for k in (1, 2, 3):
+        ps = [j for j in range(4) if j != k]
+        assert placer.pinned(k, G[k], G, ps) <= cfg.pin_tol
+        assert se3.pose_error(placer.tracks.track_icp(k, G[k], G, ps), G[k])[1] < 0.03
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_static_depth_keeps_the_room_not_a_slow_walker(seed):
+    """place.static_depth over a short take: a noisy wall at 3 m (Kinect sigma ~1.4 cm) and a 'person' 1 m nearer
+    that drifts 2 px a frame, so it covers its middle columns in most frames (a per-pixel median keeps it there).
+    The wall comes out within noise wherever it was seen in >= a third of the frames, the person nowhere (but
+    where the wall was never read: as static as furniture), and pixels uncovered too rarely are left without depth."""
+    rng = np.random.default_rng(seed)
+    F, H, W = 8, 20, 60
+    D = 3.0 + rng.normal(0, 0.014, (F, H, W))
+    D[rng.random((F, H, W)) < 0.05] = 0.0  # dropouts
+    for f in range(F):
+        D[f, 5:15, 20 + 2 * f : 36 + 2 * f] = 2.0 + rng.normal(0, 0.006, (10, 16))
+    bg = static_depth(D)
+    covered = np.zeros((F, H, W), bool)
+    for f in range(F):
+        covered[f, 5:15, 20 + 2 * f : 36 + 2 * f] = True
+    seen = ((~covered) & (D > 0)).sum(0)
+    assert np.all(bg[seen * 3 >= F] > 2.9) and np.all(np.abs(bg[seen * 3 >= F] - 3.0) < 0.06)
+    hidden = seen == 0  # the wall never read there: the walker is all that pixel saw, as static as furniture
+    assert hidden.sum() >= 20 and np.all((bg[hidden] == 0) | (np.abs(bg[hidden] - 2.0) < 0.03))
+    assert not np.any((bg > 0) & (bg < 2.5) & ~hidden), "a walker pixel kept as room"
+    assert np.all(bg[(seen * 3 < F) & ~hidden] == 0)
+    assert np.median(np.abs(np.median(D, 0)[5:15, 36:38] - 2.0)) < 0.05  # what a plain median would have kept
+
+
+def test_slide_search_puts_a_plane_fit_where_the_people_fit(facing):
+    """A plane fit's free coordinate 40 cm off along the partner's image x (a slide a wall and the floor leave free):
+    the search along it (place.Placer._slide over verify.dyn_line) ends within 5 cm of the truth (measured 1-4 cm:
+    the least-violation stretch is not centred on the truth to the centimetre) where the people bound it tightly
+    from both sides (3 of the 4 pairs), and leaves it at the blob estimate where they bound it loosely (the fourth: violations
+    1-3 % over 50 cm); dyn_line's counts are
+    _dyn_pair's, both ways, at every step."""
+    placer, G = facing
+    cfg = placer.cfg
+    done = 0
+    for p, k in ((0, 1), (1, 0), (2, 3), (0, 2)):
+        truth = se3.inverse(G[p]) @ G[k]
+        e = np.array([1.0, 0.0, 0.0])
+        off = truth.copy()
+        off[:3, 3] += 0.4 * e
+        steps = np.array([-0.4, -0.1, 0.0, 0.25])
+        n = verify.dyn_line(placer.views, k, p, off, e, steps, cfg)
+        for s, (landed, front) in zip(steps, n):
+            X = off.copy()
+            X[:3, 3] += s * e
+            a = verify._dyn_pair(placer.views, k, p, torch.as_tensor(X, dtype=torch.float32), cfg)
+            b = verify._dyn_pair(placer.views, p, k, torch.as_tensor(se3.inverse(X), dtype=torch.float32), cfg)
+            assert abs(landed - a[0] - b[0]) <= 2 and abs(front - a[1] - b[1]) <= 2, (s, landed, front, a, b)
+        if n[0, 0] < cfg.verify_min_dyn_points:
+            continue
+        h = PL.Hypothesis(off, e, 1.0)
+        Y = placer._slide(p, k, h)
+        if np.array_equal(Y, PL.slide(h, placer.tracks.blobs(p), placer.tracks.blobs(k), cfg)):
+            # the people bound it from one side only or loosely: left at the blob estimate
+            continue
+        assert np.linalg.norm(Y[:3, 3] - truth[:3, 3]) < 0.05, (p, k, Y[:3, 3] - truth[:3, 3])
+        done += 1
+    assert done >= 3

@@ -53,6 +53,24 @@ def test_hypotheses_contain_the_true_pose_from_three_shared_planes(seed):
 
 
 @pytest.mark.parametrize("seed", range(5))
+def test_a_cabinet_front_parallel_to_a_wall_is_a_pairing_of_its_own(seed):
+    """Camera i sees the floor, two walls and a cabinet front 32 cm before wall y = 2.5 (parallel to it, as large);
+    camera j sees the floor and the same two walls. Matching each of j's planes to i's best-aligned one alone picks
+    the wall or the cabinet by a fraction of a degree: every pairing is a hypothesis, so one of them is T_ij exactly
+    and one puts j 32 cm off along the wall normal (the verification tells them apart)."""
+    rng = np.random.default_rng(40 + seed)
+    Ti, Tj = _camera(rng, rng.uniform([-1.5, -2, 1.0], [1.5, 1.5, 2.2])), _camera(rng, rng.uniform([-1.5, -2, 1.0], [1.5, 1.5, 2.2]))
+    truth = se3.inverse(Ti) @ Tj
+    Pi = _planes(Ti, [0, 1, 3])
+    wall = Pi[2]
+    Pi.append(PL.Plane(Ti[:3, :3].T @ Rotation.from_rotvec([0, 0, 0.003]).as_matrix() @ (Ti[:3, :3] @ wall.n), wall.d - 0.32, 0.2))
+    hyps = PL.hypotheses(Pi, _planes(Tj, [0, 3, 1]), CalibConfig())
+    errs = [se3.pose_error(h.T, truth) for h in hyps]
+    assert min(e[1] for e in errs if e[0] < 0.5) < 1e-3, errs  # the wall to the wall (the cabinet 0.17 deg off aside)
+    assert any(e[0] < 0.5 and abs(e[1] - 0.32) < 0.01 for e in errs), errs  # and the cabinet's pairing
+
+
+@pytest.mark.parametrize("seed", range(5))
 def test_two_shared_planes_leave_the_slide_that_people_fix(seed):
     """Floor and one wall shared: the rotation is exact, the translation exact across the free direction (the wall's
     horizontal), and `slide` sets the free coordinate from same-frame blob centroids (each camera's centroid off by up to

@@ -137,7 +137,8 @@ class Tracks:
         self._fg: dict[int, np.ndarray] = {}
         self._dt: dict = {}
         self._tgt: dict = {}
-        self._depth, self._dyn, self._K = V.depths.numpy(), V.dyn.numpy(), V.K.numpy().astype(np.float64)
+        self._depth, self._dyn = np.ascontiguousarray(V.depths.numpy()), np.ascontiguousarray(V.dyn.numpy())  # flat gathers in _pull
+        self._K = V.K.numpy().astype(np.float64)
 
     def blobs(self, k: int) -> list:
         if k not in self._blobs:
@@ -184,14 +185,18 @@ class Tracks:
         uf, vf = Kj[0, 0] * pj[:, 0] / zc + Kj[0, 2], Kj[1, 1] * pj[:, 1] / zc + Kj[1, 2]
         u, v = np.round(uf).astype(np.int64), np.round(vf).astype(np.int64)
         ii = np.flatnonzero((z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
-        u, v, f = u[ii], v[ii], fr[ii]
-        dj = self._depth[f, j, v, u]
+        N = self._dyn.shape[1]
+        pix = v[ii] * W + u[ii]  # flat indices: one gather per array instead of four-index fancy indexing
+        at = (fr[ii] * N + j) * (H * W) + pix
+        dj = self._depth.reshape(-1)[at]
+        nat = fr[ii] * (2 * H * W) + pix  # near: (F,2,H,W), row plane first
+        nr = near.reshape(-1)[nat]
         # Only points in seen-empty space pull: j's silhouette misses parts of a person (mixed pixels, feet at the
         # floor's depth), and a point behind j's surface may be hidden there -- neither says anything.
-        free = (dj > 0) & (z[ii] < dj - 0.1) & ~self._dyn[f, j, v, u] & (near[f, 0, v, u] >= 0)
-        ii, u, v, f = ii[free], u[free], v[free], f[free]
-        rx = (uf[ii] - near[f, 1, v, u]) * z[ii] / Kj[0, 0]
-        ry = (vf[ii] - near[f, 0, v, u]) * z[ii] / Kj[1, 1]
+        free = (dj > 0) & (z[ii] < dj - 0.1) & ~self._dyn.reshape(-1)[at] & (nr >= 0)
+        ii, nat, nr = ii[free], nat[free], nr[free]
+        rx = (uf[ii] - near.reshape(-1)[nat + H * W]) * z[ii] / Kj[0, 0]
+        ry = (vf[ii] - nr) * z[ii] / Kj[1, 1]
         keep = np.hypot(rx, ry) < gate
         return ii[keep], rx[keep], ry[keep]
 

@@ -37,6 +37,21 @@ class Placement:
     depth_pairs: int = 0  # depth-only pair registrations run
 
 
+_SLIDE_WIDTH = 0.3  # metres: a least-violation stretch wider than this does not fix a plane fit's slide
+
+
+def static_depth(D: np.ndarray, near: float = 0.05) -> np.ndarray:
+    """Per pixel of a depth stack (F,H,W) (0 = none): the median of the readings within `near` x z of the farthest
+    one (the wall a person uncovers), where at least a third of the frames saw that far; else 0. A plain median
+    kept every pixel a slow walker covers in most frames of a short take (16 % of a camera's cloud in a 1-s
+    recording: the smeared people pulled the static ICP by 1-3 cm)."""
+    D = np.where(D > 0, D, np.nan).astype(np.float64)
+    far = np.nanmax(np.where(np.isnan(D), -np.inf, D), axis=0)
+    D[D < (1.0 - near) * far] = np.nan  # nearer than the farthest reading: something passed in front
+    D[:, np.sum(~np.isnan(D), axis=0) * 3 < len(D)] = 0.0  # that far in under a third of the frames: not the room
+    return np.nanmedian(D, axis=0)
+
+
 class Placer:
     """Holds what the rounds share: verification views, clouds (built on demand), pair registrations."""
 
@@ -64,10 +79,10 @@ class Placer:
         return self._clouds[k]
 
     def background(self, k: int) -> P.Cloud:
-        """Camera k's cloud of the per-pixel median depth over the frames: the room without the people (a person
-        in both clouds, seen from two sides, pulls an ICP by its thickness)."""
+        """Camera k's cloud of the room without the people (a person in both clouds, seen from two sides, pulls an
+        ICP by its thickness): static_depth over the frames."""
         if k not in self._bg:
-            d = np.median(np.stack([fr[k] for fr in self.depths]), axis=0) if len(self.depths) >= 3 else self.depth[k]
+            d = static_depth(np.stack([fr[k] for fr in self.depths])) if len(self.depths) >= 3 else self.depth[k]
             self._bg[k] = P.cloud(d.astype(self.depth[k].dtype), self.K[k], self.cfg.geo_voxel)
         return self._bg[k]
 
@@ -103,8 +118,37 @@ class Placer:
         floor leave free set from the people both see; cached per pair."""
         if (p, k) not in self._plane_pairs:
             hyps = PL.hypotheses(self.planes(p), self.planes(k), self.cfg, self.floor(p), self.floor(k))
-            self._plane_pairs[(p, k)] = [PL.slide(h, self.tracks.blobs(p), self.tracks.blobs(k), self.cfg) for h in hyps]
+            self._plane_pairs[(p, k)] = [self._slide(p, k, h) for h in hyps]
         return self._plane_pairs[(p, k)]
+
+    def _slide(self, p: int, k: int, h: PL.Hypothesis) -> np.ndarray:
+        """T_pk of a plane hypothesis with the free coordinate set by the people: from the blob centroids
+        (planes.slide: off by a person's thickness where they see different sides, 20-35 cm measured), then the
+        centre of the stretch of +-slide_search metres along the free direction where the fewest moving points of
+        either camera land in space the other saw empty in the same frame (verify.dyn_line, the evidence the
+        verification then weighs). A stretch that runs to the end of the search is bounded from one side only (a
+        person seen front and back could be thicker), one wider than _SLIDE_WIDTH hardly at all: there the blob
+        estimate stays, for the verification and the pin test to judge."""
+        T = PL.slide(h, self.tracks.blobs(p), self.tracks.blobs(k), self.cfg)
+        if h.free is None or not self.cfg.slide_search:
+            return T
+        s = np.arange(-self.cfg.slide_search, self.cfg.slide_search + 1e-9, 0.02)
+        n = verify.dyn_line(self.views, k, p, T, h.free, s, self.cfg)
+        seen = n[:, 0] >= self.cfg.verify_min_dyn_points
+        if not seen.any():
+            return T
+        frac = np.where(seen, n[:, 1] / np.maximum(n[:, 0], 1), np.inf)
+        best = int(np.argmin(frac))
+        lo = hi = best  # the contiguous stretch within 2 points of the best share
+        while lo > 0 and frac[lo - 1] <= frac[best] + 0.02:
+            lo -= 1
+        while hi < len(s) - 1 and frac[hi + 1] <= frac[best] + 0.02:
+            hi += 1
+        if lo == 0 or hi == len(s) - 1 or s[hi] - s[lo] > _SLIDE_WIDTH:  # bounded from one side only, or loosely
+            return T
+        out = T.copy()
+        out[:3, 3] += 0.5 * (s[lo] + s[hi]) * h.free
+        return out
 
     def polish(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int]) -> np.ndarray:
         return P.icp(self.cloud(k), P.merged({p: self.cloud(p) for p in partners}, T, partners), T0, self.cfg)

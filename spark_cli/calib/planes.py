@@ -22,11 +22,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import itertools
+
 import numpy as np
 
 from spark_cli.calib.priors import Cloud
 from spark_cli.config import CalibConfig
 
+
+_PAIRINGS = 8  # plane pairings tried per rotation (parallel planes matched to each other)
 
 @dataclass
 class Plane:
@@ -117,36 +121,40 @@ def hypotheses(Pi: list[Plane], Pj: list[Plane], cfg: CalibConfig, fi: Plane | N
                     if any(np.linalg.norm(R - S) < 0.05 for S in seen):  # the same turn from another pair
                         continue
                     seen.append(R)
-                    h = _translate(R, Pi, Pj, tol)
-                    if h is not None:
-                        out.append(h)
+                    out += _translate(R, Pi, Pj, tol)
     out.sort(key=lambda h: -h.support)
     return out[: cfg.plane_hypotheses]
 
 
-def _translate(R: np.ndarray, Pi: list[Plane], Pj: list[Plane], tol: float) -> Hypothesis | None:
+def _translate(R: np.ndarray, Pi: list[Plane], Pj: list[Plane], tol: float) -> list[Hypothesis]:
     """t from every plane of j that meets one of i's under R (n_i . t = d_j - d_i); the free direction when the
-    matched normals span only two dimensions."""
-    rows, rhs, w, support = [], [], [], 0.0
+    matched normals span only two dimensions. Where several of i's planes are parallel to one of j's (a wall
+    and a cabinet front 30 cm before it, the two walls of an L), each pairing is a hypothesis of its own (taking
+    the best-aligned one put seed 23's camera 33 cm off): at most _PAIRINGS, the consistent ones (rms of the
+    over-determined rows <= 5 cm) first."""
+    opts = []
     for pj in Pj:
         n = R @ pj.n
-        best = max(Pi, key=lambda p: p.n @ n)
-        if best.n @ n >= tol:
-            rows.append(best.n)
-            rhs.append(pj.d - best.d)
-            w.append(np.sqrt(min(pj.share, best.share)))
-            support += min(pj.share, best.share)
-    A, b, W = np.asarray(rows), np.asarray(rhs), np.asarray(w)
-    if len(A) < 2:
-        return None
-    U, s, Vt = np.linalg.svd(A * W[:, None], full_matrices=True)
-    if s[1] < 0.3 * s[0]:  # only parallel planes matched: two directions free
-        return None
-    free = None if len(s) > 2 and s[2] > 0.3 * s[0] else Vt[2]
-    t = np.linalg.lstsq(A * W[:, None], b * W, rcond=None)[0]  # minimum norm: t . free = 0 when free
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return Hypothesis(T, free, support)
+        near = sorted((p for p in Pi if p.n @ n >= tol), key=lambda p: -(p.n @ n))[:3]
+        if near:
+            opts.append([(p.n, pj.d - p.d, np.sqrt(min(pj.share, p.share)), min(pj.share, p.share)) for p in near])
+    if len(opts) < 2:
+        return []
+    out = []
+    for combo in itertools.islice(itertools.product(*opts), _PAIRINGS):
+        A, b = np.array([c[0] for c in combo]), np.array([c[1] for c in combo])
+        W = np.array([c[2] for c in combo])
+        U, s, Vt = np.linalg.svd(A * W[:, None], full_matrices=True)
+        if s[1] < 0.3 * s[0]:  # only parallel planes matched: two directions free
+            continue
+        free = None if len(s) > 2 and s[2] > 0.3 * s[0] else Vt[2]
+        t = np.linalg.lstsq(A * W[:, None], b * W, rcond=None)[0]  # minimum norm: t . free = 0 when free
+        rms = float(np.sqrt(np.mean((A @ t - b) ** 2)))
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        out.append((rms > 0.05, -sum(c[3] for c in combo), Hypothesis(T, free, sum(c[3] for c in combo))))
+    out.sort(key=lambda x: x[:2])
+    return [h for *_, h in out]
 
 
 def slide(h: Hypothesis, bi: list, bj: list, cfg: CalibConfig) -> np.ndarray:

@@ -153,6 +153,32 @@ def _dyn_pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig) ->
     return int(on.sum()), int((z < dj - _tolerance(z, dj, cfg)).sum())
 
 
+def dyn_line(V: Views, k: int, j: int, T_jk: np.ndarray, e: np.ndarray, steps: np.ndarray, cfg: CalibConfig) -> np.ndarray:
+    """_dyn_pair along a line of poses, both ways: T_jk moved by s * e (e in j's frame) for every s of `steps`;
+    (S,2) landed and in-front counts of k's moving points in j plus j's in k (the same frame's depth)."""
+    F, N, H, W = V.dyn.shape
+    out = np.zeros((len(steps), 2), np.int64)
+    R = torch.as_tensor(T_jk[:3, :3], dtype=torch.float32)
+    t = torch.as_tensor(T_jk[:3, 3], dtype=torch.float32)
+    off = torch.as_tensor(np.outer(steps, e), dtype=torch.float32)  # (S,3)
+    for a, b, fwd in ((k, j, True), (j, k, False)):
+        pts, fr = _moving(V, a)
+        if not len(pts):
+            continue
+        # into b: R p + t + s e (k into j), or R^T (p - t - s e) (j into k)
+        P = (pts @ R.T + t)[None] + off[:, None] if fwd else ((pts - t)[None] - off[:, None]) @ R
+        S, M = P.shape[:2]
+        u, v, z, inside = _project(V.K[b], P.reshape(-1, 3), H, W)
+        ff = fr.repeat(S)[inside]
+        dj = V.depths[ff, b, v, u]
+        on = dj > 0
+        step = torch.arange(S).repeat_interleave(M)[inside][on]
+        z, dj = z[on], dj[on]
+        out[:, 0] += torch.bincount(step, minlength=S).numpy()
+        out[:, 1] += torch.bincount(step[z < dj - _tolerance(z, dj, cfg)], minlength=S).numpy()
+    return out
+
+
 def _pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
     """Counts (landed, agree, front, normal-agree) of k's usable points moved into j by T_jk (4x4)."""
     N, H, W = V.ok.shape
