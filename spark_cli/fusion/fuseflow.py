@@ -43,6 +43,7 @@ from spark_cli.rig.format import CameraSpec
 KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = ceil(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j r, C_j g, C_j b (associate)
+BUCKETS = (0, 1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)  # partner counts a group of tiles is padded to
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
 
@@ -150,9 +151,9 @@ class FuseFlow:
 
     def _kernels(self, compiled: bool) -> None:
         """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once per process)."""
-        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, accumulate, finish, compact)
+        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, fuse_tiles, compact)
         k = [compiled_kernel(k) for k in kernels] if compiled else kernels
-        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._accumulate, self._finish, self._compact = k
+        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._fuse_tiles, self._compact = k
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N, Hp+2B, Wp+2B) float32 (pad_depth, B = margin(cfg)) and colour (N, Hp, Wp) int32 (r + 256 g + 65536 b) on the
@@ -215,44 +216,58 @@ class FuseFlow:
             if torch.get_num_threads() != prev:
                 torch.set_num_threads(prev)
 
-    def _associate_pairs(self, tab, pt, pairs, covis) -> tuple[torch.Tensor, torch.Tensor, int]:
-        """pt: the pairs' pair_transforms. acc (N*tiles + 1, ACC, TT): the association sums of every source pixel (the last row is scratch),
-        touched (N*tiles,) 1.0 where a tile was associated (acc of the others is left uninitialized), and the
-        number of associated (pair, tile) rows. A tile's first row is copied into acc, later ones are added: no
-        memset of the whole buffer, no read of zeros."""
-        N, tiles, TT, t, dev = self.N, self.tiles, self.TT, self.t, self.device
-        acc = torch.empty((N * tiles + 1, ACC, TT), device=dev)
-        touched = torch.zeros(N * tiles, device=dev)
-        if not len(pairs):
-            return acc, touched, 0
-        tm = covis.clone()
-        tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
-        pidx, tloc = tm.nonzero(as_tuple=True)
-        src_tile = pairs[pidx, 0] * tiles + tloc
+    def _groups(self, tab, pt, pairs, covis):
+        """The association work of a frame, grouped by source tile: yields (tiles (n,), par (n, c, 29), offset (n, c))
+        for every tile of every camera, c partner cameras per tile (its co-visible pairs, in pair order; c is one of
+        BUCKETS, unused slots are empty rows: par 0 = no source depth), in chunks of about chunk_tiles partner rows;
+        compiled: each group's tiles padded to two static shapes with the scratch tile N*tiles. Also returns the number
+        of associated (pair, tile) rows. Every tile is in exactly one group (c = 0: no partner)."""
+        N, tiles, TT, dev = self.N, self.tiles, self.TT, self.device
+        if len(pairs):
+            tm = covis.clone()
+            tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
+            pidx, tloc = tm.nonzero(as_tuple=True)
+        else:
+            pidx = tloc = torch.zeros(0, dtype=torch.int64, device=dev)
+        src_tile = pairs[pidx, 0] * tiles + tloc if len(pidx) else pidx
         rows = len(pidx)
-        # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row).
-        par = torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx]
+        # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row), then
+        # the empty row that pads a tile's partner slots.
+        par = torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx] if rows else torch.zeros((0, 26), device=dev)
         par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
-        offset = (pairs[:, 1] * (tiles * TT))[pidx]
-        touched[src_tile] = 1.0
-        order = torch.argsort(src_tile, stable=True)
-        first = torch.ones(rows, dtype=torch.bool, device=dev)
-        first[1:] = src_tile[order[1:]] != src_tile[order[:-1]]
+        empty = par.new_zeros((1, par.shape[1]))
+        empty[0, 11] = 1.0  # b_z = 1: every pixel lands on (0, 0) at z = 1 (finite), with no depth (column 28 = 0)
+        par = torch.cat([par, empty])
+        offset = (pairs[:, 1] * (tiles * TT))[pidx] if rows else pidx
+        offset = torch.cat([offset, offset.new_zeros(1)])
+        order = torch.argsort(src_tile, stable=True)  # by source tile, each tile's partners in pair order
+        count = torch.bincount(src_tile, minlength=N * tiles)
+        start = torch.cumsum(count, 0) - count
+        bucket = torch.bucketize(count, torch.tensor(BUCKETS, device=dev))  # index into BUCKETS: c >= count
+        order = torch.cat([order, order.new_full((1,), rows)])  # position `rows`: the empty row
         chunk = max(1, self.cfg.chunk_tiles)
-        tail = max(1, chunk // 8)  # the rest after full chunks goes in chunks of this size: less padding
-        for part, add in ((order[first], False), (order[~first], True)):
-            st, pr, off = src_tile[part], par[part], offset[part]
-            full = len(part) - len(part) % chunk
-            if self.compiled and len(part) % tail:  # two static shapes for the compiled kernel: empty padding rows
-                pad = tail - len(part) % tail  # ... that write into the scratch row
-                st = torch.cat([st, st.new_full((pad,), N * tiles)])
-                pr, off = (torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) for x in (pr, off))
-            starts = [(s0, chunk) for s0 in range(0, full if self.compiled else len(st), chunk)]
-            starts += [(s0, tail) for s0 in range(full, len(st), tail)] if self.compiled else []
-            for s0, n in starts:  # bounded memory; not a loop over points
-                c = slice(s0, s0 + n)
-                self._accumulate(acc, add, tab, st[c], pr[c], off[c], self.luv, t, self.tx)
-        return acc, touched, rows
+        groups = []
+        for b in torch.unique(bucket).tolist():
+            c = BUCKETS[b]
+            tl = (bucket == b).nonzero().squeeze(1)
+            slot = torch.arange(c, device=dev)
+            # rows of each tile's partners, the empty row past its count
+            ri = torch.where(slot < count[tl, None], order[(start[tl, None] + slot).clamp(max=rows)], rows) if c else None
+            tail = max(1, chunk // max(c, 1) // 8)  # the rest after full chunks goes in chunks of this size: less padding
+            n_full = 8 * tail
+            n = len(tl)
+            if self.compiled and n % tail:  # two static shapes for the compiled kernel: padding tiles (scratch)
+                pad = tail - n % tail
+                tl = torch.cat([tl, tl.new_full((pad,), N * tiles)])
+                ri = torch.cat([ri, ri.new_full((pad, c), rows)]) if c else None
+            full = len(tl) - len(tl) % n_full
+            starts = [(s0, n_full) for s0 in range(0, full if self.compiled else len(tl), n_full)]
+            starts += [(s0, tail) for s0 in range(full, len(tl), tail)] if self.compiled else []
+            for s0, m in starts:  # bounded memory; not a loop over points
+                sl = slice(s0, s0 + m)
+                r = ri[sl] if c else None
+                groups.append((tl[sl], par[r] if c else par.new_zeros((m, 0, par.shape[1])), offset[r] if c else offset.new_zeros((m, 0))))
+        return groups, rows
 
     def _fuse(self, Dp: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
         cfg, dev, N, t, TT, tiles = self.cfg, self.device, self.N, self.t, self.TT, self.tiles
@@ -270,27 +285,35 @@ class FuseFlow:
         a, f = pair_covisibility(depth_s, self.uv_s, pt, *graph, pairs, self._seen)
         covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, pt, tab[0].view(N, tiles, TT)[:, :, self.quarter_loc], self.quarter_uv, *graph, self._seen)
         clock("tiles+graph")
-        # 4. Association of the co-visible tiles of every pair (Eq. 11-12, 15), accumulated per source pixel.
-        acc, touched, rows = self._associate_pairs(tab, pt, pairs, covis)
+        # 4-5. Association of the co-visible tiles of every pair (Eq. 11-12, 15), summed per source pixel over its
+        # partners, then owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
+        groups, rows = self._groups(tab, pt, pairs, covis)
         clock("association")
-        # 5. Owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
-        acc = acc[: N * tiles]  # without the scratch row
         # Every tile's first pixel ray o = R [x0 y0 1], the steps a = R e_x / fx, b = R e_y / fy and t in the world.
         R = Tw[:, :3, :3]
         steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
         geo = torch.cat([self.tile_ray @ R.transpose(1, 2), steps.expand(N, tiles, 6), Tw[:, None, :3, 3].expand(N, tiles, 3)], 2).view(N * tiles, 12)
-        if self.compiled:  # one dense kernel, then the owners' rows
-            dense = self._finish(tab, acc, touched, geo, self.luv, cfg.free_space == "drop")
-            sel = flat_nonzero(dense[8] > 0)
+        drop = cfg.free_space == "drop"
+        if self.compiled:  # one kernel per group: partner sums, owners and attributes, into the dense planes
+            planes = tuple(torch.empty((N * tiles + 1, TT), device=dev) for _ in range(9))  # the last tile: scratch
+            for tl, par, off in groups:
+                self._fuse_tiles(planes, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
+            sel = flat_nonzero(planes[8].view(-1)[: N * tiles * TT] > 0)
             comp = self._compact
             if len(sel) > 1:
                 torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
             else:
                 comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
-            p, col, conf, views = comp(sel, dense)
-        else:  # eager: owners from the counts, attributes at the owners only
+            p, col, conf, views = comp(sel, [x.view(-1) for x in planes[:8]])
+        else:  # eager: the sums, owners from the counts, attributes at the owners only
+            acc = torch.empty((N * tiles, ACC, TT), device=dev)
+            touched = torch.zeros(N * tiles, device=dev)
+            for tl, par, off in groups:
+                if par.shape[1]:
+                    acc[tl] = torch.stack(partner_sums(tab, tl, par, off, self.luv, t, self.tx), 1)
+                    touched[tl] = 1.0
             counts = torch.where(touched[:, None] > 0, acc[:, 0], 0.0)
-            sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
+            sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), drop).view(-1) > 0)
             p, col, conf, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
         clock("fusion+output")
         views_np = views.cpu().numpy()
@@ -337,8 +360,13 @@ def compiled_kernel(fn):
         # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False
+        # fuse_tiles: two static shapes per partner-count bucket of a frame (a variant per shape, not recompiled)
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         # compact (point count) and seen_by (pairs and samples) take sizes that change every frame.
-        _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is compact else torch.compile(fn, dynamic=False)
+        if fn is fuse_tiles:
+            _COMPILED[key] = torch.compile(fn, dynamic=False, options={"max_fusion_size": 4096})
+        else:
+            _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is compact else torch.compile(fn, dynamic=False)
     return _COMPILED[key]
 
 
@@ -419,25 +447,45 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     Pj = [wd * (par[:, 15 + 3 * c : 16 + 3 * c] * uj + par[:, 16 + 3 * c : 17 + 3 * c] * vj + par[:, 17 + 3 * c : 18 + 3 * c]) + w * par[:, 12 + c : 13 + c] for c in range(3)]
     higher = kj > tab[2].view(-1, TT)[tiles]
     counts = agree.to(torch.float32) + FREE * free.to(torch.float32) + HIGHER * higher.to(torch.float32)
-    rgb = unpack_rgb(tab[3][idx]) * cj  # colours: the paper's weights C_j V_j
-    return torch.stack([counts, cj, w, Pj[0], Pj[1], Pj[2], rgb[0], rgb[1], rgb[2]], 1)
+    rgb = [x * cj for x in unpack_rgb(tab[3][idx])]  # colours: the paper's weights C_j V_j
+    return [counts, cj, w, Pj[0], Pj[1], Pj[2], rgb[0], rgb[1], rgb[2]]
 
 
-def accumulate(acc, add: bool, tab, tiles, *args) -> None:
-    """associate(tab, tiles, *args) written into rows `tiles` of acc (add: added to them; else copied: first rows),
-    in the same kernel when compiled (no intermediate buffer)."""
-    out = associate(tab, tiles, *args)
-    if add:
-        acc.index_add_(0, tiles, out)
-    else:
-        acc.index_copy_(0, tiles, out)
+def partner_sums(tab, tiles, par, offset, luv, t: int, tiles_x: int):
+    """The ACC association channels (n, t*t) of source tiles `tiles` (n,) summed over their partners par (n, c, 29),
+    offset (n, c) (associate's rows), in partner order (((a_1 + a_2) + a_3) ...: the same floats in every mode)."""
+    out = None
+    for k in range(par.shape[1]):
+        a = associate(tab, tiles, par[:, k], offset[:, k], luv, t, tiles_x)
+        out = a if out is None else [x + y for x, y in zip(out, a)]
+    return out
 
 
-def unpack_rgb(c: torch.Tensor) -> torch.Tensor:
-    """(3, ...) float r, g, b from colours packed as r + 256 g + 65536 b."""
+def fuse_tiles(planes, tab, geo, tiles, par, offset, luv, t: int, tiles_x: int, drop_free: bool) -> None:
+    """Compiled, one kernel per group of tiles: partner_sums, owners and fused attributes of every pixel of the
+    source tiles `tiles` (n,) (N*tiles: a padding tile, scratch), written into rows `tiles` of planes (9 tensors
+    (N*tiles+1, t*t), each its own buffer: the stores then join the kernel's one loop): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the owners' entries mean anything (compact
+    picks them). The sums stay in registers: no accumulator is written and read back. geo (N*tiles, 12): per tile
+    the world ray of its first pixel (z = 1), the ray's steps per pixel column and row, and the camera centre; luv
+    (2, t*t) pixel offsets inside a tile."""
+    TT = t * t
+    src = tiles.clamp(max=tab.shape[1] // TT - 1)
+    tv = [tab[k].view(-1, TT)[src] for k in range(4)]
+    a = partner_sums(tab, tiles, par, offset, luv, t, tiles_x)
+    if a is None:  # no partner: nothing associated
+        a = [torch.zeros_like(tv[0])] * ACC
+    g = geo[src]
+    own = owner(a[0], tv[0], drop_free)
+    for p, v in zip(planes, attributes(a, tv, [g[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]):
+        p.index_copy_(0, tiles, v)
+
+
+def unpack_rgb(c: torch.Tensor) -> list[torch.Tensor]:
+    """[r, g, b] float from colours packed as r + 256 g + 65536 b (a list, not a stacked tensor: inductor would
+    write a stacked one to memory and read it back)."""
     b = torch.floor(c * (1.0 / 65536.0))
     g = torch.floor((c - b * 65536.0) * (1.0 / 256.0))
-    return torch.stack([c - b * 65536.0 - g * 256.0, g, b])
+    return [c - b * 65536.0 - g * 256.0, g, b]
 
 
 def decode_counts(counts: torch.Tensor):
@@ -446,21 +494,6 @@ def decode_counts(counts: torch.Tensor):
     rest = counts - higher * HIGHER
     free = torch.floor(rest * (1.0 / FREE))
     return rest - free * FREE, free, higher
-
-
-def finish(tab, acc, touched, geo, luv, drop_free: bool):
-    """Owners and their fused attributes (attributes) for every pixel of the tile-major tables, compiled: a dense
-    loop reads acc's rows and the tables contiguously and the tile's geometry once per row (gathering them per owner
-    cost ~30 % more). Returns (9, N*tiles*TT): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the
-    owners' entries mean anything (compact picks them). acc (tiles, ACC, TT), touched (tiles,): 0 = acc holds no
-    data there; geo (tiles, 12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel
-    column and row, and the camera centre; luv (2, TT) pixel offsets inside a tile."""
-    R, TT = acc.shape[0], acc.shape[2]
-    hit = touched[:, None] > 0
-    a = [torch.where(hit, acc[:, c, :], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
-    t = [tab[k].view(R, TT) for k in range(4)]
-    own = owner(a[0], t[0], drop_free)
-    return torch.stack(attributes(a, t, [geo[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]).view(9, -1)
 
 
 def finish_at(sel, tab, acc, touched, geo, shift: int):
@@ -504,7 +537,7 @@ def attributes(a, t, g, lu, lv):
 
 
 def compact(sel, dense):
-    """The owners `sel` (flat pixel indices) of finish's planes: points (M,3), colours (M,3) uint8, confidence (M,),
+    """The owners `sel` (flat pixel indices) of fuse_tiles' planes: points (M,3), colours (M,3) uint8, confidence (M,),
     views (M,) uint8 (at most 255); uint8 out of the kernel: no separate conversion passes."""
     q = [dense[c][sel] for c in range(8)]
     return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
