@@ -43,7 +43,9 @@ from spark_cli.rig.format import CameraSpec
 KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = ceil(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j r, C_j g, C_j b (associate)
-BUCKETS = (0, 1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)  # partner counts a group of tiles is padded to
+# Partner counts a group of tiles is padded to: a compiled kernel per count (its partners unrolled: compile time
+# grows with it), so the larger counts share a few.
+BUCKETS = (0, 1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
 
@@ -217,56 +219,45 @@ class FuseFlow:
                 torch.set_num_threads(prev)
 
     def _groups(self, tab, pt, pairs, covis):
-        """The association work of a frame, grouped by source tile: yields (tiles (n,), par (n, c, 29), offset (n, c))
-        for every tile of every camera, c partner cameras per tile (its co-visible pairs, in pair order; c is one of
-        BUCKETS, unused slots are empty rows: par 0 = no source depth), in chunks of about chunk_tiles partner rows;
-        compiled: each group's tiles padded to two static shapes with the scratch tile N*tiles. Also returns the number
-        of associated (pair, tile) rows. Every tile is in exactly one group (c = 0: no partner)."""
+        """The association work of a frame, grouped by source tile: a list of (tiles (n,), par (n, c, 29), offset
+        (n, c)) (associate), c partner cameras per tile (its co-visible pairs, in pair order; c is one of BUCKETS,
+        unused slots are the empty row), every tile of every camera in exactly one group (c = 0: no partner), groups of at most about chunk_tiles partner rows and at
+        least 2 tiles (the scratch tile N*tiles pads: torch.compile specializes on sizes 0 and 1); and the number
+        of associated (pair, tile) rows."""
         N, tiles, TT, dev = self.N, self.tiles, self.TT, self.device
-        if len(pairs):
-            tm = covis.clone()
-            tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
-            pidx, tloc = tm.nonzero(as_tuple=True)
-        else:
-            pidx = tloc = torch.zeros(0, dtype=torch.int64, device=dev)
-        src_tile = pairs[pidx, 0] * tiles + tloc if len(pidx) else pidx
+        tm = covis.clone()
+        tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
+        pidx, tloc = tm.nonzero(as_tuple=True)
+        src_tile = pairs[pidx, 0] * tiles + tloc
         rows = len(pidx)
-        # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row), then
-        # the empty row that pads a tile's partner slots.
-        par = torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx] if rows else torch.zeros((0, 26), device=dev)
+        # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row).
+        par = torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx]
         par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
+        offset = (pairs[:, 1] * (tiles * TT))[pidx]
+        # ... and the empty row that fills a tile's unused partner slots (b_z = 1: every pixel lands on (0, 0) at
+        # z = 1, finite, with no source depth: column 28 = 0).
         empty = par.new_zeros((1, par.shape[1]))
-        empty[0, 11] = 1.0  # b_z = 1: every pixel lands on (0, 0) at z = 1 (finite), with no depth (column 28 = 0)
-        par = torch.cat([par, empty])
-        offset = (pairs[:, 1] * (tiles * TT))[pidx] if rows else pidx
-        offset = torch.cat([offset, offset.new_zeros(1)])
+        empty[0, 11] = 1.0
+        par, offset = torch.cat([par, empty]), torch.cat([offset, offset.new_zeros(1)])
         order = torch.argsort(src_tile, stable=True)  # by source tile, each tile's partners in pair order
+        order = torch.cat([order, order.new_full((1,), rows)])  # position `rows`: the empty row
         count = torch.bincount(src_tile, minlength=N * tiles)
         start = torch.cumsum(count, 0) - count
-        bucket = torch.bucketize(count, torch.tensor(BUCKETS, device=dev))  # index into BUCKETS: c >= count
-        order = torch.cat([order, order.new_full((1,), rows)])  # position `rows`: the empty row
+        bucket = torch.bucketize(count, torch.tensor(BUCKETS, device=dev))  # c = BUCKETS[bucket] >= count
         chunk = max(1, self.cfg.chunk_tiles)
         groups = []
         for b in torch.unique(bucket).tolist():
             c = BUCKETS[b]
             tl = (bucket == b).nonzero().squeeze(1)
             slot = torch.arange(c, device=dev)
-            # rows of each tile's partners, the empty row past its count
-            ri = torch.where(slot < count[tl, None], order[(start[tl, None] + slot).clamp(max=rows)], rows) if c else None
-            tail = max(1, chunk // max(c, 1) // 8)  # the rest after full chunks goes in chunks of this size: less padding
-            n_full = 8 * tail
-            n = len(tl)
-            if self.compiled and n % tail:  # two static shapes for the compiled kernel: padding tiles (scratch)
-                pad = tail - n % tail
-                tl = torch.cat([tl, tl.new_full((pad,), N * tiles)])
-                ri = torch.cat([ri, ri.new_full((pad, c), rows)]) if c else None
-            full = len(tl) - len(tl) % n_full
-            starts = [(s0, n_full) for s0 in range(0, full if self.compiled else len(tl), n_full)]
-            starts += [(s0, tail) for s0 in range(full, len(tl), tail)] if self.compiled else []
-            for s0, m in starts:  # bounded memory; not a loop over points
-                sl = slice(s0, s0 + m)
-                r = ri[sl] if c else None
-                groups.append((tl[sl], par[r] if c else par.new_zeros((m, 0, par.shape[1])), offset[r] if c else offset.new_zeros((m, 0))))
+            # (n, c) rows of each tile's partners, the empty row past its count
+            ri = torch.where(slot < count[tl, None], order[(start[tl, None] + slot).clamp(max=rows)], rows)
+            step = max(2, chunk // max(c, 1))
+            for s0 in range(0, len(tl), step):  # bounded memory; not a loop over points
+                tc, rc = tl[s0 : s0 + step], ri[s0 : s0 + step]
+                if len(tc) == 1:
+                    tc, rc = torch.cat([tc, tc.new_full((1,), N * tiles)]), torch.cat([rc, rc])
+                groups.append((tc, par[rc], offset[rc]))
         return groups, rows
 
     def _fuse(self, Dp: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
@@ -284,11 +275,10 @@ class FuseFlow:
         pt = pair_transforms(Tw, self.K, self.Kinv, pairs)
         a, f = pair_covisibility(depth_s, self.uv_s, pt, *graph, pairs, self._seen)
         covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, pt, tab[0].view(N, tiles, TT)[:, :, self.quarter_loc], self.quarter_uv, *graph, self._seen)
+        groups, rows = self._groups(tab, pt, pairs, covis)
         clock("tiles+graph")
         # 4-5. Association of the co-visible tiles of every pair (Eq. 11-12, 15), summed per source pixel over its
         # partners, then owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
-        groups, rows = self._groups(tab, pt, pairs, covis)
-        clock("association")
         # Every tile's first pixel ray o = R [x0 y0 1], the steps a = R e_x / fx, b = R e_y / fy and t in the world.
         R = Tw[:, :3, :3]
         steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
@@ -297,6 +287,8 @@ class FuseFlow:
         if self.compiled:  # one kernel per group: partner sums, owners and attributes, into the dense planes
             planes = tuple(torch.empty((N * tiles + 1, TT), device=dev) for _ in range(9))  # the last tile: scratch
             for tl, par, off in groups:
+                for x in (tl, par, off):  # one kernel per partner count c for every number of tiles
+                    torch._dynamo.mark_dynamic(x, 0)
                 self._fuse_tiles(planes, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
             sel = flat_nonzero(planes[8].view(-1)[: N * tiles * TT] > 0)
             comp = self._compact
@@ -306,16 +298,17 @@ class FuseFlow:
                 comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
             p, col, conf, views = comp(sel, [x.view(-1) for x in planes[:8]])
         else:  # eager: the sums, owners from the counts, attributes at the owners only
-            acc = torch.empty((N * tiles, ACC, TT), device=dev)
-            touched = torch.zeros(N * tiles, device=dev)
+            acc = torch.empty((N * tiles + 1, ACC, TT), device=dev)  # the last tile: scratch
+            touched = torch.zeros(N * tiles + 1, device=dev)
             for tl, par, off in groups:
                 if par.shape[1]:
                     acc[tl] = torch.stack(partner_sums(tab, tl, par, off, self.luv, t, self.tx), 1)
                     touched[tl] = 1.0
+            acc, touched = acc[: N * tiles], touched[: N * tiles]
             counts = torch.where(touched[:, None] > 0, acc[:, 0], 0.0)
             sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), drop).view(-1) > 0)
             p, col, conf, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
-        clock("fusion+output")
+        clock("association+fusion+output")
         views_np = views.cpu().numpy()
         self.last_stats = {
             "pairs": int(len(pairs)) // 2,
@@ -360,8 +353,6 @@ def compiled_kernel(fn):
         # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False
-        # fuse_tiles: two static shapes per partner-count bucket of a frame (a variant per shape, not recompiled)
-        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         # compact (point count) and seen_by (pairs and samples) take sizes that change every frame.
         if fn is fuse_tiles:
             _COMPILED[key] = torch.compile(fn, dynamic=False, options={"max_fusion_size": 4096})
@@ -415,28 +406,28 @@ def tabulate(img, rgb, t: int):
 
 
 def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
-    """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
+    """Association of n source tiles with their c partner cameras each, Eq. 11-12 and 15.
 
-    tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (r,) source tile per row (N*tiles = padding row);
-    par (r, 29) per row:
-    A (9) and b (3) source pixel -> target, c (3) the target's centre and B (9) target pixel -> world frame
-    (pair_transforms), target width and height, the tile's first pixel (u, v), 1 (0 = padding
-    row); offset (r,) the target camera's first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
-    Returns (r, ACC, t*t) per source pixel: counts = agree + FREE * free + HIGHER * (agreeing and owning: key
-    higher than the source's), w = C_j V_j (Eq. 15), w P_j (3), w * (r, g, b): j's observation P_j is the pixel
-    of j that p projects to, back-projected with the depth j measured there (Eq. 13), in the world frame.
+    tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (n,) source tiles (N*tiles = padding: a real tile is
+    read); par (n, c, 29) per tile and partner: A (9) and b (3) source pixel -> target, c (3) the target's centre
+    and B (9) target pixel -> world frame (pair_transforms), target width and height, the tile's first pixel
+    (u, v), 1 (0 = an empty slot: no source depth); offset (n, c) the target camera's first pixel in the tables;
+    luv (2, t*t) pixel offsets inside a tile.
+    Returns ACC (n, c, t*t) per source pixel and partner: counts = agree + FREE * free + HIGHER * (agreeing and
+    owning: key higher than the source's), w = C_j V_j (Eq. 15), w P_j (3), w * (r, g, b): j's observation P_j is
+    the pixel of j that p projects to, back-projected with the depth j measured there (Eq. 13), in the world frame.
     (Keeping p's ray and only j's depth would add the depth change across the sub-pixel rounding of the look-up,
     up to half a pixel of slope: on D^r, whose noise is sigma_z / 7, that was the largest error of multi-view
     points; docs/fusion.md.)
     """
     TT = t * t
-    tiles = tiles.clamp(max=tab.shape[1] // TT - 1)  # padding rows name the scratch row of acc: read a real tile
-    d = tab[0].view(-1, TT)[tiles] * par[:, 28:29]  # (r, TT): contiguous rows
-    u = par[:, 26:27] + luv[0]
-    v = par[:, 27:28] + luv[1]
+    tiles = tiles.clamp(max=tab.shape[1] // TT - 1)
+    d = tab[0].view(-1, TT)[tiles][:, None] * par[..., 28:29]  # (n, c, TT): contiguous rows
+    u = par[..., 26:27] + luv[0]
+    v = par[..., 27:28] + luv[1]
     x, y, z = pair_project(d, u, v, par)
-    uj, vj, ok = project_pixels(x, y, z, par[:, 24:25], par[:, 25:26], d > 0)
-    idx = tile_index(uj, vj, ok, t, tiles_x) + offset[:, None]  # target pixels
+    uj, vj, ok = project_pixels(x, y, z, par[..., 24:25], par[..., 25:26], d > 0)
+    idx = tile_index(uj, vj, ok, t, tiles_x) + offset[..., None]  # target pixels
     dj = tab[0][idx]
     tol, iv = unpack_tolerance(tab[1][idx])
     _, agree, free = classify(z, dj, tol, ok)
@@ -444,20 +435,21 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     cj = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j
     w = cj * iv  # Eq. 15 weight times the inverse variance of j's depth (docs/fusion.md)
     wd = w * dj
-    Pj = [wd * (par[:, 15 + 3 * c : 16 + 3 * c] * uj + par[:, 16 + 3 * c : 17 + 3 * c] * vj + par[:, 17 + 3 * c : 18 + 3 * c]) + w * par[:, 12 + c : 13 + c] for c in range(3)]
-    higher = kj > tab[2].view(-1, TT)[tiles]
+    Pj = [wd * (par[..., 15 + 3 * c : 16 + 3 * c] * uj + par[..., 16 + 3 * c : 17 + 3 * c] * vj + par[..., 17 + 3 * c : 18 + 3 * c]) + w * par[..., 12 + c : 13 + c] for c in range(3)]
+    higher = kj > tab[2].view(-1, TT)[tiles][:, None]
     counts = agree.to(torch.float32) + FREE * free.to(torch.float32) + HIGHER * higher.to(torch.float32)
     rgb = [x * cj for x in unpack_rgb(tab[3][idx])]  # colours: the paper's weights C_j V_j
     return [counts, cj, w, Pj[0], Pj[1], Pj[2], rgb[0], rgb[1], rgb[2]]
 
 
 def partner_sums(tab, tiles, par, offset, luv, t: int, tiles_x: int):
-    """The ACC association channels (n, t*t) of source tiles `tiles` (n,) summed over their partners par (n, c, 29),
-    offset (n, c) (associate's rows), in partner order (((a_1 + a_2) + a_3) ...: the same floats in every mode)."""
+    """The ACC association channels (n, t*t) of source tiles `tiles` (n,), summed over their partners par (n, c,
+    29), offset (n, c) (associate), in partner order (((a_1 + a_2) + a_3) ...: the floats of the accumulator this
+    replaced)."""
     out = None
-    for k in range(par.shape[1]):
-        a = associate(tab, tiles, par[:, k], offset[:, k], luv, t, tiles_x)
-        out = a if out is None else [x + y for x, y in zip(out, a)]
+    for k in range(par.shape[1]):  # unrolled: a reduction kernel over the partners ran 1.6x slower (intermediates)
+        a = associate(tab, tiles, par[:, k : k + 1], offset[:, k : k + 1], luv, t, tiles_x)
+        out = [x[:, 0] for x in a] if out is None else [x + y[:, 0] for x, y in zip(out, a)]
     return out
 
 
@@ -471,9 +463,7 @@ def fuse_tiles(planes, tab, geo, tiles, par, offset, luv, t: int, tiles_x: int, 
     TT = t * t
     src = tiles.clamp(max=tab.shape[1] // TT - 1)
     tv = [tab[k].view(-1, TT)[src] for k in range(4)]
-    a = partner_sums(tab, tiles, par, offset, luv, t, tiles_x)
-    if a is None:  # no partner: nothing associated
-        a = [torch.zeros_like(tv[0])] * ACC
+    a = partner_sums(tab, tiles, par, offset, luv, t, tiles_x) if par.shape[1] else [torch.zeros_like(tv[0])] * ACC
     g = geo[src]
     own = owner(a[0], tv[0], drop_free)
     for p, v in zip(planes, attributes(a, tv, [g[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]):
