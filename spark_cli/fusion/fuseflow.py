@@ -21,6 +21,7 @@ Nothing is carried between frames.
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import sys
@@ -44,8 +45,9 @@ KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = ceil(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j r, C_j g, C_j b (associate)
 # Partner counts a group of tiles is padded to: a compiled kernel per count (its partners unrolled: compile time
-# grows with it), so the larger counts share a few.
-BUCKETS = (0, 1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
+# grows with it), all built at the first frame (a count that first appears later must not stall a live run for a
+# compile). Tiles with more partners (a camera with more than 8 neighbours in the graph) run the same function eager.
+BUCKETS = (0, 1, 2, 3, 4, 6, 8)
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
 
@@ -149,6 +151,7 @@ class FuseFlow:
         self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
         self.compiled = cfg.compile == "on"  # 'auto' is decided by FusePipeline (it knows the run length)
         self._compile_checked = False
+        self._buckets_built = False
         self._kernels(self.compiled)
 
     def _kernels(self, compiled: bool) -> None:
@@ -247,8 +250,8 @@ class FuseFlow:
         chunk = max(1, self.cfg.chunk_tiles)
         groups = []
         for b in torch.unique(bucket).tolist():
-            c = BUCKETS[b]
             tl = (bucket == b).nonzero().squeeze(1)
+            c = BUCKETS[b] if b < len(BUCKETS) else int(count[tl].max())
             slot = torch.arange(c, device=dev)
             # (n, c) rows of each tile's partners, the empty row past its count
             ri = torch.where(slot < count[tl, None], order[(start[tl, None] + slot).clamp(max=rows)], rows)
@@ -286,7 +289,16 @@ class FuseFlow:
         drop = cfg.free_space == "drop"
         if self.compiled:  # one kernel per group: partner sums, owners and attributes, into the dense planes
             planes = tuple(torch.empty((N * tiles + 1, TT), device=dev) for _ in range(9))  # the last tile: scratch
+            if not self._buckets_built:  # every count this rig can have, on 2 scratch tiles: no compile later
+                self._buckets_built = True
+                for c in BUCKETS[: bisect.bisect_left(BUCKETS, min(N - 1, BUCKETS[-1])) + 1]:
+                    par = torch.zeros((2, c, 29), device=dev)
+                    par[..., 11] = 1.0  # the empty row (_groups)
+                    groups.append((torch.full((2,), N * tiles, device=dev), par, torch.zeros((2, c), dtype=torch.int64, device=dev)))
             for tl, par, off in groups:
+                if par.shape[1] > BUCKETS[-1]:
+                    fuse_tiles(planes, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
+                    continue
                 for x in (tl, par, off):  # one kernel per partner count c for every number of tiles
                     torch._dynamo.mark_dynamic(x, 0)
                 self._fuse_tiles(planes, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
