@@ -21,7 +21,6 @@ Nothing is carried between frames.
 
 from __future__ import annotations
 
-import bisect
 import math
 import os
 import sys
@@ -44,10 +43,11 @@ from spark_cli.rig.format import CameraSpec
 KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = ceil(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j r, C_j g, C_j b (associate)
-# Partner counts a group of tiles is padded to: a compiled kernel per count (its partners unrolled: compile time
-# grows with it), all built at the first frame (a count that first appears later must not stall a live run for a
-# compile). Tiles with more partners (a camera with more than 8 neighbours in the graph) run the same function eager.
-BUCKETS = (0, 1, 2, 3, 4, 6, 8)
+# Partner cameras one kernel call sums (unrolled: compile time grows with it). A tile with fewer takes the kernel
+# of its count; with more, kernels of PARTNERS partners carry its partial sums from one call to the next (in
+# partner order: the same floats), the last one computing owners and attributes. PARTNERS + 2 kernels in all,
+# whatever the number of cameras, all built at the first frame (none may stall a live run later).
+PARTNERS = 2
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
 
@@ -151,14 +151,14 @@ class FuseFlow:
         self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
         self.compiled = cfg.compile == "on"  # 'auto' is decided by FusePipeline (it knows the run length)
         self._compile_checked = False
-        self._buckets_built = False
+        self._variants_built = False
         self._kernels(self.compiled)
 
     def _kernels(self, compiled: bool) -> None:
         """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once per process)."""
-        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, fuse_tiles, compact)
+        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, fuse_tiles, carry_sums, compact)
         k = [compiled_kernel(k) for k in kernels] if compiled else kernels
-        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._fuse_tiles, self._compact = k
+        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._fuse_tiles, self._carry, self._compact = k
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N, Hp+2B, Wp+2B) float32 (pad_depth, B = margin(cfg)) and colour (N, Hp, Wp) int32 (r + 256 g + 65536 b) on the
@@ -222,12 +222,17 @@ class FuseFlow:
                 torch.set_num_threads(prev)
 
     def _groups(self, tab, pt, pairs, covis):
-        """The association work of a frame, grouped by source tile: a list of (tiles (n,), par (n, c, 29), offset
-        (n, c)) (associate), c partner cameras per tile (its co-visible pairs, in pair order; c is one of BUCKETS,
-        unused slots are the empty row), every tile of every camera in exactly one group (c = 0: no partner), groups of at most about chunk_tiles partner rows and at
-        least 2 tiles (the scratch tile N*tiles pads: torch.compile specializes on sizes 0 and 1); and the number
-        of associated (pair, tile) rows."""
-        N, tiles, TT, dev = self.N, self.tiles, self.TT, self.device
+        """The association work of a frame as kernel calls, in the order they must run: a list of (step, final,
+        tiles (n,), par (n, c, 29), offset (n, c), rin (n,), rout (n,)) (associate): c partner cameras per tile (its
+        co-visible pairs, in pair order, from partner step * PARTNERS on; unused slots are the empty row). final:
+        owners and attributes of the tiles after these partners (c < PARTNERS: no carried sums; c = PARTNERS: the
+        carried sums' row rin added first); else the partial sums go to carry row rout. Every tile of every camera
+        is final in exactly one call (c = 0: no partner), rows of the carry buffers: tiles with more than
+        PARTNERS partners, then a row of zeros (rin of a tile that carries nothing) and a scratch row (rout of
+        padding); calls of at most about chunk_tiles partner rows and at least 2 tiles (the scratch tile N*tiles
+        pads: torch.compile specializes on sizes 0 and 1). Also the number of associated (pair, tile) rows and of
+        carry rows m."""
+        N, tiles, TT, dev, P = self.N, self.tiles, self.TT, self.device, PARTNERS
         tm = covis.clone()
         tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
         pidx, tloc = tm.nonzero(as_tuple=True)
@@ -246,22 +251,52 @@ class FuseFlow:
         order = torch.cat([order, order.new_full((1,), rows)])  # position `rows`: the empty row
         count = torch.bincount(src_tile, minlength=N * tiles)
         start = torch.cumsum(count, 0) - count
-        bucket = torch.bucketize(count, torch.tensor(BUCKETS, device=dev))  # c = BUCKETS[bucket] >= count
+        multi = (count > P).nonzero().squeeze(1)
+        m = len(multi)
+        crow = torch.full((N * tiles,), m, dtype=torch.int64, device=dev)  # m: the zero row
+        crow[multi] = torch.arange(m, device=dev)
         chunk = max(1, self.cfg.chunk_tiles)
-        groups = []
-        for b in torch.unique(bucket).tolist():
-            tl = (bucket == b).nonzero().squeeze(1)
-            c = BUCKETS[b] if b < len(BUCKETS) else int(count[tl].max())
-            slot = torch.arange(c, device=dev)
+        calls = []
+
+        def add(step: int, final: bool, tl: torch.Tensor, c: int) -> None:
+            slot = step * P + torch.arange(c, device=dev)
             # (n, c) rows of each tile's partners, the empty row past its count
             ri = torch.where(slot < count[tl, None], order[(start[tl, None] + slot).clamp(max=rows)], rows)
-            step = max(2, chunk // max(c, 1))
-            for s0 in range(0, len(tl), step):  # bounded memory; not a loop over points
-                tc, rc = tl[s0 : s0 + step], ri[s0 : s0 + step]
-                if len(tc) == 1:
-                    tc, rc = torch.cat([tc, tc.new_full((1,), N * tiles)]), torch.cat([rc, rc])
-                groups.append((tc, par[rc], offset[rc]))
-        return groups, rows
+            rout = crow[tl]
+            rin = rout if step else torch.full_like(rout, m)  # step 0: nothing carried yet, the zero row
+            n = max(2, chunk // max(c, 1))
+            for s0 in range(0, len(tl), n):  # bounded memory; not a loop over points
+                tc, rc, ic, oc = tl[s0 : s0 + n], ri[s0 : s0 + n], rin[s0 : s0 + n], rout[s0 : s0 + n]
+                if len(tc) == 1:  # padding: the scratch tile, reading the zero row, writing the scratch row
+                    tc, rc, ic, oc = torch.cat([tc, tc.new_full((1,), N * tiles)]), torch.cat([rc, rc]), torch.cat([ic, ic.new_full((1,), m)]), torch.cat([oc, oc.new_full((1,), m + 1)])
+                calls.append((step, final, tc, par[rc], offset[rc], ic, oc))
+
+        direct = torch.where(count <= P, count, -1)
+        for c in torch.unique(direct[direct >= 0]).tolist():
+            add(0, True, (direct == c).nonzero().squeeze(1), c)
+        step = 0
+        while len(multi):
+            more = count[multi] > (step + 1) * P
+            if step and (~more).any():
+                add(step, True, multi[~more], P)
+            if more.any():
+                add(step, False, multi[more], P)
+            multi = multi[more]
+            step += 1
+        return calls, rows, m
+
+    def _fuse_calls(self, calls, carry, tab, final) -> None:
+        """Runs _groups' kernel calls in order: carry (2 sets of ACC buffers) the carried sums, read from one set and
+        written to the other in turn; final(cin, rin, tiles, par, offset): a final call (fuse_tiles, compiled)."""
+        dynamic = list(carry[0] + carry[1]) if self.compiled else []  # one kernel for every number of carried tiles
+        for step, last, tl, par, off, rin, rout in calls:
+            for x in dynamic + ([tl, par, off, rin, rout] if self.compiled else []):  # ... and of tiles
+                torch._dynamo.mark_dynamic(x, 0)
+            cin = carry[step % 2] if par.shape[1] == PARTNERS else None
+            if last:
+                final(cin, rin, tl, par, off)
+            else:
+                self._carry(carry[1 - step % 2], cin, rin, rout, tab, tl, par, off, self.luv, self.t, self.tx)
 
     def _fuse(self, Dp: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
         cfg, dev, N, t, TT, tiles = self.cfg, self.device, self.N, self.t, self.TT, self.tiles
@@ -278,7 +313,7 @@ class FuseFlow:
         pt = pair_transforms(Tw, self.K, self.Kinv, pairs)
         a, f = pair_covisibility(depth_s, self.uv_s, pt, *graph, pairs, self._seen)
         covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, pt, tab[0].view(N, tiles, TT)[:, :, self.quarter_loc], self.quarter_uv, *graph, self._seen)
-        groups, rows = self._groups(tab, pt, pairs, covis)
+        calls, rows, m = self._groups(tab, pt, pairs, covis)
         clock("tiles+graph")
         # 4-5. Association of the co-visible tiles of every pair (Eq. 11-12, 15), summed per source pixel over its
         # partners, then owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
@@ -287,21 +322,26 @@ class FuseFlow:
         steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
         geo = torch.cat([self.tile_ray @ R.transpose(1, 2), steps.expand(N, tiles, 6), Tw[:, None, :3, 3].expand(N, tiles, 3)], 2).view(N * tiles, 12)
         drop = cfg.free_space == "drop"
-        if self.compiled:  # one kernel per group: partner sums, owners and attributes, into the dense planes
+        # The carried partial sums (_groups), two buffers used in turn (a call reads one, writes the other); row m
+        # of the first: zeros.
+        carry = [tuple(torch.empty((m + 2, TT), device=dev) for _ in range(ACC)) for _ in range(2)]
+        for x in carry[0]:
+            x[m] = 0.0
+        if self.compiled:  # one kernel per call: partner sums, owners and attributes, into the dense planes
             planes = tuple(torch.empty((N * tiles + 1, TT), device=dev) for _ in range(9))  # the last tile: scratch
-            if not self._buckets_built:  # every count this rig can have, on 2 scratch tiles: no compile later
-                self._buckets_built = True
-                for c in BUCKETS[: bisect.bisect_left(BUCKETS, min(N - 1, BUCKETS[-1])) + 1]:
+
+            def final(cin, rin, tl, par, off):
+                self._fuse_tiles(planes, cin, rin, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
+
+            if not self._variants_built:  # every kernel, first, on 2 scratch tiles: no compile later, and the sizes
+                self._variants_built = True  # it sees first are distinct (torch.compile would assume equal ones are)
+                two, rw = torch.full((2,), N * tiles, device=dev), torch.zeros(2, dtype=torch.int64, device=dev)
+                scratch = [tuple(torch.zeros((3, TT), device=dev) for _ in range(ACC)) for _ in range(2)]
+                for c, last in [(c, True) for c in range(PARTNERS + 1)] + [(PARTNERS, False)]:
                     par = torch.zeros((2, c, 29), device=dev)
                     par[..., 11] = 1.0  # the empty row (_groups)
-                    groups.append((torch.full((2,), N * tiles, device=dev), par, torch.zeros((2, c), dtype=torch.int64, device=dev)))
-            for tl, par, off in groups:
-                if par.shape[1] > BUCKETS[-1]:
-                    fuse_tiles(planes, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
-                    continue
-                for x in (tl, par, off):  # one kernel per partner count c for every number of tiles
-                    torch._dynamo.mark_dynamic(x, 0)
-                self._fuse_tiles(planes, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
+                    self._fuse_calls([(0, last, two, par, torch.zeros((2, c), dtype=torch.int64, device=dev), rw, rw + 1)], scratch, tab, final)
+            self._fuse_calls(calls, carry, tab, final)
             sel = flat_nonzero(planes[8].view(-1)[: N * tiles * TT] > 0)
             comp = self._compact
             if len(sel) > 1:
@@ -312,10 +352,13 @@ class FuseFlow:
         else:  # eager: the sums, owners from the counts, attributes at the owners only
             acc = torch.empty((N * tiles + 1, ACC, TT), device=dev)  # the last tile: scratch
             touched = torch.zeros(N * tiles + 1, device=dev)
-            for tl, par, off in groups:
+
+            def final(cin, rin, tl, par, off):
                 if par.shape[1]:
-                    acc[tl] = torch.stack(partner_sums(tab, tl, par, off, self.luv, t, self.tx), 1)
+                    acc[tl] = torch.stack(partner_sums(cin, rin, tab, tl, par, off, self.luv, t, self.tx), 1)
                     touched[tl] = 1.0
+
+            self._fuse_calls(calls, carry, tab, final)
             acc, touched = acc[: N * tiles], touched[: N * tiles]
             counts = torch.where(touched[:, None] > 0, acc[:, 0], 0.0)
             sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), drop).view(-1) > 0)
@@ -366,7 +409,7 @@ def compiled_kernel(fn):
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False
         # compact (point count) and seen_by (pairs and samples) take sizes that change every frame.
-        if fn is fuse_tiles:
+        if fn in (fuse_tiles, carry_sums):
             _COMPILED[key] = torch.compile(fn, dynamic=False, options={"max_fusion_size": 4096})
         else:
             _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is compact else torch.compile(fn, dynamic=False)
@@ -454,28 +497,38 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     return [counts, cj, w, Pj[0], Pj[1], Pj[2], rgb[0], rgb[1], rgb[2]]
 
 
-def partner_sums(tab, tiles, par, offset, luv, t: int, tiles_x: int):
+def partner_sums(cin, rin, tab, tiles, par, offset, luv, t: int, tiles_x: int):
     """The ACC association channels (n, t*t) of source tiles `tiles` (n,), summed over their partners par (n, c,
-    29), offset (n, c) (associate), in partner order (((a_1 + a_2) + a_3) ...: the floats of the accumulator this
-    replaced)."""
-    out = None
+    29), offset (n, c) (associate), after the carried sums of rows rin (n,) of cin (ACC tensors (rows, t*t); None:
+    nothing carried), in partner order (((a_1 + a_2) + a_3) ...: the floats of the accumulator this replaced).
+    None when there is nothing to sum."""
+    out = None if cin is None else [x[rin] for x in cin]
     for k in range(par.shape[1]):  # unrolled: a reduction kernel over the partners ran 1.6x slower (intermediates)
         a = associate(tab, tiles, par[:, k : k + 1], offset[:, k : k + 1], luv, t, tiles_x)
         out = [x[:, 0] for x in a] if out is None else [x + y[:, 0] for x, y in zip(out, a)]
     return out
 
 
-def fuse_tiles(planes, tab, geo, tiles, par, offset, luv, t: int, tiles_x: int, drop_free: bool) -> None:
-    """Compiled, one kernel per group of tiles: partner_sums, owners and fused attributes of every pixel of the
-    source tiles `tiles` (n,) (N*tiles: a padding tile, scratch), written into rows `tiles` of planes (9 tensors
-    (N*tiles+1, t*t), each its own buffer: the stores then join the kernel's one loop): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the owners' entries mean anything (compact
-    picks them). The sums stay in registers: no accumulator is written and read back. geo (N*tiles, 12): per tile
-    the world ray of its first pixel (z = 1), the ray's steps per pixel column and row, and the camera centre; luv
-    (2, t*t) pixel offsets inside a tile."""
+def carry_sums(cout, cin, rin, rout, tab, tiles, par, offset, luv, t: int, tiles_x: int) -> None:
+    """Compiled: partner_sums of a tile with more partners than one call sums, written into rows rout of cout
+    (ACC tensors, each its own buffer) for the next call."""
+    for o, v in zip(cout, partner_sums(cin, rin, tab, tiles, par, offset, luv, t, tiles_x)):
+        o.index_copy_(0, rout, v)
+
+
+def fuse_tiles(planes, cin, rin, tab, geo, tiles, par, offset, luv, t: int, tiles_x: int, drop_free: bool) -> None:
+    """Compiled, one kernel per partner count: partner_sums (after the sums carried in rows rin of cin, if any),
+    owners and fused attributes of every pixel of the source tiles `tiles` (n,) (N*tiles: a padding tile,
+    scratch), written into rows `tiles` of planes (9 tensors (N*tiles+1, t*t), each its own buffer: the stores
+    then join the kernel's one loop): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the owners'
+    entries mean anything (compact picks them). The sums stay in registers: no accumulator is written and read
+    back. geo (N*tiles, 12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel column
+    and row, and the camera centre; luv (2, t*t) pixel offsets inside a tile."""
     TT = t * t
     src = tiles.clamp(max=tab.shape[1] // TT - 1)
     tv = [tab[k].view(-1, TT)[src] for k in range(4)]
-    a = partner_sums(tab, tiles, par, offset, luv, t, tiles_x) if par.shape[1] else [torch.zeros_like(tv[0])] * ACC
+    a = partner_sums(cin, rin, tab, tiles, par, offset, luv, t, tiles_x)
+    a = [torch.zeros_like(tv[0])] * ACC if a is None else a
     g = geo[src]
     own = owner(a[0], tv[0], drop_free)
     for p, v in zip(planes, attributes(a, tv, [g[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]):
