@@ -47,7 +47,7 @@ ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j
 # of its count; with more, kernels of PARTNERS partners carry its partial sums from one call to the next (in
 # partner order: the same floats), the last one computing owners and attributes. PARTNERS + 2 kernels in all,
 # whatever the number of cameras, all built at the first frame (none may stall a live run later).
-PARTNERS = 2
+PARTNERS = 1
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
 
@@ -271,7 +271,9 @@ class FuseFlow:
                     tc, rc, ic, oc = torch.cat([tc, tc.new_full((1,), N * tiles)]), torch.cat([rc, rc]), torch.cat([ic, ic.new_full((1,), m)]), torch.cat([oc, oc.new_full((1,), m + 1)])
                 calls.append((step, final, tc, par[rc], offset[rc], ic, oc))
 
-        direct = torch.where(count <= P, count, -1)
+        # Compiled, a tile with no partner takes the 1-partner kernel with the empty row (its own reading: one
+        # kernel fewer to compile, ~6 s, for a few ms of empty look-ups per frame).
+        direct = torch.where(count <= P, count.clamp(min=1 if self.compiled else 0), -1)
         for c in torch.unique(direct[direct >= 0]).tolist():
             add(0, True, (direct == c).nonzero().squeeze(1), c)
         step = 0
@@ -337,7 +339,7 @@ class FuseFlow:
                 self._variants_built = True  # it sees first are distinct (torch.compile would assume equal ones are)
                 two, rw = torch.full((2,), N * tiles, device=dev), torch.zeros(2, dtype=torch.int64, device=dev)
                 scratch = [tuple(torch.zeros((3, TT), device=dev) for _ in range(ACC)) for _ in range(2)]
-                for c, last in [(c, True) for c in range(PARTNERS + 1)] + [(PARTNERS, False)]:
+                for c, last in [(c, True) for c in range(1, PARTNERS + 1)] + [(PARTNERS, False)]:
                     par = torch.zeros((2, c, 29), device=dev)
                     par[..., 11] = 1.0  # the empty row (_groups)
                     self._fuse_calls([(0, last, two, par, torch.zeros((2, c), dtype=torch.int64, device=dev), rw, rw + 1)], scratch, tab, final)
