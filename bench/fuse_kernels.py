@@ -31,6 +31,8 @@ def worker(rig: str, frames: int, dump: str) -> None:
     import torch
 
     torch.set_num_threads(1)
+    if hasattr(os, "sched_setaffinity"):  # both workers on the same core: the other core's load hits them alike
+        os.sched_setaffinity(0, {0})
     from spark_cli.config import FuseConfig
     from spark_cli.fusion import fuseflow
     from spark_cli.rig.groundtruth import GroundTruth
