@@ -85,6 +85,7 @@ def voxel_mean(cloud: FusedCloud, voxel: float) -> FusedCloud:
 class FuseFlow:
     """Fuses the N depth maps of a frame into one point cloud; `fuse_frame` is the only verb."""
 
+    @torch.inference_mode()  # the tables are inference tensors like every frame's: torch.compile traces seen_by once
     def __init__(self, cfg: FuseConfig, cameras: list[CameraSpec], device: str = "auto"):
         self.cfg = cfg
         self.cameras = list(cameras)
