@@ -43,10 +43,11 @@ from spark_cli.rig.format import CameraSpec
 KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = ceil(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j r, C_j g, C_j b (associate)
-# Partner cameras one kernel call sums (unrolled: compile time grows with it). A tile with fewer takes the kernel
-# of its count; with more, kernels of PARTNERS partners carry its partial sums from one call to the next (in
-# partner order: the same floats), the last one computing owners and attributes. PARTNERS + 2 kernels in all,
-# whatever the number of cameras, all built at the first frame (none may stall a live run later).
+# Partner cameras one kernel call sums (unrolled: compile time grows with each, ~5 s a partner and kernel). A tile
+# with at most PARTNERS partners takes the kernel of its count (no partner: 1, the empty row); with more, a carry
+# kernel of PARTNERS partners writes its partial sums for the next call (in partner order: the same floats as one
+# sum), the last call adds the rest and computes owners and attributes. PARTNERS + 1 compiled kernels whatever the
+# number of cameras, all built at the first frame (none may stall a live run later); docs/performance.md, stop 21.
 PARTNERS = 1
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
@@ -85,7 +86,7 @@ def voxel_mean(cloud: FusedCloud, voxel: float) -> FusedCloud:
 class FuseFlow:
     """Fuses the N depth maps of a frame into one point cloud; `fuse_frame` is the only verb."""
 
-    @torch.inference_mode()  # the tables are inference tensors like every frame's: torch.compile traces seen_by once
+    @torch.inference_mode()  # tables made here are inference tensors like every frame's: no seen_by trace for the change
     def __init__(self, cfg: FuseConfig, cameras: list[CameraSpec], device: str = "auto"):
         self.cfg = cfg
         self.cameras = list(cameras)
@@ -157,9 +158,9 @@ class FuseFlow:
 
     def _kernels(self, compiled: bool) -> None:
         """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once per process)."""
-        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, fuse_tiles, compact)
+        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, fuse_tiles, carry_sums, compact)
         k = [compiled_kernel(k) for k in kernels] if compiled else kernels
-        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._fuse_tiles, self._compact = k
+        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._fuse_tiles, self._carry, self._compact = k
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N, Hp+2B, Wp+2B) float32 (pad_depth, B = margin(cfg)) and colour (N, Hp, Wp) int32 (r + 256 g + 65536 b) on the
@@ -223,16 +224,17 @@ class FuseFlow:
                 torch.set_num_threads(prev)
 
     def _groups(self, tab, pt, pairs, covis):
-        """The association work of a frame as kernel calls, in the order they must run: a list of (step, tiles (n,),
-        par (n, PARTNERS, 29), offset (n, PARTNERS), rin, rout, tout (n,)) (associate, fuse_tiles): per tile its
-        partner cameras step * PARTNERS on (its co-visible pairs, in pair order; unused slots are the empty row),
-        added to the sums carried in row rin; the new sums go to carry row rout, or, after a tile's last partners,
-        its owners and attributes to planes row tout (the other one of the two is a scratch row). Carry rows: the
-        tiles with more than PARTNERS partners, then a row of zeros (m: rin at step 0) and a scratch row (m + 1);
-        the scratch tile N*tiles of the planes. Every tile of every camera is final in exactly one call (compiled:
-        a tile with no partner too, with the empty row; eager: it has no call), calls of at most about chunk_tiles
-        partner rows and at least 2 tiles (the scratch tile pads: torch.compile specializes on sizes 0 and 1).
-        Also the number of associated (pair, tile) rows and of carry rows m."""
+        """The association work of a frame as kernel calls, in the order they must run: a list of (step, final,
+        tiles (n,), par (n, c, 29), offset (n, c), rin (n,), rout (n,)) (associate): c partner cameras per tile (its
+        co-visible pairs, in pair order, from partner step * PARTNERS on; unused slots are the empty row). final:
+        owners and attributes of the tiles after these partners (c < PARTNERS: no carried sums; c = PARTNERS: the
+        carried sums' row rin added first); else the partial sums go to carry row rout. Every tile of every camera
+        is final in exactly one call (a tile with no partner: c = 0 eager, c = 1 and the empty row compiled), rows
+        of the carry buffers: tiles with more than
+        PARTNERS partners, then a row of zeros (rin of a tile that carries nothing) and a scratch row (rout of
+        padding); calls of at most about chunk_tiles partner rows and at least 2 tiles (the scratch tile N*tiles
+        pads: torch.compile specializes on sizes 0 and 1). Also the number of associated (pair, tile) rows and of
+        carry rows m."""
         N, tiles, TT, dev, P = self.N, self.tiles, self.TT, self.device, PARTNERS
         tm = covis.clone()
         tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
@@ -254,38 +256,52 @@ class FuseFlow:
         start = torch.cumsum(count, 0) - count
         multi = (count > P).nonzero().squeeze(1)
         m = len(multi)
-        crow = torch.full((N * tiles,), m + 1, dtype=torch.int64, device=dev)  # m + 1: the scratch row
+        crow = torch.full((N * tiles,), m, dtype=torch.int64, device=dev)  # m: the zero row
         crow[multi] = torch.arange(m, device=dev)
-        n = max(2, self.cfg.chunk_tiles // P)
+        chunk = max(1, self.cfg.chunk_tiles)
         calls = []
-        # Compiled, a tile with no partner takes the kernel with only empty rows (its own reading).
-        tl = torch.arange(N * tiles, device=dev) if self.compiled else (count > 0).nonzero().squeeze(1)
-        slot = torch.arange(P, device=dev)
-        step = 0
-        while len(tl):
-            # (n, P) rows of each tile's partners, the empty row past its count
-            ri = torch.where(step * P + slot < count[tl, None], order[(start[tl, None] + step * P + slot).clamp(max=rows)], rows)
-            last = count[tl] <= (step + 1) * P
-            rin = crow[tl] if step else torch.full_like(tl, m)  # step 0: nothing carried yet, the zero row
-            rout = torch.where(last, m + 1, crow[tl])
-            tout = torch.where(last, tl, N * tiles)
+
+        def add(step: int, final: bool, tl: torch.Tensor, c: int) -> None:
+            slot = step * P + torch.arange(c, device=dev)
+            # (n, c) rows of each tile's partners, the empty row past its count
+            ri = torch.where(slot < count[tl, None], order[(start[tl, None] + slot).clamp(max=rows)], rows)
+            rout = crow[tl]
+            rin = rout if step else torch.full_like(rout, m)  # step 0: nothing carried yet, the zero row
+            n = max(2, chunk // max(c, 1))
             for s0 in range(0, len(tl), n):  # bounded memory; not a loop over points
-                c = [x[s0 : s0 + n] for x in (tl, ri, rin, rout, tout)]
-                if len(c[0]) == 1:  # padding: the scratch tile, reading the zero row, writing the scratch rows
-                    c = [torch.cat([x, x.new_full((1,), v)]) if k != 1 else torch.cat([x, x]) for k, (x, v) in enumerate(zip(c, (N * tiles, 0, m, m + 1, N * tiles)))]
-                calls.append((step, c[0], par[c[1]], offset[c[1]], c[2], c[3], c[4]))
-            tl = tl[~last]
+                tc, rc, ic, oc = tl[s0 : s0 + n], ri[s0 : s0 + n], rin[s0 : s0 + n], rout[s0 : s0 + n]
+                if len(tc) == 1:  # padding: the scratch tile, reading the zero row, writing the scratch row
+                    tc, rc, ic, oc = torch.cat([tc, tc.new_full((1,), N * tiles)]), torch.cat([rc, rc]), torch.cat([ic, ic.new_full((1,), m)]), torch.cat([oc, oc.new_full((1,), m + 1)])
+                calls.append((step, final, tc, par[rc], offset[rc], ic, oc))
+
+        # Compiled, a tile with no partner takes the 1-partner kernel with the empty row (its own reading: one
+        # kernel fewer to compile, ~6 s, for ~1.7 k empty look-ups per 8 x VGA frame).
+        direct = torch.where(count <= P, count.clamp(min=1 if self.compiled else 0), -1)
+        for c in torch.unique(direct[direct >= 0]).tolist():
+            add(0, True, (direct == c).nonzero().squeeze(1), c)
+        step = 0
+        while len(multi):
+            more = count[multi] > (step + 1) * P
+            if step and (~more).any():
+                add(step, True, multi[~more], P)
+            if more.any():
+                add(step, False, multi[more], P)
+            multi = multi[more]
             step += 1
         return calls, rows, m
 
-    def _fuse_calls(self, calls, carry, tab, run) -> None:
-        """Runs _groups' kernel calls in order, run(cout, cin, rin, rout, tout, tiles, par, offset) each: carry (2
-        sets of ACC buffers) the carried sums, read from one set and written to the other in turn."""
+    def _fuse_calls(self, calls, carry, tab, final) -> None:
+        """Runs _groups' kernel calls in order: carry (2 sets of ACC buffers) the carried sums, read from one set and
+        written to the other in turn; final(cin, rin, tiles, par, offset): a final call (fuse_tiles, compiled)."""
         dynamic = list(carry[0] + carry[1]) if self.compiled else []  # one kernel for every number of carried tiles
-        for step, tl, par, off, rin, rout, tout in calls:
-            for x in dynamic + ([tl, par, off, rin, rout, tout] if self.compiled else []):  # ... and of tiles
+        for step, last, tl, par, off, rin, rout in calls:
+            for x in dynamic + ([tl, par, off, rin, rout] if self.compiled else []):  # ... and of tiles
                 torch._dynamo.mark_dynamic(x, 0)
-            run(carry[1 - step % 2], carry[step % 2], rin, rout, tout, tl, par, off)
+            cin = carry[step % 2] if par.shape[1] == PARTNERS else None
+            if last:
+                final(cin, rin, tl, par, off)
+            else:
+                self._carry(carry[1 - step % 2], cin, rin, rout, tab, tl, par, off, self.luv, self.t, self.tx)
 
     def _fuse(self, Dp: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
         cfg, dev, N, t, TT, tiles = self.cfg, self.device, self.N, self.t, self.TT, self.tiles
@@ -319,17 +335,18 @@ class FuseFlow:
         if self.compiled:  # one kernel per call: partner sums, owners and attributes, into the dense planes
             planes = tuple(torch.empty((N * tiles + 1, TT), device=dev) for _ in range(9))  # the last tile: scratch
 
-            def run(cout, cin, rin, rout, tout, tl, par, off):
-                self._fuse_tiles(planes, cout, cin, rin, rout, tout, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
+            def final(cin, rin, tl, par, off):
+                self._fuse_tiles(planes, cin, rin, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
 
-            if not self._variants_built:  # the kernel, first, on 2 scratch tiles: the sizes it sees first are
-                self._variants_built = True  # distinct (torch.compile would assume that equal ones always are)
+            if not self._variants_built:  # every kernel, first, on 2 scratch tiles: no compile later, and the sizes
+                self._variants_built = True  # it sees first are distinct (it would assume that equal ones stay equal)
                 two, rw = torch.full((2,), N * tiles, device=dev), torch.zeros(2, dtype=torch.int64, device=dev)
                 scratch = [tuple(torch.zeros((3, TT), device=dev) for _ in range(ACC)) for _ in range(2)]
-                par = torch.zeros((2, PARTNERS, 29), device=dev)
-                par[..., 11] = 1.0  # the empty row (_groups)
-                self._fuse_calls([(0, two, par, torch.zeros((2, PARTNERS), dtype=torch.int64, device=dev), rw, rw + 1, two.clone())], scratch, tab, run)
-            self._fuse_calls(calls, carry, tab, run)
+                for c, last in [(c, True) for c in range(1, PARTNERS + 1)] + [(PARTNERS, False)]:
+                    par = torch.zeros((2, c, 29), device=dev)
+                    par[..., 11] = 1.0  # the empty row (_groups)
+                    self._fuse_calls([(0, last, two, par, torch.zeros((2, c), dtype=torch.int64, device=dev), rw, rw + 1)], scratch, tab, final)
+            self._fuse_calls(calls, carry, tab, final)
             sel = flat_nonzero(planes[8].view(-1)[: N * tiles * TT] > 0)
             comp = self._compact
             if len(sel) > 1:
@@ -341,14 +358,12 @@ class FuseFlow:
             acc = torch.empty((N * tiles + 1, ACC, TT), device=dev)  # the last tile: scratch
             touched = torch.zeros(N * tiles + 1, device=dev)
 
-            def run(cout, cin, rin, rout, tout, tl, par, off):
-                a = partner_sums(cin, rin, tab, tl, par, off, self.luv, t, self.tx)
-                acc[tout] = torch.stack(a, 1)
-                touched[tout] = 1.0
-                for o, v in zip(cout, a):
-                    o[rout] = v
+            def final(cin, rin, tl, par, off):
+                if par.shape[1]:
+                    acc[tl] = torch.stack(partner_sums(cin, rin, tab, tl, par, off, self.luv, t, self.tx), 1)
+                    touched[tl] = 1.0
 
-            self._fuse_calls(calls, carry, tab, run)
+            self._fuse_calls(calls, carry, tab, final)
             acc, touched = acc[: N * tiles], touched[: N * tiles]
             counts = torch.where(touched[:, None] > 0, acc[:, 0], 0.0)
             sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), drop).view(-1) > 0)
@@ -399,7 +414,7 @@ def compiled_kernel(fn):
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False
         # compact (point count) and seen_by (pairs and samples) take sizes that change every frame.
-        if fn is fuse_tiles:
+        if fn in (fuse_tiles, carry_sums):
             _COMPILED[key] = torch.compile(fn, dynamic=False, options={"max_fusion_size": 4096})
         else:
             _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is compact else torch.compile(fn, dynamic=False)
@@ -499,26 +514,30 @@ def partner_sums(cin, rin, tab, tiles, par, offset, luv, t: int, tiles_x: int):
     return out
 
 
-def fuse_tiles(planes, cout, cin, rin, rout, tout, tab, geo, tiles, par, offset, luv, t: int, tiles_x: int, drop_free: bool) -> None:
-    """Compiled, one kernel for every call of _groups: partner_sums of the source tiles `tiles` (n,) (N*tiles: a
-    padding tile) after the sums carried in rows rin of cin, written into rows rout of cout (ACC tensors), and the
-    owners and fused attributes of every pixel of these tiles after these sums, into rows tout of planes (9
-    tensors (N*tiles+1, t*t)): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the owners' entries
-    mean anything (compact picks them). A tile whose sums are not complete yet writes its attributes to the scratch
-    tile, a complete one its sums to the scratch row: both stay in cache. Every output is its own buffer: the
-    stores then join the kernel's one loop; the sums of a tile's last partners stay in registers. geo (N*tiles,
-    12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel column and row, and the
-    camera centre; luv (2, t*t) pixel offsets inside a tile."""
+def carry_sums(cout, cin, rin, rout, tab, tiles, par, offset, luv, t: int, tiles_x: int) -> None:
+    """Compiled: partner_sums of a tile with more partners than one call sums, written into rows rout of cout
+    (ACC tensors, each its own buffer) for the next call."""
+    for o, v in zip(cout, partner_sums(cin, rin, tab, tiles, par, offset, luv, t, tiles_x)):
+        o.index_copy_(0, rout, v)
+
+
+def fuse_tiles(planes, cin, rin, tab, geo, tiles, par, offset, luv, t: int, tiles_x: int, drop_free: bool) -> None:
+    """Compiled, one kernel per partner count: partner_sums (after the sums carried in rows rin of cin, if any),
+    owners and fused attributes of every pixel of the source tiles `tiles` (n,) (N*tiles: a padding tile,
+    scratch), written into rows `tiles` of planes (9 tensors (N*tiles+1, t*t), each its own buffer: the stores
+    then join the kernel's one loop): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the owners'
+    entries mean anything (compact picks them). The sums stay in registers: no accumulator is written and read
+    back. geo (N*tiles, 12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel column
+    and row, and the camera centre; luv (2, t*t) pixel offsets inside a tile."""
     TT = t * t
     src = tiles.clamp(max=tab.shape[1] // TT - 1)
     tv = [tab[k].view(-1, TT)[src] for k in range(4)]
     a = partner_sums(cin, rin, tab, tiles, par, offset, luv, t, tiles_x)
-    for o, v in zip(cout, a):
-        o.index_copy_(0, rout, v)
+    a = [torch.zeros_like(tv[0])] * ACC if a is None else a
     g = geo[src]
     own = owner(a[0], tv[0], drop_free)
     for p, v in zip(planes, attributes(a, tv, [g[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]):
-        p.index_copy_(0, tout, v)
+        p.index_copy_(0, tiles, v)
 
 
 def unpack_rgb(c: torch.Tensor) -> list[torch.Tensor]:
