@@ -48,10 +48,8 @@ OWNED = stream_names("summary.json", MANIFEST)
 # fuse.compile = auto (docs/performance.md "compile: auto", bench/compile_auto.py): compile when the seconds it
 # saves, (eager - compiled) per megapixel-frame x pixels x cameras x frames, exceed what compiling costs.
 COMPILE_SAVING_S_PER_MPX = 0.12  # seconds saved per (megapixel x camera x frame), one compute thread
-# The fused association kernels (one per partner-count bucket, partners unrolled: fuseflow.fuse_tiles) made both
-# ~3-4x what they were (measured 48 -> 185 s and 10 -> 29 s at load 3-5, docs/performance.md "stop 20").
-COMPILE_COST_S = 115.0  # first compile of the kernels on this kind of machine (inductor's disk cache empty)
-COMPILE_COST_CACHED_S = 18.0  # again in a new process with inductor's FX-graph cache warm (same torch, same shapes)
+COMPILE_COST_S = 30.0  # first compile of the kernels on this kind of machine (inductor's disk cache empty)
+COMPILE_COST_CACHED_S = 6.0  # again in a new process with inductor's FX-graph cache warm (same torch, same shapes)
 
 
 def rig_poses(reader: RigReader) -> np.ndarray:
