@@ -523,13 +523,13 @@ def carry_sums(cout, cin, rin, rout, tab, tiles, par, offset, luv, t: int, tiles
 
 def fuse_tiles(planes, cin, rin, tab, geo, tiles, par, offset, luv, t: int, tiles_x: int, drop_free: bool) -> None:
     """Compiled, one kernel per partner count 1..PARTNERS: partner_sums (after the sums carried in rows rin of cin,
-    if any: carry_sums),
-    owners and fused attributes of every pixel of the source tiles `tiles` (n,) (N*tiles: a padding tile,
-    scratch), written into rows `tiles` of planes (9 tensors (N*tiles+1, t*t), each its own buffer: the stores
-    then join the kernel's one loop): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the owners'
-    entries mean anything (compact picks them). The sums of these partners stay in registers: no whole-frame
-    accumulator is written and read back. geo (N*tiles, 12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel column
-    and row, and the camera centre; luv (2, t*t) pixel offsets inside a tile."""
+    if any: carry_sums), owners and fused attributes of every pixel of the source tiles `tiles` (n,) (N*tiles: a
+    padding tile, scratch), written into rows `tiles` of planes (9 tensors (N*tiles+1, t*t), each its own buffer:
+    the stores then join the kernel's one loop): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the
+    owners' entries mean anything (compact picks them). The sums of these partners stay in registers: no
+    whole-frame accumulator is written and read back. geo (N*tiles, 12): per tile the world ray of its first pixel
+    (z = 1), the ray's steps per pixel column and row, and the camera centre; luv (2, t*t) pixel offsets inside a
+    tile."""
     TT = t * t
     src = tiles.clamp(max=tab.shape[1] // TT - 1)
     tv = [tab[k].view(-1, TT)[src] for k in range(4)]
