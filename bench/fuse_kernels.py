@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 GRAPH = ("pair_covisibility", "pair_tiles", "pair_transforms", "neighbor_pairs", "overlap_matrix", "flat_nonzero", "voxel_mean")
 
 
-def worker(rig: str, frames: int, dump: str) -> None:
+def worker(rig: str, frames: int, dump: str, compile_: str = "on") -> None:
     import numpy as np
     import torch
 
@@ -46,7 +46,7 @@ def worker(rig: str, frames: int, dump: str) -> None:
     reader = RigReader(Path(rig))
     fr = [reader[i] for i in range(min(frames, len(reader)))]
     poses = GroundTruth(Path(rig)).poses(reader.rig.ids)
-    fu = fuseflow.FuseFlow(FuseConfig(compile="on", threads=1, device="cpu"), reader.cameras, "cpu")
+    fu = fuseflow.FuseFlow(FuseConfig(compile=compile_, threads=1, device="cpu"), reader.cameras, "cpu")
     for f in fr[:2] * 2:  # compile outside the timing
         fu.fuse_frame(f, poses[f.index])
     T: dict = {}
@@ -134,11 +134,12 @@ def main(argv=None) -> None:
     ap.add_argument("--passes", type=int, default=3)
     ap.add_argument("--out", type=Path, default=REPO / "out/bench/kernels")
     ap.add_argument("--compile-time", action="store_true", help="measure the compile cost instead (cold and warm)")
-    ap.add_argument("--worker", nargs=3, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--eager", action="store_true", help="time the eager kernels (fuse.compile: off)")
+    ap.add_argument("--worker", nargs=4, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--compile-worker", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.worker:
-        return worker(a.worker[0], int(a.worker[1]), a.worker[2])
+        return worker(a.worker[0], int(a.worker[1]), a.worker[2], a.worker[3])
     if a.compile_worker:
         return compile_worker(a.compile_worker)
     if a.base is None:
@@ -151,7 +152,7 @@ def main(argv=None) -> None:
     procs = {}
     for name, tree in trees.items():
         env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(a.rig.resolve()), str(a.frames), str(a.out.resolve() / name)]
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(a.rig.resolve()), str(a.frames), str(a.out.resolve() / name), "off" if a.eager else "on"]
         procs[name] = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=tree)
     for p in procs.values():
         json.loads(p.stdout.readline())

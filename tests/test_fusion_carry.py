@@ -31,12 +31,12 @@ def random_wall_rig(seed: int, n: int):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_carried_partner_sums_give_the_same_cloud_bit_for_bit(seed, monkeypatch):
+def test_carried_partner_sums_give_the_same_cloud_bit_for_bit(seed):
     cams, poses, frame = random_wall_rig(seed, 5 + seed % 2)
     clouds, steps = {}, {}
-    for partners in (1, 2, 3, 64):  # 64: every tile in one call, nothing carried
-        monkeypatch.setattr(fuseflow, "PARTNERS", partners)
+    for partners in (1, 2, 3, 0):  # 0: eager's default, every tile in one call, nothing carried
         fuser = fuseflow.FuseFlow(FuseConfig(compile="off", neighbors=5), cams, "cpu")
+        fuser.partners = partners  # the compiled kernels' bookkeeping (fuseflow.PARTNERS), run eager
         groups = fuser._groups
 
         def spy(*a, _groups=groups, _p=partners):
@@ -46,8 +46,8 @@ def test_carried_partner_sums_give_the_same_cloud_bit_for_bit(seed, monkeypatch)
 
         fuser._groups = spy
         clouds[partners] = fuser.fuse_frame(frame, poses)
-    assert steps[64] == 0 and steps[1] >= 3  # ... and with one partner per call, sums carried over 3 or more calls
-    ref = clouds[64]
+    assert steps[0] == 0 and steps[1] >= 3  # ... and with one partner per call, sums carried over 3 or more calls
+    ref = clouds[0]
     for partners, c in clouds.items():
         for k in ("points", "colors", "confidence", "views"):
             assert np.array_equal(getattr(c, k), getattr(ref, k)), (partners, k)

@@ -161,6 +161,8 @@ class FuseFlow:
         kernels = (box_sums, window_sums, prepare, tabulate, seen_by, fuse_tiles, carry_sums, compact)
         k = [compiled_kernel(k) for k in kernels] if compiled else kernels
         self._box, self._sums, self._prepare, self._tabulate, self._seen, self._fuse_tiles, self._carry, self._compact = k
+        # Partners per call: eager, all of a tile's in one call (no carried sums: ~13 % faster eager; 0 = all).
+        self.partners = PARTNERS if compiled else 0
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N, Hp+2B, Wp+2B) float32 (pad_depth, B = margin(cfg)) and colour (N, Hp, Wp) int32 (r + 256 g + 65536 b) on the
@@ -226,16 +228,15 @@ class FuseFlow:
     def _groups(self, tab, pt, pairs, covis):
         """The association work of a frame as kernel calls, in the order they must run: a list of (step, final,
         tiles (n,), par (n, c, 29), offset (n, c), rin (n,), rout (n,)) (associate): c partner cameras per tile (its
-        co-visible pairs, in pair order, from partner step * PARTNERS on; unused slots are the empty row). final:
-        owners and attributes of the tiles after these partners (c < PARTNERS: no carried sums; c = PARTNERS: the
-        carried sums' row rin added first); else the partial sums go to carry row rout. Every tile of every camera
-        is final in exactly one call (a tile with no partner: c = 0 eager, c = 1 and the empty row compiled), rows
-        of the carry buffers: tiles with more than
-        PARTNERS partners, then a row of zeros (rin of a tile that carries nothing) and a scratch row (rout of
-        padding); calls of at most about chunk_tiles partner rows and at least 2 tiles (the scratch tile N*tiles
-        pads: torch.compile specializes on sizes 0 and 1). Also the number of associated (pair, tile) rows and of
-        carry rows m."""
-        N, tiles, TT, dev, P = self.N, self.tiles, self.TT, self.device, PARTNERS
+        co-visible pairs, in pair order, from partner step * P on, P = self.partners; unused slots are the empty
+        row). final: owners and attributes of the tiles after these partners, else the partial sums go to carry row
+        rout; after the first step (and compiled, in the c = P calls of the first) the sums carried in row rin are
+        added first. Every tile of every camera is final in exactly one call (a tile with no partner: c = 0 eager,
+        c = 1 and the empty row compiled); rows of the carry buffers: tiles with more than P partners, then a row
+        of zeros (rin of a tile that carries nothing) and a scratch row (rout of padding); calls of at most about
+        chunk_tiles partner rows and at least 2 tiles (the scratch tile N*tiles pads: torch.compile specializes on
+        sizes 0 and 1). Also the number of associated (pair, tile) rows and of carry rows m."""
+        N, tiles, TT, dev = self.N, self.tiles, self.TT, self.device
         tm = covis.clone()
         tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
         pidx, tloc = tm.nonzero(as_tuple=True)
@@ -254,6 +255,7 @@ class FuseFlow:
         order = torch.cat([order, order.new_full((1,), rows)])  # position `rows`: the empty row
         count = torch.bincount(src_tile, minlength=N * tiles)
         start = torch.cumsum(count, 0) - count
+        P = self.partners or max(1, int(count.max()))
         multi = (count > P).nonzero().squeeze(1)
         m = len(multi)
         crow = torch.full((N * tiles,), m, dtype=torch.int64, device=dev)  # m: the zero row
@@ -297,7 +299,7 @@ class FuseFlow:
         for step, last, tl, par, off, rin, rout in calls:
             for x in dynamic + ([tl, par, off, rin, rout] if self.compiled else []):  # ... and of tiles
                 torch._dynamo.mark_dynamic(x, 0)
-            cin = carry[step % 2] if par.shape[1] == PARTNERS else None
+            cin = carry[step % 2] if step or (self.compiled and par.shape[1] == self.partners) else None
             if last:
                 final(cin, rin, tl, par, off)
             else:
