@@ -4,12 +4,14 @@ both alike; also whether the two trees' fused clouds are the same bit for bit.
 
     git archive <commit> | tar -x -C /tmp/base
     PYTHONPATH=. .venv/bin/python bench/fuse_kernels.py --base /tmp/base [--rig out/bench/dynamic8-vga] [--frames 4] [--passes 3]
+    PYTHONPATH=. .venv/bin/python bench/fuse_kernels.py --base /tmp/base --eager [--frames 2] [--passes 2]
     PYTHONPATH=. .venv/bin/python bench/fuse_kernels.py --base /tmp/base --compile-time [--passes 1]
 
-Each worker: its own spark_cli on sys.path, compiled kernels, torch on 1 thread, CPU, GT poses of the rig (8 cameras
-VGA dynamic Kinect noise by default, bench/fuse.py's rig). Every FuseFlow kernel (the `_`-prefixed callables: the
-compiled kernels and `_stack`, `_groups` / `_associate_pairs`) and the overlap-graph functions are wrapped with a
-thread-CPU timer (time.thread_time); printed: median ms per frame of each and of the whole `fuse_frame`.
+Each worker: its own spark_cli on sys.path, compiled kernels (--eager: eager), torch on 1 thread, CPU, pinned to
+core 0, GT poses of the rig (8 cameras VGA dynamic Kinect noise by default, bench/fuse.py's rig). Every FuseFlow
+kernel (the `_`-prefixed callables: the compiled kernels and `_stack`, `_groups` / `_associate_pairs`) and the
+overlap-graph functions are wrapped with a thread-CPU timer (time.thread_time); printed: median ms per frame of
+each and of the whole `fuse_frame`.
 
 --compile-time: instead, the compile cost of each tree, as bench/compile_auto.py measures it (the first compiled
 frame's time minus a later frame's), cold (a new process with an empty inductor cache) and warm (a second new
