@@ -127,7 +127,7 @@ calib:
   sigma_px: 3.0
   sparse_weight: 1.0
   dense_samples: 1500
-  dense_frames: 2
+  dense_frames: 4
   dense_dist_start: 0.15
   dense_dist_end: 0.02
   outer_iters: 5

@@ -178,7 +178,7 @@ class CalibConfig:
     sigma_px: float = 3.0  # keypoint reprojection noise, pixels (wide-baseline SIFT localizes to a few px)
     sparse_weight: float = 1.0  # extra factor on the keypoint part of L_geo (0 = dense only)
     dense_samples: int = 1500  # source pixels per camera and frame for the dense term
-    dense_frames: int = 2  # frames whose depth enters the offline dense term
+    dense_frames: int = 4  # frames whose depth enters the offline dense term (the colour frames, then depth-only people frames)
     dense_dist_start: float = 0.15  # metres, association gate of the first outer round (coarse priors)
     dense_dist_end: float = 0.02  # metres, gate of the last rounds (geometric schedule; 1 cm stopped start-dependent on real Kinect data)
     outer_iters: int = 5  # re-association rounds offline

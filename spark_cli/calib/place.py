@@ -48,8 +48,10 @@ def static_depth(D: np.ndarray, near: float = 0.05) -> np.ndarray:
     D = np.where(D > 0, D, np.nan).astype(np.float64)
     far = np.nanmax(np.where(np.isnan(D), -np.inf, D), axis=0)
     D[D < (1.0 - near) * far] = np.nan  # nearer than the farthest reading: something passed in front
-    D[:, np.sum(~np.isnan(D), axis=0) * 3 < len(D)] = 0.0  # that far in under a third of the frames: not the room
-    return np.nanmedian(D, axis=0)
+    n = np.sum(~np.isnan(D), axis=0)
+    S = np.sort(D, axis=0)  # NaN last: the median of the n kept readings by index (np.nanmedian: 4x slower)
+    med = 0.5 * (np.take_along_axis(S, ((n - 1) // 2).clip(0)[None], 0)[0] + np.take_along_axis(S, (n // 2)[None], 0)[0])
+    return np.where(n * 3 >= len(D), med, 0.0)  # that far in under a third of the frames: not the room
 
 
 class Placer:

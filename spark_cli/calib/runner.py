@@ -69,7 +69,7 @@ def start(frames, ref: int, cams: list[int], cfg: CalibConfig, registered: bool,
         if k != ref and src_poses[k] is not None:
             fixed[k] = [verify.Candidate(src_poses[k], fixed_src)]
     depth = {"features": "never", "geometric": "always"}.get(kind, "fallback")
-    placer = Placer([f.depth for f in frames] + list(motion or []), frames[0].K, cfg)  # motion: depth of more frames (people)
+    placer = Placer([f.depth for f in frames + list(motion or [])], frames[0].K, cfg)  # motion: depth-only frames (people)
     pl = place(placer, ref, cams, cfg, fixed, edges, depth)
     ids = [c.id for c in frames[0].cameras]
     src = [None] * n
@@ -175,7 +175,16 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
     prior_poses = T.copy()
 
     t0 = time.perf_counter()
-    dense_frames = frames[: max(1, cfg.dense_frames)] if online else [frames[i] for i in _spread(len(frames), cfg.dense_frames)]
+    if online:
+        dense_frames = frames[: max(1, cfg.dense_frames)]
+    else:  # the colour frames, then depth-only ones: more positions of the people, which pin what plain walls leave
+        dense_frames = [frames[i] for i in _spread(len(frames), cfg.dense_frames)]
+        more = cfg.dense_frames - len(dense_frames)
+        # Only where the placement needed the people or the planes: where keypoints and depth placed every camera
+        # they changed nothing measurable (textured sweep: same successes, 0.69 vs 0.70 mm median) for +6 s CPU.
+        slides = any(s and ("people" in s or "planes" in s) for s in (prior.source[k] for k in active))
+        if more > 0 and motion and slides:
+            dense_frames += [motion[i] for i in _spread(len(motion), more)]
     if start_poses is not None:  # a calibrated start: only the last gate
         rcfg = dataclasses.replace(cfg, outer_iters=1)
     elif any(prior.source[k] in ("rig", "file") for k in active):
@@ -354,10 +363,10 @@ def _calibrate(reader: RigReader, cfg: CalibConfig, online: bool, variant: str, 
         frames.append(reader[p])
         bar.update(1)
     bar.close()
-    # Depth of more frames for the people tracks (calib/people.py): depth only, not used by the refinement.
+    # Depth of more frames for the people tracks (calib/people.py) and the dense term: depth only.
     depth_reader = copy.copy(reader)
     depth_reader.load_color = False
-    motion = [] if online or not cfg.people_frames else [depth_reader[p].depth for p in _spread(len(reader), cfg.people_frames) if p not in pos]
+    motion = [] if online or not cfg.people_frames else [depth_reader[p] for p in _spread(len(reader), cfg.people_frames) if p not in pos]
     timing["read_s"] = time.perf_counter() - t_start
     st = initial(frames, ref, cfg, rig.color_registered, prior_file, variant, online, root=reader.root, motion=motion)
     T, active, failed, prior, prior_poses, assoc, notes = st.T, st.active, st.failed, st.prior, st.prior_poses, st.assoc, st.notes
