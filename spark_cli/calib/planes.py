@@ -20,17 +20,16 @@ turn): all distinct hypotheses go to the verification (calib/verify.py), which d
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import itertools
+from dataclasses import dataclass
 
 import numpy as np
 
 from spark_cli.calib.priors import Cloud
 from spark_cli.config import CalibConfig
 
-
 _PAIRINGS = 8  # plane pairings tried per rotation (parallel planes matched to each other)
+
 
 @dataclass
 class Plane:
