@@ -223,7 +223,11 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
                 guess[k] = T[k].copy()
         active = [k for k in active if k not in failed]
     timing["verify_s"] = time.perf_counter() - t0
-    uncertain = {k: why for k in active if k != ref and k in stats and (why := uncertainty(stats[k], cfg))} if variant != "prior" else {}
+    # The depth-only people frames see the same static scene again: they sharpen the solver's sigma by sqrt(frames)
+    # but not the error, which is systematic there (a slide the people pin to millimetres-to-centimetres): the flag
+    # counts the colour frames' information only (4 dense frames unscaled flagged 5 cameras of the plain sweep, 2: 23).
+    rep = np.sqrt(len(dense_frames) / min(len(frames), len(dense_frames)))
+    uncertain = {k: why for k in active if k != ref and k in stats and (why := uncertainty(stats[k], cfg, rep))} if variant != "prior" else {}
     return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks, uncertain)
 
 
@@ -301,7 +305,7 @@ def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dic
     return out
 
 
-def uncertainty(s, cfg: CalibConfig) -> str:
+def uncertainty(s, cfg: CalibConfig, rep: float = 1.0) -> str:
     """Why a placed camera's refined pose is not supported to the claimed accuracy ('' when it is): the solver's
     1-sigma (largest axis, joint or geometric-only, whichever is larger) times accuracy_sigmas above
     accuracy_rot_deg / accuracy_t (degenerate geometry, little overlap: the verification still passes it), or its
@@ -309,9 +313,9 @@ def uncertainty(s, cfg: CalibConfig) -> str:
     the solve did not settle, or a depth the model does not describe). Measured on right poses: 8 x VGA textured
     rooms 0.4-1.0 mm / 0.01-0.02 deg 1-sigma, 6 x 320x240 on one frame 1.3-1.6 mm / 0.02-0.04 deg; median 0.18-0.25
     sigma. The errors were 1-4 sigma, so sigma is a scale, not a bound: the flag is for geometry that leaves a camera
-    several mm loose, not a guarantee for the others."""
+    several mm loose, not a guarantee for the others. rep: the sigmas' factor for dense frames that repeat the scene."""
     why = []
-    sr, st = max(s.sigma_rot_deg, s.geo_sigma_rot_deg), max(s.sigma_t_mm, s.geo_sigma_t_mm) / 1000
+    sr, st = rep * max(s.sigma_rot_deg, s.geo_sigma_rot_deg), rep * max(s.sigma_t_mm, s.geo_sigma_t_mm) / 1000
     k = cfg.accuracy_sigmas
     if k * sr > cfg.accuracy_rot_deg or k * st > cfg.accuracy_t:
         ax = ", ".join(f"{a:+.2f}" for a in s.weak_axis)
