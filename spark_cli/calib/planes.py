@@ -130,7 +130,7 @@ def _translate(R: np.ndarray, Pi: list[Plane], Pj: list[Plane], tol: float) -> l
     matched normals span only two dimensions. Where several of i's planes are parallel to one of j's (a wall
     and a cabinet front 30 cm before it, the two walls of an L), each pairing is a hypothesis of its own (taking
     the best-aligned one put seed 23's camera 33 cm off): at most _PAIRINGS, the consistent ones (rms of the
-    over-determined rows <= 5 cm) first."""
+    over-determined rows <= 5 cm) first here; `hypotheses` then orders all rotations' by support alone."""
     opts = []
     for pj in Pj:
         n = R @ pj.n
