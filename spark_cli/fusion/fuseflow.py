@@ -43,12 +43,6 @@ from spark_cli.rig.format import CameraSpec
 KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = ceil(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
 ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j r, C_j g, C_j b (associate)
-# Partner cameras one kernel call sums (unrolled: compile time grows with each, ~5 s a partner and kernel). A tile
-# with at most PARTNERS partners takes the kernel of its count (no partner: 1, the empty row); with more, a carry
-# kernel of PARTNERS partners writes its partial sums for the next call (in partner order: the same floats as one
-# sum), the last call adds the rest and computes owners and attributes. PARTNERS + 1 compiled kernels whatever the
-# number of cameras, all built at the first frame (none may stall a live run later); docs/performance.md, stop 21.
-PARTNERS = 1
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
 
@@ -86,7 +80,6 @@ def voxel_mean(cloud: FusedCloud, voxel: float) -> FusedCloud:
 class FuseFlow:
     """Fuses the N depth maps of a frame into one point cloud; `fuse_frame` is the only verb."""
 
-    @torch.inference_mode()  # tables made here are inference tensors like every frame's: no seen_by trace for the change
     def __init__(self, cfg: FuseConfig, cameras: list[CameraSpec], device: str = "auto"):
         self.cfg = cfg
         self.cameras = list(cameras)
@@ -153,16 +146,13 @@ class FuseFlow:
         self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
         self.compiled = cfg.compile == "on"  # 'auto' is decided by FusePipeline (it knows the run length)
         self._compile_checked = False
-        self._variants_built = False
         self._kernels(self.compiled)
 
     def _kernels(self, compiled: bool) -> None:
         """Eager functions, or each compiled into fused loops (CPU: C++ codegen, 15-35 s once per process)."""
-        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, fuse_tiles, carry_sums, compact)
+        kernels = (box_sums, window_sums, prepare, tabulate, seen_by, accumulate, finish, compact)
         k = [compiled_kernel(k) for k in kernels] if compiled else kernels
-        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._fuse_tiles, self._carry, self._compact = k
-        # Partners per call: eager, all of a tile's in one call (no carried sums: ~13 % faster eager; 0 = all).
-        self.partners = PARTNERS if compiled else 0
+        self._box, self._sums, self._prepare, self._tabulate, self._seen, self._accumulate, self._finish, self._compact = k
 
     def _stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
         """Depth (N, Hp+2B, Wp+2B) float32 (pad_depth, B = margin(cfg)) and colour (N, Hp, Wp) int32 (r + 256 g + 65536 b) on the
@@ -225,18 +215,16 @@ class FuseFlow:
             if torch.get_num_threads() != prev:
                 torch.set_num_threads(prev)
 
-    def _groups(self, tab, pt, pairs, covis):
-        """The association work of a frame as kernel calls, in the order they must run: a list of (step, final,
-        tiles (n,), par (n, c, 29), offset (n, c), rin (n,), rout (n,)) (associate): c partner cameras per tile (its
-        co-visible pairs, in pair order, from partner step * P on, P = self.partners; unused slots are the empty
-        row). final: owners and attributes of the tiles after these partners, else the partial sums go to carry row
-        rout; after the first step (and compiled, in the c = P calls of the first) the sums carried in row rin are
-        added first. Every tile of every camera is final in exactly one call (a tile with no partner: c = 0 eager,
-        c = 1 and the empty row compiled); rows of the carry buffers: tiles with more than P partners, then a row
-        of zeros (rin of a tile that carries nothing) and a scratch row (rout of padding); calls of at most about
-        chunk_tiles partner rows and at least 2 tiles (the scratch tile N*tiles pads: torch.compile specializes on
-        sizes 0 and 1). Also the number of associated (pair, tile) rows and of carry rows m."""
-        N, tiles, TT, dev = self.N, self.tiles, self.TT, self.device
+    def _associate_pairs(self, tab, pt, pairs, covis) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """pt: the pairs' pair_transforms. acc (N*tiles + 1, ACC, TT): the association sums of every source pixel (the last row is scratch),
+        touched (N*tiles,) 1.0 where a tile was associated (acc of the others is left uninitialized), and the
+        number of associated (pair, tile) rows. A tile's first row is copied into acc, later ones are added: no
+        memset of the whole buffer, no read of zeros."""
+        N, tiles, TT, t, dev = self.N, self.tiles, self.TT, self.t, self.device
+        acc = torch.empty((N * tiles + 1, ACC, TT), device=dev)
+        touched = torch.zeros(N * tiles, device=dev)
+        if not len(pairs):
+            return acc, touched, 0
         tm = covis.clone()
         tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
         pidx, tloc = tm.nonzero(as_tuple=True)
@@ -246,64 +234,25 @@ class FuseFlow:
         par = torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx]
         par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
         offset = (pairs[:, 1] * (tiles * TT))[pidx]
-        # ... and the empty row that fills a tile's unused partner slots (b_z = 1: every pixel lands on (0, 0) at
-        # z = 1, finite, with no source depth: column 28 = 0).
-        empty = par.new_zeros((1, par.shape[1]))
-        empty[0, 11] = 1.0
-        par, offset = torch.cat([par, empty]), torch.cat([offset, offset.new_zeros(1)])
-        order = torch.argsort(src_tile, stable=True)  # by source tile, each tile's partners in pair order
-        order = torch.cat([order, order.new_full((1,), rows)])  # position `rows`: the empty row
-        count = torch.bincount(src_tile, minlength=N * tiles)
-        start = torch.cumsum(count, 0) - count
-        P = self.partners or max(1, int(count.max()))
-        multi = (count > P).nonzero().squeeze(1)
-        m = len(multi)
-        crow = torch.full((N * tiles,), m, dtype=torch.int64, device=dev)  # m: the zero row
-        crow[multi] = torch.arange(m, device=dev)
+        touched[src_tile] = 1.0
+        order = torch.argsort(src_tile, stable=True)
+        first = torch.ones(rows, dtype=torch.bool, device=dev)
+        first[1:] = src_tile[order[1:]] != src_tile[order[:-1]]
         chunk = max(1, self.cfg.chunk_tiles)
-        calls = []
-
-        def add(step: int, final: bool, tl: torch.Tensor, c: int) -> None:
-            slot = step * P + torch.arange(c, device=dev)
-            # (n, c) rows of each tile's partners, the empty row past its count
-            ri = torch.where(slot < count[tl, None], order[(start[tl, None] + slot).clamp(max=rows)], rows)
-            rout = crow[tl]
-            rin = rout if step else torch.full_like(rout, m)  # step 0: nothing carried yet, the zero row
-            n = max(2, chunk // max(c, 1))
-            for s0 in range(0, len(tl), n):  # bounded memory; not a loop over points
-                tc, rc, ic, oc = tl[s0 : s0 + n], ri[s0 : s0 + n], rin[s0 : s0 + n], rout[s0 : s0 + n]
-                if len(tc) == 1:  # padding: the scratch tile, reading the zero row, writing the scratch row
-                    tc, rc, ic, oc = torch.cat([tc, tc.new_full((1,), N * tiles)]), torch.cat([rc, rc]), torch.cat([ic, ic.new_full((1,), m)]), torch.cat([oc, oc.new_full((1,), m + 1)])
-                calls.append((step, final, tc, par[rc], offset[rc], ic, oc))
-
-        # Compiled, a tile with no partner takes the 1-partner kernel with the empty row (its own reading: one
-        # kernel fewer to compile, ~6 s, for ~1.7 k empty look-ups per 8 x VGA frame).
-        direct = torch.where(count <= P, count.clamp(min=1 if self.compiled else 0), -1)
-        for c in torch.unique(direct[direct >= 0]).tolist():
-            add(0, True, (direct == c).nonzero().squeeze(1), c)
-        step = 0
-        while len(multi):
-            more = count[multi] > (step + 1) * P
-            if step and (~more).any():
-                add(step, True, multi[~more], P)
-            if more.any():
-                add(step, False, multi[more], P)
-            multi = multi[more]
-            step += 1
-        return calls, rows, m
-
-    def _fuse_calls(self, calls, carry, tab, final) -> None:
-        """Runs _groups' kernel calls in order: carry (2 sets of ACC buffers) the carried sums, read from one set and
-        written to the other in turn; final(cin, rin, tiles, par, offset): a final call (fuse_tiles, compiled)."""
-        dynamic = list(carry[0] + carry[1]) if self.compiled else []  # one kernel for every number of carried tiles
-        for step, last, tl, par, off, rin, rout in calls:
-            for x in dynamic + ([tl, par, off, rin, rout] if self.compiled else []):  # ... and of tiles
-                torch._dynamo.mark_dynamic(x, 0)
-            cin = carry[step % 2] if step or (self.compiled and par.shape[1] == self.partners) else None
-            if last:
-                final(cin, rin, tl, par, off)
-            else:
-                self._carry(carry[1 - step % 2], cin, rin, rout, tab, tl, par, off, self.luv, self.t, self.tx)
+        tail = max(1, chunk // 8)  # the rest after full chunks goes in chunks of this size: less padding
+        for part, add in ((order[first], False), (order[~first], True)):
+            st, pr, off = src_tile[part], par[part], offset[part]
+            full = len(part) - len(part) % chunk
+            if self.compiled and len(part) % tail:  # two static shapes for the compiled kernel: empty padding rows
+                pad = tail - len(part) % tail  # ... that write into the scratch row
+                st = torch.cat([st, st.new_full((pad,), N * tiles)])
+                pr, off = (torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) for x in (pr, off))
+            starts = [(s0, chunk) for s0 in range(0, full if self.compiled else len(st), chunk)]
+            starts += [(s0, tail) for s0 in range(full, len(st), tail)] if self.compiled else []
+            for s0, n in starts:  # bounded memory; not a loop over points
+                c = slice(s0, s0 + n)
+                self._accumulate(acc, add, tab, st[c], pr[c], off[c], self.luv, t, self.tx)
+        return acc, touched, rows
 
     def _fuse(self, Dp: torch.Tensor, rgb: torch.Tensor, Tw: torch.Tensor) -> FusedCloud:
         cfg, dev, N, t, TT, tiles = self.cfg, self.device, self.N, self.t, self.TT, self.tiles
@@ -320,57 +269,30 @@ class FuseFlow:
         pt = pair_transforms(Tw, self.K, self.Kinv, pairs)
         a, f = pair_covisibility(depth_s, self.uv_s, pt, *graph, pairs, self._seen)
         covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, pt, tab[0].view(N, tiles, TT)[:, :, self.quarter_loc], self.quarter_uv, *graph, self._seen)
-        calls, rows, m = self._groups(tab, pt, pairs, covis)
         clock("tiles+graph")
-        # 4-5. Association of the co-visible tiles of every pair (Eq. 11-12, 15), summed per source pixel over its
-        # partners, then owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
+        # 4. Association of the co-visible tiles of every pair (Eq. 11-12, 15), accumulated per source pixel.
+        acc, touched, rows = self._associate_pairs(tab, pt, pairs, covis)
+        clock("association")
+        # 5. Owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
+        acc = acc[: N * tiles]  # without the scratch row
         # Every tile's first pixel ray o = R [x0 y0 1], the steps a = R e_x / fx, b = R e_y / fy and t in the world.
         R = Tw[:, :3, :3]
         steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
         geo = torch.cat([self.tile_ray @ R.transpose(1, 2), steps.expand(N, tiles, 6), Tw[:, None, :3, 3].expand(N, tiles, 3)], 2).view(N * tiles, 12)
-        drop = cfg.free_space == "drop"
-        # The carried partial sums (_groups), two buffers used in turn (a call reads one, writes the other); row m
-        # of the first: zeros.
-        carry = [tuple(torch.empty((m + 2, TT), device=dev) for _ in range(ACC)) for _ in range(2)]
-        for x in carry[0]:
-            x[m] = 0.0
-        if self.compiled:  # one kernel per call: partner sums, owners and attributes, into the dense planes
-            planes = tuple(torch.empty((N * tiles + 1, TT), device=dev) for _ in range(9))  # the last tile: scratch
-
-            def final(cin, rin, tl, par, off):
-                self._fuse_tiles(planes, cin, rin, tab, geo, tl, par, off, self.luv, t, self.tx, drop)
-
-            if not self._variants_built:  # every kernel, first, on 2 scratch tiles: no compile later, and the sizes
-                self._variants_built = True  # it sees first are distinct (it would assume that equal ones stay equal)
-                two, rw = torch.full((2,), N * tiles, device=dev), torch.zeros(2, dtype=torch.int64, device=dev)
-                scratch = [tuple(torch.zeros((3, TT), device=dev) for _ in range(ACC)) for _ in range(2)]
-                for c, last in [(c, True) for c in range(1, PARTNERS + 1)] + [(PARTNERS, False)]:
-                    par = torch.zeros((2, c, 29), device=dev)
-                    par[..., 11] = 1.0  # the empty row (_groups)
-                    self._fuse_calls([(0, last, two, par, torch.zeros((2, c), dtype=torch.int64, device=dev), rw, rw + 1)], scratch, tab, final)
-            self._fuse_calls(calls, carry, tab, final)
-            sel = flat_nonzero(planes[8].view(-1)[: N * tiles * TT] > 0)
+        if self.compiled:  # one dense kernel, then the owners' rows
+            dense = self._finish(tab, acc, touched, geo, self.luv, cfg.free_space == "drop")
+            sel = flat_nonzero(dense[8] > 0)
             comp = self._compact
             if len(sel) > 1:
                 torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
             else:
                 comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
-            p, col, conf, views = comp(sel, [x.view(-1) for x in planes[:8]])
-        else:  # eager: the sums, owners from the counts, attributes at the owners only
-            acc = torch.empty((N * tiles + 1, ACC, TT), device=dev)  # the last tile: scratch
-            touched = torch.zeros(N * tiles + 1, device=dev)
-
-            def final(cin, rin, tl, par, off):
-                if par.shape[1]:
-                    acc[tl] = torch.stack(partner_sums(cin, rin, tab, tl, par, off, self.luv, t, self.tx), 1)
-                    touched[tl] = 1.0
-
-            self._fuse_calls(calls, carry, tab, final)
-            acc, touched = acc[: N * tiles], touched[: N * tiles]
+            p, col, conf, views = comp(sel, dense)
+        else:  # eager: owners from the counts, attributes at the owners only
             counts = torch.where(touched[:, None] > 0, acc[:, 0], 0.0)
-            sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), drop).view(-1) > 0)
+            sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
             p, col, conf, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
-        clock("association+fusion+output")
+        clock("fusion+output")
         views_np = views.cpu().numpy()
         self.last_stats = {
             "pairs": int(len(pairs)) // 2,
@@ -416,10 +338,7 @@ def compiled_kernel(fn):
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False
         # compact (point count) and seen_by (pairs and samples) take sizes that change every frame.
-        if fn in (fuse_tiles, carry_sums):
-            _COMPILED[key] = torch.compile(fn, dynamic=False, options={"max_fusion_size": 4096})
-        else:
-            _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is compact else torch.compile(fn, dynamic=False)
+        _COMPILED[key] = torch.compile(fn, dynamic=True) if fn is seen_by else torch.compile(fn) if fn is compact else torch.compile(fn, dynamic=False)
     return _COMPILED[key]
 
 
@@ -468,28 +387,28 @@ def tabulate(img, rgb, t: int):
 
 
 def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
-    """Association of n source tiles with their c partner cameras each, Eq. 11-12 and 15.
+    """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
 
-    tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (n,) source tiles (N*tiles = padding: a real tile is
-    read); par (n, c, 29) per tile and partner: A (9) and b (3) source pixel -> target, c (3) the target's centre
-    and B (9) target pixel -> world frame (pair_transforms), target width and height, the tile's first pixel
-    (u, v), 1 (0 = an empty slot: no source depth); offset (n, c) the target camera's first pixel in the tables;
-    luv (2, t*t) pixel offsets inside a tile.
-    Returns ACC (n, c, t*t) per source pixel and partner: counts = agree + FREE * free + HIGHER * (agreeing and
-    owning: key higher than the source's), w = C_j V_j (Eq. 15), w P_j (3), w * (r, g, b): j's observation P_j is
-    the pixel of j that p projects to, back-projected with the depth j measured there (Eq. 13), in the world frame.
+    tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (r,) source tile per row (N*tiles = padding row);
+    par (r, 29) per row:
+    A (9) and b (3) source pixel -> target, c (3) the target's centre and B (9) target pixel -> world frame
+    (pair_transforms), target width and height, the tile's first pixel (u, v), 1 (0 = padding
+    row); offset (r,) the target camera's first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
+    Returns (r, ACC, t*t) per source pixel: counts = agree + FREE * free + HIGHER * (agreeing and owning: key
+    higher than the source's), w = C_j V_j (Eq. 15), w P_j (3), w * (r, g, b): j's observation P_j is the pixel
+    of j that p projects to, back-projected with the depth j measured there (Eq. 13), in the world frame.
     (Keeping p's ray and only j's depth would add the depth change across the sub-pixel rounding of the look-up,
     up to half a pixel of slope: on D^r, whose noise is sigma_z / 7, that was the largest error of multi-view
     points; docs/fusion.md.)
     """
     TT = t * t
-    tiles = tiles.clamp(max=tab.shape[1] // TT - 1)
-    d = tab[0].view(-1, TT)[tiles][:, None] * par[..., 28:29]  # (n, c, TT): contiguous rows
-    u = par[..., 26:27] + luv[0]
-    v = par[..., 27:28] + luv[1]
+    tiles = tiles.clamp(max=tab.shape[1] // TT - 1)  # padding rows name the scratch row of acc: read a real tile
+    d = tab[0].view(-1, TT)[tiles] * par[:, 28:29]  # (r, TT): contiguous rows
+    u = par[:, 26:27] + luv[0]
+    v = par[:, 27:28] + luv[1]
     x, y, z = pair_project(d, u, v, par)
-    uj, vj, ok = project_pixels(x, y, z, par[..., 24:25], par[..., 25:26], d > 0)
-    idx = tile_index(uj, vj, ok, t, tiles_x) + offset[..., None]  # target pixels
+    uj, vj, ok = project_pixels(x, y, z, par[:, 24:25], par[:, 25:26], d > 0)
+    idx = tile_index(uj, vj, ok, t, tiles_x) + offset[:, None]  # target pixels
     dj = tab[0][idx]
     tol, iv = unpack_tolerance(tab[1][idx])
     _, agree, free = classify(z, dj, tol, ok)
@@ -497,58 +416,28 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     cj = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j
     w = cj * iv  # Eq. 15 weight times the inverse variance of j's depth (docs/fusion.md)
     wd = w * dj
-    Pj = [wd * (par[..., 15 + 3 * c : 16 + 3 * c] * uj + par[..., 16 + 3 * c : 17 + 3 * c] * vj + par[..., 17 + 3 * c : 18 + 3 * c]) + w * par[..., 12 + c : 13 + c] for c in range(3)]
-    higher = kj > tab[2].view(-1, TT)[tiles][:, None]
+    Pj = [wd * (par[:, 15 + 3 * c : 16 + 3 * c] * uj + par[:, 16 + 3 * c : 17 + 3 * c] * vj + par[:, 17 + 3 * c : 18 + 3 * c]) + w * par[:, 12 + c : 13 + c] for c in range(3)]
+    higher = kj > tab[2].view(-1, TT)[tiles]
     counts = agree.to(torch.float32) + FREE * free.to(torch.float32) + HIGHER * higher.to(torch.float32)
-    rgb = [x * cj for x in unpack_rgb(tab[3][idx])]  # colours: the paper's weights C_j V_j
-    return [counts, cj, w, Pj[0], Pj[1], Pj[2], rgb[0], rgb[1], rgb[2]]
+    rgb = unpack_rgb(tab[3][idx]) * cj  # colours: the paper's weights C_j V_j
+    return torch.stack([counts, cj, w, Pj[0], Pj[1], Pj[2], rgb[0], rgb[1], rgb[2]], 1)
 
 
-def partner_sums(cin, rin, tab, tiles, par, offset, luv, t: int, tiles_x: int):
-    """The ACC association channels (n, t*t) of source tiles `tiles` (n,), summed over their partners par (n, c,
-    29), offset (n, c) (associate), after the carried sums of rows rin (n,) of cin (ACC tensors (rows, t*t); None:
-    nothing carried), in partner order (((a_1 + a_2) + a_3) ...: the floats of the accumulator this replaced).
-    None when there is nothing to sum."""
-    out = None if cin is None else [x[rin] for x in cin]
-    for k in range(par.shape[1]):  # unrolled: a reduction kernel over the partners ran 1.6x slower (intermediates)
-        a = associate(tab, tiles, par[:, k : k + 1], offset[:, k : k + 1], luv, t, tiles_x)
-        out = [x[:, 0] for x in a] if out is None else [x + y[:, 0] for x, y in zip(out, a)]
-    return out
+def accumulate(acc, add: bool, tab, tiles, *args) -> None:
+    """associate(tab, tiles, *args) written into rows `tiles` of acc (add: added to them; else copied: first rows),
+    in the same kernel when compiled (no intermediate buffer)."""
+    out = associate(tab, tiles, *args)
+    if add:
+        acc.index_add_(0, tiles, out)
+    else:
+        acc.index_copy_(0, tiles, out)
 
 
-def carry_sums(cout, cin, rin, rout, tab, tiles, par, offset, luv, t: int, tiles_x: int) -> None:
-    """Compiled: partner_sums of a tile with more partners than one call sums, written into rows rout of cout
-    (ACC tensors, each its own buffer) for the next call."""
-    for o, v in zip(cout, partner_sums(cin, rin, tab, tiles, par, offset, luv, t, tiles_x)):
-        o.index_copy_(0, rout, v)
-
-
-def fuse_tiles(planes, cin, rin, tab, geo, tiles, par, offset, luv, t: int, tiles_x: int, drop_free: bool) -> None:
-    """Compiled, one kernel per partner count 1..PARTNERS: partner_sums (after the sums carried in rows rin of cin,
-    if any: carry_sums), owners and fused attributes of every pixel of the source tiles `tiles` (n,) (N*tiles: a
-    padding tile, scratch), written into rows `tiles` of planes (9 tensors (N*tiles+1, t*t), each its own buffer:
-    the stores then join the kernel's one loop): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the
-    owners' entries mean anything (compact picks them). The sums of these partners stay in registers: no
-    whole-frame accumulator is written and read back. geo (N*tiles, 12): per tile the world ray of its first pixel
-    (z = 1), the ray's steps per pixel column and row, and the camera centre; luv (2, t*t) pixel offsets inside a
-    tile."""
-    TT = t * t
-    src = tiles.clamp(max=tab.shape[1] // TT - 1)
-    tv = [tab[k].view(-1, TT)[src] for k in range(4)]
-    a = partner_sums(cin, rin, tab, tiles, par, offset, luv, t, tiles_x)
-    a = [torch.zeros_like(tv[0])] * ACC if a is None else a
-    g = geo[src]
-    own = owner(a[0], tv[0], drop_free)
-    for p, v in zip(planes, attributes(a, tv, [g[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]):
-        p.index_copy_(0, tiles, v)
-
-
-def unpack_rgb(c: torch.Tensor) -> list[torch.Tensor]:
-    """[r, g, b] float from colours packed as r + 256 g + 65536 b (a list, not a stacked tensor: inductor would
-    write a stacked one to memory and read it back)."""
+def unpack_rgb(c: torch.Tensor) -> torch.Tensor:
+    """(3, ...) float r, g, b from colours packed as r + 256 g + 65536 b."""
     b = torch.floor(c * (1.0 / 65536.0))
     g = torch.floor((c - b * 65536.0) * (1.0 / 256.0))
-    return [c - b * 65536.0 - g * 256.0, g, b]
+    return torch.stack([c - b * 65536.0 - g * 256.0, g, b])
 
 
 def decode_counts(counts: torch.Tensor):
@@ -557,6 +446,21 @@ def decode_counts(counts: torch.Tensor):
     rest = counts - higher * HIGHER
     free = torch.floor(rest * (1.0 / FREE))
     return rest - free * FREE, free, higher
+
+
+def finish(tab, acc, touched, geo, luv, drop_free: bool):
+    """Owners and their fused attributes (attributes) for every pixel of the tile-major tables, compiled: a dense
+    loop reads acc's rows and the tables contiguously and the tile's geometry once per row (gathering them per owner
+    cost ~30 % more). Returns (9, N*tiles*TT): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the
+    owners' entries mean anything (compact picks them). acc (tiles, ACC, TT), touched (tiles,): 0 = acc holds no
+    data there; geo (tiles, 12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel
+    column and row, and the camera centre; luv (2, TT) pixel offsets inside a tile."""
+    R, TT = acc.shape[0], acc.shape[2]
+    hit = touched[:, None] > 0
+    a = [torch.where(hit, acc[:, c, :], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
+    t = [tab[k].view(R, TT) for k in range(4)]
+    own = owner(a[0], t[0], drop_free)
+    return torch.stack(attributes(a, t, [geo[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]).view(9, -1)
 
 
 def finish_at(sel, tab, acc, touched, geo, shift: int):
@@ -600,7 +504,7 @@ def attributes(a, t, g, lu, lv):
 
 
 def compact(sel, dense):
-    """The owners `sel` (flat pixel indices) of fuse_tiles' planes: points (M,3), colours (M,3) uint8, confidence (M,),
+    """The owners `sel` (flat pixel indices) of finish's planes: points (M,3), colours (M,3) uint8, confidence (M,),
     views (M,) uint8 (at most 255); uint8 out of the kernel: no separate conversion passes."""
     q = [dense[c][sel] for c in range(8)]
     return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
