@@ -179,12 +179,13 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
         dense_frames = frames[: max(1, cfg.dense_frames)]
     else:  # the colour frames, then depth-only ones: more positions of the people, which pin what plain walls leave
         dense_frames = [frames[i] for i in _spread(len(frames), cfg.dense_frames)]
-        more = cfg.dense_frames - len(dense_frames)
-        # Only where the placement needed the people or the planes: where keypoints and depth placed every camera
-        # they changed nothing measurable (textured sweep: same successes, 0.69 vs 0.70 mm median) for +6 s CPU.
-        slides = any(s and ("people" in s or "planes" in s) for s in (prior.source[k] for k in active))
-        if more > 0 and motion and slides:
-            dense_frames += [motion[i] for i in _spread(len(motion), more)]
+    n_colour = len(dense_frames)
+    # Depth-only frames (offline: `motion`) only where the placement needed the people or the planes: where keypoints
+    # and depth placed every camera they changed nothing measurable (textured sweep: same successes, 0.69 vs 0.70 mm
+    # median) for +6 s CPU.
+    slides = any(s and ("people" in s or "planes" in s) for s in (prior.source[k] for k in active))
+    if motion and slides and cfg.dense_frames > n_colour:
+        dense_frames += [motion[i] for i in _spread(len(motion), cfg.dense_frames - n_colour)]
     if start_poses is not None:  # a calibrated start: only the last gate
         rcfg = dataclasses.replace(cfg, outer_iters=1)
     elif any(prior.source[k] in ("rig", "file") for k in active):
@@ -226,7 +227,7 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
     # The depth-only people frames see the same static scene again: they sharpen the solver's sigma by sqrt(frames)
     # but not the error, which is systematic there (a slide the people pin to millimetres-to-centimetres): the flag
     # counts the colour frames' information only (4 dense frames unscaled flagged 5 cameras of the plain sweep, 2: 23).
-    rep = np.sqrt(len(dense_frames) / min(len(frames), len(dense_frames)))
+    rep = np.sqrt(len(dense_frames) / n_colour)
     uncertain = {k: why for k in active if k != ref and k in stats and (why := uncertainty(stats[k], cfg, rep))} if variant != "prior" else {}
     return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks, uncertain)
 

@@ -156,7 +156,7 @@ def _dyn_pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig) ->
 def dyn_line(V: Views, k: int, j: int, T_jk: np.ndarray, e: np.ndarray, steps: np.ndarray, cfg: CalibConfig) -> np.ndarray:
     """_dyn_pair along a line of poses, both ways: T_jk moved by s * e (e in j's frame) for every s of `steps`;
     (S,2) landed and in-front counts of k's moving points in j plus j's in k (the same frame's depth)."""
-    F, N, H, W = V.dyn.shape
+    H, W = V.dyn.shape[-2:]
     out = np.zeros((len(steps), 2), np.int64)
     R = torch.as_tensor(T_jk[:3, :3], dtype=torch.float32)
     t = torch.as_tensor(T_jk[:3, 3], dtype=torch.float32)
