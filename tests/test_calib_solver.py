@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -148,3 +150,63 @@ def test_dense_points_and_normals_on_a_tilted_plane():
     a = dense.associate(views, np.stack([np.eye(4), np.eye(4)]), [(0, 1), (1, 0)], 0.02, 0.0012, 0.0019)
     assert len(a) > 300
     np.testing.assert_allclose(((a.p - a.q) * a.n).sum(1), 0.0, atol=1e-6)
+
+
+def test_wide_normal_stencil_at_range():
+    """A floor 3.5 m away at VGA with Kinect-level noise (sigma 1.4 cm per pixel): over a 3-px stencil (2 cm) the
+    smoothed points' noise tilts the normals by degrees (3.3 median); normal_base = 5 cm (8 px there) cuts the tilt
+    towards the stencils' ratio 3/8 (measured 0.44), and the normals stay the plane's on average (the stencil falls
+    back to 3 px where its ends leave the valid band). Three noise seeds."""
+    from spark_cli.calib import dense
+
+    H, W = 480, 640
+    K = np.array([[525.0, 0, 319.5], [0, 525, 239.5], [0, 0, 1]])
+    nrm = np.array([0.0, -0.6, -0.8])  # a plane seen obliquely
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    z = 2.8 / -(rays @ nrm)
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        depth = (z + rng.normal(0, 0.014, z.shape)).astype(np.float32)
+        depth[(z < 3.0) | (z > 4.0)] = 0  # the band around 3.5 m
+        tilt = {}
+        for base in (0.0, 0.05):
+            views = dense.prepare([depth], K[None], 2000, np.random.default_rng(0), normal_base=base)
+            flat = views.samples[0]
+            N = views.normals(flat).double().numpy()
+            tilt[base] = np.degrees(np.arccos(np.clip(N @ nrm, -1, 1)))
+            assert np.degrees(np.arccos(np.clip(np.linalg.norm(N.mean(0)) ** -1 * N.mean(0) @ nrm, -1, 1))) < 0.3  # unbiased
+        assert np.median(tilt[0.0]) > 1.5, tilt[0.0]
+        assert np.median(tilt[0.05]) < 0.6 * np.median(tilt[0.0]), (np.median(tilt[0.05]), np.median(tilt[0.0]))
+
+
+def test_creep_extrapolates_a_shrinking_one_way_walk():
+    """refine.creep: steps d, q d, q^2 d (q = 0.8) leave the geometric tail |q^2 d| q / (1 - q) = 4 |q^2 d| to go;
+    steps that turn (settling back and forth) or fewer than 3 steps say nothing (0); a walk that does not slow down is
+    capped at q = 0.95 (19 more steps)."""
+    from spark_cli.calib.refine import creep
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        d = rng.normal(0, 1e-3, 3)
+        assert np.isclose(creep([d, 0.8 * d, 0.64 * d]), 4 * 0.64 * np.linalg.norm(d))
+        assert np.isclose(creep([d, d, d]), 19 * np.linalg.norm(d))
+        assert creep([d, 0.8 * d, -0.5 * d]) == 0.0 and creep([d, 0.8 * d]) == 0.0 and creep([d, d, np.zeros(3)]) == 0.0
+        side = np.cross(d, rng.normal(0, 1, 3))  # a right-angle turn
+        assert creep([d, 0.7 * d, side / np.linalg.norm(side) * 0.5 * np.linalg.norm(d)]) == 0.0
+
+
+def test_a_creeping_camera_is_flagged_uncertain_with_the_reason():
+    """runner.uncertainty: a camera whose refinement would still creep by more than accuracy / accuracy_sigmas is
+    flagged even with a tiny sigma (its covariance describes the last associations, not the valley); below, not."""
+    from spark_cli.calib.refine import CameraStats
+    from spark_cli.calib.runner import uncertainty
+    from spark_cli.config import CalibConfig
+
+    cfg = CalibConfig()
+    s = CameraStats(1.0, 1.2, 5000, 0, 0.005, 0.3, 0.005, 0.3, 0.2)
+    assert uncertainty(s, cfg) == ""
+    lim = 1000 * cfg.accuracy_t / cfg.accuracy_sigmas  # mm
+    assert uncertainty(dataclasses.replace(s, creep=(0.0, 0.9 * lim)), cfg) == ""
+    why = uncertainty(dataclasses.replace(s, creep=(0.0, 1.1 * lim)), cfg)
+    assert "still creeping" in why and f"{1.1 * lim:.1f} mm" in why

@@ -3,10 +3,12 @@ then per-camera statistics and the failure checks (a camera is reported, never s
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from spark_cli.calib import dense
 from spark_cli.calib.features import PairMatches
@@ -14,6 +16,20 @@ from spark_cli.calib.solver import Matches, Problem, information, solve, sqrt_in
 from spark_cli.config import CalibConfig
 from spark_cli.geometry import se3
 from spark_cli.rig.reader import Frame
+
+
+def creep(steps: list[np.ndarray], cap: float = 0.95) -> float:
+    """How much farther an iteration goes that made these last steps (vectors, oldest first) in one direction with
+    shrinking length: the geometric tail |d| q / (1 - q), q the steps' ratio (at most `cap`: a creep that does not
+    slow down counts as 19 more steps). 0 when the steps are fewer than 3 (two that happen to line up are noise: a
+    settled 6-camera ring's last two 0.07 / 0.11 mm steps gave 2 mm) or turn (> 45 deg: settling, not creeping)."""
+    if len(steps) < 3:
+        return 0.0
+    L = [float(np.linalg.norm(d)) for d in steps]
+    if min(L) <= 0 or any(a @ b < np.cos(np.pi / 4) * la * lb for a, b, la, lb in zip(steps, steps[1:], L, L[1:])):
+        return 0.0
+    q = min((L[-1] / L[0]) ** (1.0 / (len(L) - 1)), cap)
+    return L[-1] * q / (1.0 - q)
 
 
 def ordered_pairs(cams: list[int]) -> list[tuple[int, int]]:
@@ -62,6 +78,7 @@ class CameraStats:
     geo_sigma_t_mm: float
     norm_residual: float = float("nan")  # median |point-to-plane| / the pair's noise sigma (~0.5-1 where the model fits)
     weak_axis: tuple = (0.0, 0.0, 0.0)  # reference-frame direction of the largest geometric translation uncertainty
+    creep: tuple = (0.0, 0.0)  # (deg, mm) the refinement would still creep, extrapolated from its last rounds (refine.creep)
 
 
 def _sigmas(C: np.ndarray) -> tuple[float, float]:
@@ -149,7 +166,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
     n = len(T)
     K = frames[0].K
     rng = np.random.default_rng(cfg.seed)
-    views = [dense.prepare(f.depth, K, cfg.dense_samples, rng, device=dense.resolve_device(cfg.device)) for f in frames]
+    views = [dense.prepare(f.depth, K, cfg.dense_samples, rng, device=dense.resolve_device(cfg.device), normal_base=cfg.normal_base) for f in frames]
     L_prior = prior_sqrt_infos(prior_covs, n, cfg)
     failed: dict[int, str] = {}
     T = T.copy()
@@ -166,9 +183,10 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
         """Association + solve per gate, then up to `converge` more rounds at the last gate until no camera moves
         more than converge_rot_deg / converge_t in a round (re-association is ICP-like: a fixed number of
         rounds stops early in a shallow valley, and where it stops depends on the start)."""
-        nonlocal T
+        nonlocal T, creeps
         free = [k for k in cams if k != ref and k not in fixed]
         sol = None
+        last = []  # per round at the last gate: {camera: (rotation step rotvec, translation step)}
         for r, gate in enumerate(list(gates) + [gates[-1]] * converge):
             assoc = associate_all(views, T, ordered_pairs(cams), gate, cfg)
             pb = Problem(T, free, K, matches_of(cams, gate), assoc, prior_poses, L_prior, lam=lam, sigma_px=cfg.sigma_px / max(cfg.sparse_weight, 1e-9),
@@ -177,12 +195,18 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
                 break
             sol = solve(pb, cfg.max_nfev, cfg.solver)
             rot, tr = se3.pose_error(sol.T[free], T[free]) if free else (np.zeros(1), np.zeros(1))
+            steps = {k: (Rotation.from_matrix(sol.T[k][:3, :3] @ T[k][:3, :3].T).as_rotvec(), sol.T[k][:3, 3] - T[k][:3, 3]) for k in free}
             T = sol.T
-            if r >= len(gates) - 1 and rot.max() < cfg.converge_rot_deg and tr.max() < cfg.converge_t:
-                break
+            if r >= len(gates) - 1:
+                last.append(steps)
+                if rot.max() < cfg.converge_rot_deg and tr.max() < cfg.converge_t:
+                    break
+        # Still creeping at the last gate (where the rounds stopped, for either reason): how much farther would it go?
+        creeps = {k: (float(np.degrees(creep([st[k][0] for st in last[-3:]]))), 1000 * creep([st[k][1] for st in last[-3:]])) for k in free}
         return sol
 
     cams = list(active)
+    creeps: dict[int, tuple[float, float]] = {}  # (deg, mm) per camera, of the last run_rounds
     sol = run_rounds(cams, gate_schedule(cfg.dense_dist_start, cfg.dense_dist_end, cfg.outer_iters), cfg.converge_rounds)
     # Failure checks at the final pose, with the final gate; failed cameras leave and the rest is solved again.
     for _ in range(2):
@@ -214,5 +238,5 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
             cov[k] = np.linalg.inv(L_prior[k].T @ L_prior[k])
     mf = matches_of(cams, cfg.dense_dist_end)  # the matches the final pose agrees with (those the solve used)
     nm = {k: 0 if mf is None else int(((mf.i == k) | (mf.j == k)).sum()) for k in cams}
-    stats = {k: camera_stats(k, assoc, T, nm[k], cov[k], H[k]) for k in cams}
+    stats = {k: dataclasses.replace(camera_stats(k, assoc, T, nm[k], cov[k], H[k]), creep=creeps.get(k, (0.0, 0.0))) for k in cams}
     return T, stats, failed, assoc

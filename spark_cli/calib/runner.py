@@ -323,6 +323,13 @@ def uncertainty(s, cfg: CalibConfig, rep: float = 1.0) -> str:
         why.append(f"poorly constrained: 1-sigma {sr:.3f} deg / {1000 * st:.1f} mm (weakest along ({ax}) in the reference frame), "
                    f"{k:g} sigma exceed the {cfg.accuracy_rot_deg:g} deg / {1000 * cfg.accuracy_t:g} mm claimed: little or "
                    "one-sided overlap (e.g. one wall); add a camera or texture-rich geometry between it and its partners")
+    if k * s.creep[0] > cfg.accuracy_rot_deg or k * s.creep[1] / 1000 > cfg.accuracy_t:
+        # Re-association is ICP-like: a camera still creeping one way in the last rounds sits in a shallow valley
+        # whose floor is elsewhere, and its covariance describes the last associations, not the valley (plain-people
+        # seed 27: a facing group crept 0.5-0.8 mm a round and ended 18.5 mm off with a 1-mm sigma).
+        why.append(f"the joint refinement was still creeping one way when it stopped (about {s.creep[1]:.1f} mm / {s.creep[0]:.3f} deg "
+                   f"more by its last rounds' trend; {k:g} x that exceeds the {cfg.accuracy_rot_deg:g} deg / "
+                   f"{1000 * cfg.accuracy_t:g} mm claimed): a shallow valley, so the pose may be off by more than the claimed accuracy")
     if np.isfinite(s.norm_residual) and s.norm_residual > cfg.max_norm_residual:
         why.append(f"its depth fits the other cameras' worse than the noise model (median residual {s.norm_residual:.2f} sigma > "
                    f"{cfg.max_norm_residual:g}): the pose may be off by more than the claimed accuracy")
@@ -451,11 +458,11 @@ def camera_row(st: Start, k: int, ref: int) -> dict:
     row = {"prior": st.prior.source[k] or "", "residual_mm": None, "rms_mm": None, "inliers": 0, "matches": 0,
            "sigma_rot_deg": 0.0, "sigma_t_mm": 0.0, "candidate": "reference" if k == ref else (d.source if d else ""),
            "candidates": len(d.candidates) if d else 0, "margin": _finite(d.margin) if d else None, "verify": c.score if c else None,
-           "free_space": c.front if c else None, "uncertain": st.uncertain.get(k), "norm_residual": None}
+           "free_space": c.front if c else None, "uncertain": st.uncertain.get(k), "norm_residual": None, "creep_mm": None}
     if s is not None:
         row.update(residual_mm=s.residual_mm, rms_mm=s.rms_mm, inliers=s.inliers, matches=s.matches,
                    sigma_rot_deg=0.0 if k == ref else s.sigma_rot_deg, sigma_t_mm=0.0 if k == ref else s.sigma_t_mm,
-                   norm_residual=_finite(s.norm_residual))
+                   norm_residual=_finite(s.norm_residual), creep_mm=s.creep[1])
     return row
 
 
