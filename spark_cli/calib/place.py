@@ -68,6 +68,7 @@ class Placer:
         self._pins: dict = {}
         self._people: dict = {}
         self._pulled: dict = {}  # people ICP of a candidate, by (camera, pose, partners)
+        self._polished: dict = {}  # ICP polish of a candidate, by (camera, start, partners, their poses)
         self._planes: dict[int, list[PL.Plane]] = {}
         self._floors: dict[int, PL.Plane | None] = {}
         self._plane_pairs: dict[tuple[int, int], list[np.ndarray]] = {}
@@ -153,7 +154,13 @@ class Placer:
         return out
 
     def polish(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int]) -> np.ndarray:
-        return P.icp(self.cloud(k), P.merged({p: self.cloud(p) for p in partners}, T, partners), T0, self.cfg)
+        """ICP of candidate T0 onto the placed partners; cached: a camera left pending is decided again next round
+        with the same candidates, and against the same partners the polish is the same (plain-people seed 0: 21 of
+        73 ICPs were such repeats, 3.7 of 11.9 s)."""
+        key = (k, np.asarray(T0).tobytes(), tuple(partners), T[partners].tobytes())
+        if key not in self._polished:
+            self._polished[key] = P.icp(self.cloud(k), P.merged({p: self.cloud(p) for p in partners}, T, partners), T0, self.cfg)
+        return self._polished[key]
 
     def decide(self, k: int, T: np.ndarray, partners: list[int], fixed: list[verify.Candidate], edges: list[Edge],
                depth: bool | list[int]) -> verify.Decision:

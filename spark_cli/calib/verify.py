@@ -47,6 +47,7 @@ class Views:
     dyn: torch.Tensor  # (F,N,H,W) each frame's foreground (nearer than that pixel's farthest reading), no depth edge
     floor: dict = field(default_factory=dict)  # camera -> (n, d) of the floor its people walk on (None: unknown)
     moving: dict = field(default_factory=dict, repr=False)  # camera -> its moving points and their frames (_moving)
+    usable: dict = field(default_factory=dict, repr=False)  # camera -> its usable points and normals (_pair)
 
     @property
     def pts(self) -> torch.Tensor:  # (N,H,W,3), the scored frame
@@ -182,9 +183,11 @@ def dyn_line(V: Views, k: int, j: int, T_jk: np.ndarray, e: np.ndarray, steps: n
 def _pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
     """Counts (landed, agree, front, normal-agree) of k's usable points moved into j by T_jk (4x4)."""
     N, H, W = V.ok.shape
-    m = V.ok[k]
-    p = V.pts[k][m] @ T_jk[:3, :3].T + T_jk[:3, 3]
-    nk = V.nrm[k][m] @ T_jk[:3, :3].T
+    if k not in V.usable:  # scored hundreds of times per placement: masked once
+        V.usable[k] = (V.pts[k][V.ok[k]], V.nrm[k][V.ok[k]])
+    pk, nk = V.usable[k]
+    p = pk @ T_jk[:3, :3].T + T_jk[:3, 3]
+    nk = nk @ T_jk[:3, :3].T
     u, v, z, inside = _project(V.K[j], p, H, W)
     nk = nk[inside]
     land = V.ok[j][v, u]
