@@ -42,7 +42,7 @@ from spark_cli.rig.format import CameraSpec
 
 KEY_Q = 2**14  # confidence quantization of the ownership key
 KEY_CAM = 256  # key = ceil(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
-ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j r, C_j g, C_j b (associate)
+ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j r, C_j g, C_j b (associate), one tensor each
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
 
@@ -215,13 +215,14 @@ class FuseFlow:
             if torch.get_num_threads() != prev:
                 torch.set_num_threads(prev)
 
-    def _associate_pairs(self, tab, pt, pairs, covis) -> tuple[torch.Tensor, torch.Tensor, int]:
-        """pt: the pairs' pair_transforms. acc (N*tiles + 1, ACC, TT): the association sums of every source pixel (the last row is scratch),
+    def _associate_pairs(self, tab, pt, pairs, covis) -> tuple[list[torch.Tensor], torch.Tensor, int]:
+        """pt: the pairs' pair_transforms. acc: ACC tensors (N*tiles + 1, TT), the association sums of every source pixel per channel
+        (the last row is scratch; one tensor per channel, not one (rows, ACC, TT) tensor: see accumulate),
         touched (N*tiles,) 1.0 where a tile was associated (acc of the others is left uninitialized), and the
         number of associated (pair, tile) rows. A tile's first row is copied into acc, later ones are added: no
         memset of the whole buffer, no read of zeros."""
         N, tiles, TT, t, dev = self.N, self.tiles, self.TT, self.t, self.device
-        acc = torch.empty((N * tiles + 1, ACC, TT), device=dev)
+        acc = [torch.empty((N * tiles + 1, TT), device=dev) for _ in range(ACC)]
         touched = torch.zeros(N * tiles, device=dev)
         if not len(pairs):
             return acc, touched, 0
@@ -274,7 +275,7 @@ class FuseFlow:
         acc, touched, rows = self._associate_pairs(tab, pt, pairs, covis)
         clock("association")
         # 5. Owners (no agreeing view with a higher key) and their fused attributes (Eq. 15-16), world frame.
-        acc = acc[: N * tiles]  # without the scratch row
+        acc = [a[: N * tiles] for a in acc]  # without the scratch row
         # Every tile's first pixel ray o = R [x0 y0 1], the steps a = R e_x / fx, b = R e_y / fy and t in the world.
         R = Tw[:, :3, :3]
         steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
@@ -289,7 +290,7 @@ class FuseFlow:
                 comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
             p, col, conf, views = comp(sel, dense)
         else:  # eager: owners from the counts, attributes at the owners only
-            counts = torch.where(touched[:, None] > 0, acc[:, 0], 0.0)
+            counts = torch.where(touched[:, None] > 0, acc[0], 0.0)
             sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
             p, col, conf, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
         clock("fusion+output")
@@ -394,7 +395,7 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     A (9) and b (3) source pixel -> target, c (3) the target's centre and B (9) target pixel -> world frame
     (pair_transforms), target width and height, the tile's first pixel (u, v), 1 (0 = padding
     row); offset (r,) the target camera's first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
-    Returns (r, ACC, t*t) per source pixel: counts = agree + FREE * free + HIGHER * (agreeing and owning: key
+    Returns ACC tensors (r, t*t) per source pixel: counts = agree + FREE * free + HIGHER * (agreeing and owning: key
     higher than the source's), w = C_j V_j (Eq. 15), w P_j (3), w * (r, g, b): j's observation P_j is the pixel
     of j that p projects to, back-projected with the depth j measured there (Eq. 13), in the world frame.
     (Keeping p's ray and only j's depth would add the depth change across the sub-pixel rounding of the look-up,
@@ -419,25 +420,27 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     Pj = [wd * (par[:, 15 + 3 * c : 16 + 3 * c] * uj + par[:, 16 + 3 * c : 17 + 3 * c] * vj + par[:, 17 + 3 * c : 18 + 3 * c]) + w * par[:, 12 + c : 13 + c] for c in range(3)]
     higher = kj > tab[2].view(-1, TT)[tiles]
     counts = agree.to(torch.float32) + FREE * free.to(torch.float32) + HIGHER * higher.to(torch.float32)
-    rgb = unpack_rgb(tab[3][idx]) * cj  # colours: the paper's weights C_j V_j
-    return torch.stack([counts, cj, w, Pj[0], Pj[1], Pj[2], rgb[0], rgb[1], rgb[2]], 1)
+    rgb = unpack_rgb(tab[3][idx])
+    return [counts, cj, w, Pj[0], Pj[1], Pj[2], rgb[0] * cj, rgb[1] * cj, rgb[2] * cj]  # colours: the paper's weights C_j V_j
 
 
 def accumulate(acc, add: bool, tab, tiles, *args) -> None:
-    """associate(tab, tiles, *args) written into rows `tiles` of acc (add: added to them; else copied: first rows),
-    in the same kernel when compiled (no intermediate buffer)."""
-    out = associate(tab, tiles, *args)
-    if add:
-        acc.index_add_(0, tiles, out)
-    else:
-        acc.index_copy_(0, tiles, out)
+    """associate(tab, tiles, *args) written into rows `tiles` of the ACC channel tensors acc (add: added to them;
+    else copied: first rows). One tensor per channel: compiled, each channel's scatter then reads its value straight
+    from the association's loop; a (rows, ACC, TT) tensor needed the channels stacked first, a 9 MB buffer per chunk
+    written and read again (association 74 -> 56 ms per 8 x VGA frame, same sums; docs/performance.md)."""
+    for a, x in zip(acc, associate(tab, tiles, *args)):
+        if add:
+            a.index_add_(0, tiles, x)
+        else:
+            a.index_copy_(0, tiles, x)
 
 
 def unpack_rgb(c: torch.Tensor) -> torch.Tensor:
-    """(3, ...) float r, g, b from colours packed as r + 256 g + 65536 b."""
+    """Float r, g, b from colours packed as r + 256 g + 65536 b (a tuple: a stack would be a buffer in compiled code)."""
     b = torch.floor(c * (1.0 / 65536.0))
     g = torch.floor((c - b * 65536.0) * (1.0 / 256.0))
-    return torch.stack([c - b * 65536.0 - g * 256.0, g, b])
+    return c - b * 65536.0 - g * 256.0, g, b
 
 
 def decode_counts(counts: torch.Tensor):
@@ -452,12 +455,12 @@ def finish(tab, acc, touched, geo, luv, drop_free: bool):
     """Owners and their fused attributes (attributes) for every pixel of the tile-major tables, compiled: a dense
     loop reads acc's rows and the tables contiguously and the tile's geometry once per row (gathering them per owner
     cost ~30 % more). Returns (9, N*tiles*TT): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the
-    owners' entries mean anything (compact picks them). acc (tiles, ACC, TT), touched (tiles,): 0 = acc holds no
+    owners' entries mean anything (compact picks them). acc: ACC tensors (tiles, TT), touched (tiles,): 0 = acc holds no
     data there; geo (tiles, 12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel
     column and row, and the camera centre; luv (2, TT) pixel offsets inside a tile."""
-    R, TT = acc.shape[0], acc.shape[2]
+    R, TT = acc[0].shape
     hit = touched[:, None] > 0
-    a = [torch.where(hit, acc[:, c, :], 0.0) for c in range(ACC)]  # untouched tiles: nothing associated
+    a = [torch.where(hit, x, 0.0) for x in acc]  # untouched tiles: nothing associated
     t = [tab[k].view(R, TT) for k in range(4)]
     own = owner(a[0], t[0], drop_free)
     return torch.stack(attributes(a, t, [geo[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]).view(9, -1)
@@ -468,7 +471,7 @@ def finish_at(sel, tab, acc, touched, geo, shift: int):
     as compact returns them: eager, where a dense pass would cost an operation per pixel of every table."""
     tile, loc = sel >> (2 * shift), sel & ((1 << 2 * shift) - 1)  # shifts: vectorized, unlike int64 division
     hit = touched[tile] > 0
-    a = [torch.where(hit, acc[tile, c, loc], 0.0) for c in range(ACC)]
+    a = [torch.where(hit, x[tile, loc], 0.0) for x in acc]
     lu, lv = (loc & ((1 << shift) - 1)).to(torch.float32), (loc >> shift).to(torch.float32)
     q = attributes(a, [tab[k][sel] for k in range(4)], [geo[tile, c] for c in range(12)], lu, lv)
     return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
