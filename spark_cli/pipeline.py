@@ -176,7 +176,7 @@ class FusePipeline:
             if self.cfg.fuse.threads <= 0:  # a contested core stalls every op: start leaving one to decoding and the
                 self._fuser.threads = auto_threads(reserve=1)  # PLY writer, then keep the thread count measured fastest
                 if self._fuser.device.type == "cpu":
-                    self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=self._fuser.threads, free=FreeCores())
+                    self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=self._fuser.threads, free=FreeCores(), frames=self.expected_frames)
         return self._fuser
 
     def should_compile(self, frames: int) -> bool:

@@ -376,6 +376,34 @@ def test_thread_governor_does_not_time_the_first_frame_at_a_thread_count():
     assert g.mean[2] == 0.14
 
 
+def test_thread_governor_tries_a_new_thread_count_only_where_the_frames_left_pay_its_warm_up():
+    from spark_cli.live.threads import WARM_S, ThreadGovernor
+
+    def run(frames):
+        g = ThreadGovernor([1, 2], explore=4, first=1, frames=frames)
+        seen, picks, spent = set(), [], 0.0
+        for _ in range(frames):
+            c = g.pick()
+            dt = WARM_S + 0.2 if c not in seen else {1: 0.2, 2: 0.1}[c]  # 2 threads twice as fast, after a 4.7 s warm-up
+            seen.add(c)
+            picks.append(c)
+            spent += dt
+            g.record(c, dt)
+        return picks, spent
+
+    short, spent_short = run(20)  # at most 20 x 0.1 s to save: less than the warm-up
+    assert set(short) == {1} and abs(spent_short - (WARM_S + 0.2 + 19 * 0.2)) < 1e-9
+    long, _ = run(300)  # 30 s to save: worth it, and 2 threads win
+    assert long[:2] == [1, 1] and long[2] == 2 and long[-50:].count(2) >= 45
+    # the rule: a first try at count 2 after k frames at 0.2 s needs (frames - k) * 0.2 * (1 - 1/2) >= WARM_S
+    g = ThreadGovernor([1, 2], first=1, frames=46)
+    g.record(1, 9.9), g.record(1, 0.2)
+    g.picks = 2
+    assert not g.pays(2)  # 44 frames left: 4.4 s at most, not enough ...
+    g.frames = 48
+    assert g.pays(2)  # ... 46 left: 4.6 s
+
+
 def test_thread_governor_never_tries_more_threads_than_the_free_cores():
     from spark_cli.live.threads import ThreadGovernor
 

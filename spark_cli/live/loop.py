@@ -89,7 +89,7 @@ class LiveLoop:
         if self.filter is None:
             self.filter = make_filter(self.cfg, str(self.fuser.device), self.fuser.compiled) or no_filter
         if fc.threads <= 0 and self.fuser.device.type == "cpu":
-            self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=auto_threads(), free=FreeCores())
+            self.governor = ThreadGovernor(list(range(1, cores() + 1)), first=auto_threads(), free=FreeCores(), frames=self.expected)
         self.started = True
 
     def prepare(self, arrival: Arrival) -> list["Prepared"]:

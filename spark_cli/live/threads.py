@@ -102,6 +102,12 @@ def overlap_on(setting: str) -> bool:
     return cores() >= 2 and idle_cores() >= 1.5
 
 
+# Seconds the first frame at a new thread count costs beyond a normal one: the compiled kernels are specialized on
+# torch's thread count (dynamo's global-state guard), so each new count rebuilds them, from inductor's cache at best
+# (measured 4.5-4.6 s at 8 x VGA on the 2-core machine, docs/live.md run 7; with a cold cache far more).
+WARM_S = 4.5
+
+
 class ThreadGovernor:
     """fuse.threads = 0 in the live loop: each frame runs with the thread count that has been fastest *measured*.
 
@@ -110,9 +116,13 @@ class ThreadGovernor:
     threads ran 7-8x slower than one (docs/performance.md). Here every candidate (1 .. cores) is timed on real
     frames (running mean of the last ones) and a slower one is re-tried after `explore` frames, the interval
     doubling each time it is still slower (at most 16x), so a load change is followed within a few frames and a
-    stalling setting costs little."""
+    stalling setting costs little.
 
-    def __init__(self, candidates: list[int], explore: int = 8, first: int | None = None, free=None):
+    `frames`: how many frames the run will ask for (None: unknown, a live stream). A count not yet run is then only
+    tried while the frames left could pay its warm-up (WARM_S) back, even if it scaled perfectly: in a 20-frame run
+    the first 2-thread frame cost more than every later frame could save (docs/performance.md)."""
+
+    def __init__(self, candidates: list[int], explore: int = 8, first: int | None = None, free=None, frames: int | None = None):
         self.cands = sorted(set(max(1, c) for c in candidates))
         # free() -> cores other processes leave free (FreeCores): a count above it is neither tried nor kept. Why: on
         # a loaded machine one 2-thread frame took 8-30 s (each of its barriers waits for a preempted thread), so
@@ -127,14 +137,27 @@ class ThreadGovernor:
         # team (measured 4.6 s for the first 2-thread frame at 8 x VGA, then 0.14 s against 0.16-0.20 s on one
         # thread); counted, it made an idle machine settle on 1 thread for good (docs/live.md run 7).
         self.warm: set[int] = set()
+        self.frames, self.picks = frames, 0
 
     def best(self) -> int:
         known = {c: m for c, m in self.mean.items() if m is not None}
         return min(known, key=known.get) if known else self.cands[-1]
 
+    def pays(self, c: int) -> bool:
+        """Whether running count c for the first time can pay for its warm-up in the frames left: each of them
+        would save at most the best mean times the perfect-scaling fraction 1 - min/max of the two counts."""
+        if self.frames is None or c in self.warm or c == self.first:
+            return True
+        known = {k: m for k, m in self.mean.items() if m is not None}
+        if not known:  # nothing measured yet: the first count's frames come first
+            return False
+        b = min(known, key=known.get)
+        return (self.frames - self.picks) * known[b] * (1 - min(b, c) / max(b, c)) >= WARM_S
+
     def pick(self) -> int:
         cap = self.cands[-1] if self.free is None else max(1, int(self.free() + 0.5))
-        cands = [c for c in self.cands if c <= cap] or self.cands[:1]
+        cands = [c for c in self.cands if c <= cap and self.pays(c)] or self.cands[:1]
+        self.picks += 1
         if self.first in cands and self.mean[self.first] is None:
             return self.first
         for c in reversed(cands):
