@@ -35,6 +35,7 @@ sys.path.insert(0, os.environ.get("SPARK_BENCH_CODE") or str(Path(__file__).reso
 
 from spark_cli.config import SparkConfig, SynthConfig  # noqa: E402
 from spark_cli.fusion.fuseflow import FuseFlow  # noqa: E402
+from spark_cli.fusion.temporal import TemporalStage  # noqa: E402
 from spark_cli.io.extrinsics import load_extrinsics  # noqa: E402
 from spark_cli.io.ply import write_ply  # noqa: E402
 from spark_cli.live.session import STAGES, run_live  # noqa: E402
@@ -115,10 +116,17 @@ def isolated_stages(png: Path, npy: Path, ex_path: Path, reps: int, out: Path) -
 
 
 def warm_compile(npy: Path, ex_path: Path) -> float:
-    """Build the compiled kernels once (shared by every FuseFlow of the process): rows below are steady state."""
+    """Build the compiled kernels once (shared by every FuseFlow and TemporalStage of the process): rows below are
+    steady state. The temporal stage's two kernels too: without them every `spark fuse` row compiled them inside
+    its timed frames (~2 s of CPU, 0.1 s per frame of a 20-frame row)."""
     r = RigReader(npy)
+    cfg = SparkConfig()
     t0 = time.perf_counter()
-    FuseFlow(dataclasses.replace(SparkConfig().fuse, compile="on"), r.cameras, "cpu").fuse_frame(r[0], load_extrinsics(ex_path).at(0, r.rig.ids))
+    FuseFlow(dataclasses.replace(cfg.fuse, compile="on"), r.cameras, "cpu").fuse_frame(r[0], load_extrinsics(ex_path).at(0, r.rig.ids))
+    if not cfg.temporal.stateless:
+        stage = TemporalStage(cfg.temporal, cfg.fuse, "cpu", compiled=True)
+        for p in range(min(2, len(r))):
+            stage.step(p, r[p].depth)
     return time.perf_counter() - t0
 
 
