@@ -283,6 +283,38 @@ def test_compiled_kernels_match_eager():
     assert "spark_nogil" in CppPythonBindingsCodeCache.call_entry_function
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_association_sums_per_channel_equal_the_stacked_layout(seed):
+    """The association sums live in one tensor per channel (docs/performance.md stop 22); the same association
+    written the former way, stacked into one (tiles, ACC, TT) tensor by index_copy_ / index_add_, gives the same
+    sums bit for bit on every associated tile (noisy frames, several seeds)."""
+    from spark_cli.fusion import fuseflow
+
+    poses = np.concatenate([two_cameras_on_wall(30.0, 1.5), two_cameras_on_wall(10.0, 1.7)[:1]])  # 3 cameras: 2 partners per tile
+    cams = [camera(n, T) for n, T in zip("abc", poses)]
+    depths = [apply_noise(plane_depth(T, np.array([1.0, 0.0, 0.0]), 0.0, c.intrinsics.K), "kinect", 10 * seed + i, flying=0.0) for i, (T, c) in enumerate(zip(poses, cams))]
+    fuser = FuseFlow(FuseConfig(), cams, "cpu")
+    calls = []
+
+    def recording(acc, add, tab, tiles, *args):
+        calls.append((add, tab, tiles, args))
+        fuseflow.accumulate(acc, add, tab, tiles, *args)
+        calls[-1] += ([a.clone() for a in acc],)
+
+    fuser._accumulate = recording
+    fuser.fuse_frame(frame_of(cams, depths), poses)
+    assert len(calls) >= 2 and {c[0] for c in calls} == {False, True}  # first rows copied, partners' rows added
+    acc = calls[-1][4]
+    ref = torch.full((acc[0].shape[0], fuseflow.ACC, acc[0].shape[1]), float("nan"))
+    touched = torch.zeros(len(ref), dtype=torch.bool)
+    for add, tab, tiles, args, _ in calls:
+        out = torch.stack(fuseflow.associate(tab, tiles, *args), 1)
+        ref.index_add_(0, tiles, out) if add else ref.index_copy_(0, tiles, out)
+        touched[tiles] = True
+    touched[-1] = False  # the scratch row
+    assert touched.sum() > 10 and torch.equal(torch.stack(acc, 1)[touched], ref[touched])
+
+
 def test_compile_failure_falls_back_to_eager(monkeypatch):
     def broken_compile(fn, **kw):
         def run(*a, **k):
