@@ -242,7 +242,7 @@ class FuseFlow:
         # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row).
         par = torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx]
         par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
-        offset = (pairs[:, 1] * (tiles * TT))[pidx]
+        offset = (pairs[:, 1] * (tiles * TT))[pidx].to(torch.int32 if N * tiles * TT < 2**31 else torch.int64)
         touched[src_tile] = 1.0
         order = torch.argsort(src_tile, stable=True)
         first = torch.ones(rows, dtype=torch.bool, device=dev)
@@ -417,7 +417,7 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     v = par[:, 27:28] + luv[1]
     x, y, z = pair_project(d, u, v, par)
     uj, vj, ok = project_pixels(x, y, z, par[:, 24:25], par[:, 25:26], d > 0)
-    idx = tile_index(uj, vj, ok, t, tiles_x) + offset[:, None]  # target pixels
+    idx = tile_index(uj, vj, ok, t, tiles_x, offset.dtype) + offset[:, None]  # target pixels
     dj = tab[0][idx]
     tol, iv = unpack_tolerance(tab[1][idx])
     _, agree, free = classify(z, dj, tol, ok)

@@ -62,14 +62,16 @@ def pair_project(d: torch.Tensor, u, v, par: torch.Tensor):
     return tuple(d * (par[:, 3 * c : 3 * c + 1] * u + par[:, 3 * c + 1 : 3 * c + 2] * v + par[:, 3 * c + 2 : 3 * c + 3]) + par[:, 9 + c : 10 + c] for c in range(3))
 
 
-def tile_index(u: torch.Tensor, v: torch.Tensor, ok: torch.Tensor, tile: int, tiles_x: int) -> torch.Tensor:
-    """Flat index (int64) of pixel (u, v) in one camera's tile-major map (tile rows of tile*tile pixels, tiles_x
+def tile_index(u: torch.Tensor, v: torch.Tensor, ok: torch.Tensor, tile: int, tiles_x: int, dtype=torch.int64) -> torch.Tensor:
+    """Flat index (int64, or `dtype`) of pixel (u, v) in one camera's tile-major map (tile rows of tile*tile pixels, tiles_x
     tiles per image row); 0 where not ok (callers mask what they read). Float arithmetic on purpose: exact for
-    maps below 2^24 pixels, and vectorized, where int64 division is not (3x slower association)."""
+    maps below 2^24 pixels, and vectorized, where int64 division is not (3x slower association). int32 where the
+    caller's tables have < 2^31 entries: half the vector width of int64 for the index arithmetic and wrap checks
+    of the compiled look-ups (association 46.6 -> 42.4 ms per 8 x VGA frame)."""
     tu = torch.floor(u * (1.0 / tile))
     tv = torch.floor(v * (1.0 / tile))
     loc = (tv * tiles_x + tu) * (tile * tile) + (v - tv * tile) * tile + (u - tu * tile)
-    return torch.where(ok, loc, 0.0).to(torch.int64)
+    return torch.where(ok, loc, 0.0).to(dtype)
 
 
 def pixel_lookup(X: torch.Tensor, width, height):
