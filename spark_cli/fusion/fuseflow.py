@@ -340,9 +340,16 @@ def compiled_kernel(fn):
     seen_by's pairs and samples."""
     key = (fn.__name__, id(torch.compile))  # a replaced torch.compile (tests) gets its own entry
     if key not in _COMPILED:
+        import torch._dynamo.config as dynamo_config
         import torch._inductor.config as inductor_config
 
         release_gil_in_kernels()  # our decode / temporal / writer threads run while a kernel does
+        # Dynamo keeps one variant per torch thread count (its global-state guard) and, for accumulate, per chunk
+        # shape (2) and add/copy (2): 4 per thread count. At the default limit of 8 the third thread count the
+        # governor tries (a machine with more than 2 cores) ran accumulate eager, ~3x slower, for the whole run.
+        need = 4 * (os.cpu_count() or 1) + 4
+        if dynamo_config.recompile_limit < need:
+            dynamo_config.recompile_limit = need
         # Every look-up index is masked to a valid row before use (tile_index), so the per-element bounds
         # checks inductor adds to indirect loads only cost time.
         inductor_config.assert_indirect_indexing = False
