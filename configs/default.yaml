@@ -127,7 +127,6 @@ calib:
   sigma_px: 3.0
   sparse_weight: 1.0
   dense_samples: 1500
-  normal_base: 0.0  # metres either side of a pixel its dense-term normal spans (0: 3 px)
   dense_frames: 4
   dense_dist_start: 0.15
   dense_dist_end: 0.02

@@ -178,7 +178,6 @@ class CalibConfig:
     sigma_px: float = 3.0  # keypoint reprojection noise, pixels (wide-baseline SIFT localizes to a few px)
     sparse_weight: float = 1.0  # extra factor on the keypoint part of L_geo (0 = dense only)
     dense_samples: int = 1500  # source pixels per camera and frame for the dense term
-    normal_base: float = 0.0  # metres either side of a pixel its dense-term normal is taken over (0: a 3-px stencil; calib/dense.py)
     dense_frames: int = 4  # frames whose depth enters the offline dense term (the colour frames, then depth-only people frames)
     dense_dist_start: float = 0.15  # metres, association gate of the first outer round (coarse priors)
     dense_dist_end: float = 0.02  # metres, gate of the last rounds (geometric schedule; 1 cm stopped start-dependent on real Kinect data)
@@ -416,7 +415,7 @@ RULES: dict[str, Rule] = {
     "calib.verify_min_agree": UNIT, "calib.verify_min_normals": UNIT, "calib.verify_min_points": POS, "calib.verify_front_weight": Rule(lo=0.0),
     "calib.verify_margin": UNIT, "calib.verify_dyn_weight": Rule(lo=0.0), "calib.verify_max_dyn_front": UNIT, "calib.verify_min_dyn_points": POS, "calib.verify_floor_deg": POS, "calib.verify_floor_dist": POS, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
     "calib.place_max_partners": POS, "calib.plane_max": POS, "calib.plane_dist": POS, "calib.plane_min_share": UNIT, "calib.plane_min_angle": Rule(lo=1.0, hi=89.0), "calib.plane_angle_tol": POS, "calib.plane_hypotheses": POS,
-    "calib.people_frames": Rule(lo=0), "calib.normal_base": Rule(lo=0), "calib.people_min_px": POS, "calib.people_gate": POS, "calib.people_min_spread": POS,
+    "calib.people_frames": Rule(lo=0), "calib.people_min_px": POS, "calib.people_gate": POS, "calib.people_min_spread": POS,
     "calib.people_min_frames": POS, "calib.people_opposed_deg": Rule(lo=0.0, hi=180.0), "calib.slide_search": Rule(lo=0.0), "calib.people_hypotheses": POS, "calib.people_icp_iters": POS, "calib.people_icp_gate": POS,
     "calib.people_icp_min_gate": POS, "calib.people_icp_min_static_gate": POS, "calib.people_icp_sigma": POS, "calib.people_icp_static_sigma": POS, "calib.pin_shift": POS, "calib.pin_tol": POS,
     "calib.bump_inlier": POS, "calib.bump_drop": UNIT, "calib.bump_share": UNIT,

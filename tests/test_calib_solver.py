@@ -152,34 +152,6 @@ def test_dense_points_and_normals_on_a_tilted_plane():
     np.testing.assert_allclose(((a.p - a.q) * a.n).sum(1), 0.0, atol=1e-6)
 
 
-def test_wide_normal_stencil_at_range():
-    """A floor 3.5 m away at VGA with Kinect-level noise (sigma 1.4 cm per pixel): over a 3-px stencil (2 cm) the
-    smoothed points' noise tilts the normals by degrees (3.3 median); normal_base = 5 cm (8 px there) cuts the tilt
-    towards the stencils' ratio 3/8 (measured 0.44), and the normals stay the plane's on average (the stencil falls
-    back to 3 px where its ends leave the valid band). Three noise seeds."""
-    from spark_cli.calib import dense
-
-    H, W = 480, 640
-    K = np.array([[525.0, 0, 319.5], [0, 525, 239.5], [0, 0, 1]])
-    nrm = np.array([0.0, -0.6, -0.8])  # a plane seen obliquely
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-    z = 2.8 / -(rays @ nrm)
-    for seed in range(3):
-        rng = np.random.default_rng(seed)
-        depth = (z + rng.normal(0, 0.014, z.shape)).astype(np.float32)
-        depth[(z < 3.0) | (z > 4.0)] = 0  # the band around 3.5 m
-        tilt = {}
-        for base in (0.0, 0.05):
-            views = dense.prepare([depth], K[None], 2000, np.random.default_rng(0), normal_base=base)
-            flat = views.samples[0]
-            N = views.normals(flat).double().numpy()
-            tilt[base] = np.degrees(np.arccos(np.clip(N @ nrm, -1, 1)))
-            assert np.degrees(np.arccos(np.clip(np.linalg.norm(N.mean(0)) ** -1 * N.mean(0) @ nrm, -1, 1))) < 0.3  # unbiased
-        assert np.median(tilt[0.0]) > 1.5, tilt[0.0]
-        assert np.median(tilt[0.05]) < 0.6 * np.median(tilt[0.0]), (np.median(tilt[0.05]), np.median(tilt[0.0]))
-
-
 def test_creep_extrapolates_a_shrinking_one_way_walk():
     """refine.creep: steps d, q d, q^2 d (q = 0.8) leave the geometric tail |q^2 d| q / (1 - q) = 4 |q^2 d| to go;
     steps that turn (settling back and forth) or fewer than 3 steps say nothing (0); a walk that does not slow down is

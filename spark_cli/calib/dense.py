@@ -33,37 +33,17 @@ class DepthViews:
     samples: list[torch.Tensor]  # per camera, flat pixel indices (within the camera) sampled as sources
     patch: torch.Tensor  # (N*H*W,3) patch means everywhere: the normal's stencil (a neighbour may itself be invalid)
     sigma_scale: float = 1.0  # noise of the (smoothed) points relative to raw depth noise
-    normal_base: float = 0.0  # metres: the normal's stencil spans about this much to either side (0: `radius` px)
     table: tuple | None = field(default=None, repr=False)  # cached source table (_sources)
     last: tuple | None = field(default=None, repr=False)  # the last projection (_project_pairs) and its poses
 
     def normals(self, flat: torch.Tensor) -> torch.Tensor:
-        """Unit normals (M,3) facing the camera at global flat pixel indices (valid pixels only), from patch means
-        `radius` px to either side; with normal_base, about that many metres at the pixel's depth (radius..4 radius
-        px) where the four stencil ends have depth. A 3-px stencil at 3-4 m spans ~2 cm of Kinect depth with ~5 mm
-        of smoothed noise: floor normals tilted ~2 deg (median), which lends the floor information along itself, and
-        the re-associated solve drifted 7 mm from the truth along it (plain-people seed 27; 5 cm: 0.7 mm). Falling
-        back to 3 px where the wide normal differs from it by > 30 deg (corners) or its ends are not valid pixels
-        brought the drift back (4.4 / 4.8 mm): the short normals there are the noisy ones."""
-        n = self._stencil(flat, self.radius, self.radius)
-        if self.normal_base <= 0:
-            return n
-        N, H, W = self.shape
-        f = self.K[flat // (H * W), 0, 0]
-        r = torch.clamp(torch.round(self.normal_base * f / self.patch[flat][:, 2].clamp(min=0.1)), self.radius, 4 * self.radius).long()
-        pix = flat % (H * W)
-        u, v = pix % W, pix // W
-        rx = torch.minimum(torch.minimum(r, u), W - 1 - u)
-        ry = torch.minimum(torch.minimum(r, v), H - 1 - v)
-        wide = self._stencil(flat, rx, ry)
-        z = self.patch[:, 2]
-        ok = (z[flat + rx] > 0) & (z[flat - rx] > 0) & (z[flat + ry * W] > 0) & (z[flat - ry * W] > 0)  # a zero patch mean: no depth
-        return torch.where(ok[:, None], wide, n)
-
-    def _stencil(self, flat: torch.Tensor, rx, ry) -> torch.Tensor:
-        W = self.shape[2]
+        """Unit normals (M,3) facing the camera at global flat pixel indices (valid pixels only: the stencil
+        of a valid pixel stays inside its own image)."""
+        W, r = self.shape[2], self.radius
         P = self.patch
-        c = torch.cross(P[flat + rx] - P[flat - rx], P[flat + ry * W] - P[flat - ry * W], dim=-1)
+        dx = P[flat + r] - P[flat - r]
+        dy = P[flat + r * W] - P[flat - r * W]
+        c = torch.cross(dx, dy, dim=-1)
         c = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
         return torch.where(((c * P[flat]).sum(-1) > 0)[:, None], -c, c)
 
@@ -141,7 +121,7 @@ def _smoothed(D: torch.Tensor, K: torch.Tensor, r: int, max_edge: float) -> tupl
 
 
 def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.random.Generator, max_edge: float = 0.05, device: str = "cpu",
-            normal_radius: int = 3, smooth: bool = True, smooth_sigma: float = 0.3, normal_base: float = 0.0) -> DepthViews:
+            normal_radius: int = 3, smooth: bool = True, smooth_sigma: float = 0.3) -> DepthViews:
     """Back-project all cameras of one frame, smooth, and draw `samples` valid source pixels per camera."""
     D = torch.as_tensor(np.stack(depths), dtype=torch.float32, device=device)
     Kt = torch.as_tensor(K, dtype=torch.float32, device=device)
@@ -161,7 +141,7 @@ def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.rando
             sel = torch.as_tensor(rng.choice(len(idx), samples, replace=False), device=idx.device)
             idx = idx[sel]
         picks.append(idx)
-    return DepthViews(P, valid.reshape(-1), Kt, (N, H, W), normal_radius, picks, S, smooth_sigma if smooth else 1.0, normal_base)
+    return DepthViews(P, valid.reshape(-1), Kt, (N, H, W), normal_radius, picks, S, smooth_sigma if smooth else 1.0)
 
 
 def _sources(views: DepthViews):

@@ -133,7 +133,7 @@ class OnlineCalibrator:
             return self.T.copy()
         f = cfg.online_downsample or max(1, frame.depth[0].shape[1] // 160)
         depths, K = downsample(frame.depth, frame.K, f)
-        views = dense.prepare(depths, K, cfg.online_samples, self.rng, device=dense.resolve_device(cfg.device), normal_base=cfg.normal_base)
+        views = dense.prepare(depths, K, cfg.online_samples, self.rng, device=dense.resolve_device(cfg.device))
         t = frame.index
         ps = self.pair_scores(views)
         moved = self.detect_moved(ps)

@@ -322,7 +322,7 @@ def _scale_from_matches(T: np.ndarray, matches: list[PairMatches]) -> float | No
 
 def _scale_from_depth_consistency(T: np.ndarray, frame: Frame, cams: list[int], cfg: CalibConfig) -> float | None:
     """Without registered color or network depth: the scale whose poses make the depth maps agree best."""
-    views = dense.prepare(frame.depth, frame.K, 400, np.random.default_rng(cfg.seed), device=dense.resolve_device(cfg.device), normal_base=cfg.normal_base)
+    views = dense.prepare(frame.depth, frame.K, 400, np.random.default_rng(cfg.seed), device=dense.resolve_device(cfg.device))
     pairs = [(i, j) for i in cams for j in cams if i != j]
     best, best_s = -1.0, None
     base = np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1).max()

@@ -166,7 +166,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
     n = len(T)
     K = frames[0].K
     rng = np.random.default_rng(cfg.seed)
-    views = [dense.prepare(f.depth, K, cfg.dense_samples, rng, device=dense.resolve_device(cfg.device), normal_base=cfg.normal_base) for f in frames]
+    views = [dense.prepare(f.depth, K, cfg.dense_samples, rng, device=dense.resolve_device(cfg.device)) for f in frames]
     L_prior = prior_sqrt_infos(prior_covs, n, cfg)
     failed: dict[int, str] = {}
     T = T.copy()
