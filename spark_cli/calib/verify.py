@@ -48,6 +48,7 @@ class Views:
     floor: dict = field(default_factory=dict)  # camera -> (n, d) of the floor its people walk on (None: unknown)
     moving: dict = field(default_factory=dict, repr=False)  # camera -> its moving points and their frames (_moving)
     usable: dict = field(default_factory=dict, repr=False)  # camera -> its usable points and normals (_pair)
+    counts: dict = field(default_factory=dict, repr=False)  # (_pair / _dyn_pair, k, j, T_jk, tolerances) -> counts (_counts)
 
     @property
     def pts(self) -> torch.Tensor:  # (N,H,W,3), the scored frame
@@ -200,6 +201,15 @@ def _pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
     return int(land.sum()), int(agree.sum()), int(front.sum()), int(nok)
 
 
+def _counts(fn, V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
+    """fn(V, k, j, T_jk, cfg), cached: a pair at the same relative pose is scored again under other partner sets and
+    by other callers (plain-people seed 0: 712 of 1548 pairs were such repeats)."""
+    key = (fn.__name__, k, j, T_jk.numpy().tobytes(), cfg.depth_sigma0, cfg.depth_sigma2, cfg.verify_sigmas, cfg.verify_tol)
+    if key not in V.counts:
+        V.counts[key] = fn(V, k, j, T_jk, cfg)
+    return V.counts[key]
+
+
 def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig) -> Score:
     """Verify camera k at pose T[k] against `partners` at T[j] (T: (N,4,4), any common frame)."""
     land = agree = front = nok = dland = dfront = 0
@@ -209,12 +219,12 @@ def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig
             continue
         Tjk = torch.as_tensor(se3.inverse(T[j]) @ T[k], dtype=torch.float32)
         Tkj = torch.linalg.inv(Tjk)
-        a = _pair(V, k, j, Tjk, cfg)
-        b = _pair(V, j, k, Tkj, cfg)
+        a = _counts(_pair, V, k, j, Tjk, cfg)
+        b = _counts(_pair, V, j, k, Tkj, cfg)
         if a[0] + b[0] >= cfg.verify_min_points:
             used += 1
         land, agree, front, nok = land + a[0] + b[0], agree + a[1] + b[1], front + a[2] + b[2], nok + a[3] + b[3]
-        for dl, df in (_dyn_pair(V, k, j, Tjk, cfg), _dyn_pair(V, j, k, Tkj, cfg)):
+        for dl, df in (_counts(_dyn_pair, V, k, j, Tjk, cfg), _counts(_dyn_pair, V, j, k, Tkj, cfg)):
             dland, dfront = dland + dl, dfront + df
     if land < cfg.verify_min_points:
         return Score(-1.0, 0.0, 0.0, 0.0, land, used, False,
