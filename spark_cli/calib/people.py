@@ -29,6 +29,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from spark_cli.calib.priors import kabsch
+from spark_cli.calib.solver import cross
 from spark_cli.calib.verify import Views, distinct
 from spark_cli.config import CalibConfig
 from spark_cli.geometry import se3
@@ -60,11 +61,6 @@ def blobs(V: Views, k: int, min_px: int) -> list[list[tuple[np.ndarray, np.ndarr
                 fr.append((c, c + _UP * a))
         out.append(fr)
     return out
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a x b of (M,3) arrays (np.cross has a large per-call overhead for the many small calls here)."""
-    return np.c_[a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2], a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]]
 
 
 def track_hypotheses(bk: list, bp: list, cfg: CalibConfig) -> list[np.ndarray]:
@@ -277,7 +273,7 @@ class Tracks:
                         r.append(rr)
                         sg.append(np.full(len(rr), sign))
             P, A, sg = np.concatenate(P), np.concatenate(A), np.concatenate(sg)
-            J = sg[:, None] * np.c_[_cross(P, A), A]
+            J = sg[:, None] * np.c_[cross(P, A), A]
             w = np.full(len(P), w_dyn)
             w[: len(xs_)] = 1.0
             r = np.concatenate(r)

@@ -37,6 +37,15 @@ def skew(v: np.ndarray) -> np.ndarray:
     return S
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b of (M,3) arrays: np.cross's arithmetic (the same bits) without its per-call overhead and copies."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def increment(x6: np.ndarray) -> np.ndarray:
     """[rotvec, t] -> 4x4 (batched): the left increment used by the solver."""
     T = np.tile(np.eye(4), x6.shape[:-1] + (1, 1))
@@ -107,6 +116,7 @@ class Problem:
     sigma_px: float = 1.0  # keypoint reprojection noise, pixels
     robust_k: float = 2.0  # huber threshold in standard deviations
     slot: dict = field(default_factory=dict)
+    groups: dict = field(default_factory=dict, repr=False, compare=False)  # _grouping's cache
 
     def __post_init__(self):
         self.slot = {k: s for s, k in enumerate(self.free)}
@@ -189,13 +199,17 @@ def _blocks(pb: Problem, T: np.ndarray):
         out.append(_reproj_block(T, pb.K, m.j, m.i, m.p_j, m.uv_i, w) + (True,))
     d = pb.dense
     if d is not None and len(d) and pb.lam > 0:
-        X = np.einsum("mij,mj->mi", T[d.i, :3, :3], d.p) + T[d.i, :3, 3]
-        Q = np.einsum("mij,mj->mi", T[d.j, :3, :3], d.q) + T[d.j, :3, 3]
-        nw = np.einsum("mij,mj->mi", T[d.j, :3, :3], d.n)
+        # take from contiguous copies: the same values as T[d.i, :3, :3], several times faster (and j's once)
+        R, t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
+        Rj = np.take(R, d.j, axis=0)
+        X = np.einsum("mij,mj->mi", np.take(R, d.i, axis=0), d.p) + np.take(t, d.i, axis=0)
+        Q = np.einsum("mij,mj->mi", Rj, d.q) + np.take(t, d.j, axis=0)
+        nw = np.einsum("mij,mj->mi", Rj, d.n)
         w = (sl / d.sigma)[:, None]
-        r = w[:, 0] * (nw * (X - Q)).sum(1)
-        Ji = w[:, :, None] * np.concatenate([np.cross(X, nw), nw], axis=1)[:, None, :]
-        Jj = w[:, :, None] * np.concatenate([np.cross(nw, X - Q) - np.cross(Q, nw), -nw], axis=1)[:, None, :]
+        XQ = X - Q
+        r = w[:, 0] * (nw * XQ).sum(1)
+        Ji = w[:, :, None] * np.concatenate([cross(X, nw), nw], axis=1)[:, None, :]
+        Jj = w[:, :, None] * np.concatenate([cross(nw, XQ) - cross(Q, nw), -nw], axis=1)[:, None, :]
         out.append((r[:, None], [(d.i, Ji), (d.j, Jj)], True))
     free = np.array(pb.free, dtype=int)
     for target, L, scale in ((pb.prior, pb.prior_sqrt_info, 1.0), (pb.temp, pb.temp_sqrt_info, np.sqrt(pb.mu))):
@@ -219,6 +233,30 @@ def residuals(pb: Problem, x: np.ndarray, with_jac: bool = True):
     return A.result()
 
 
+def _grouping(pb: Problem, cams: list[np.ndarray], d: int):
+    """(slots (M, cams in block) in group order, the row order that groups a block's residual rows (None: already
+    grouped), the groups' row cuts) of a block touching cameras `cams` (each (M,)): the same at every evaluation of
+    a problem, so cached on it (keyed by the cameras themselves)."""
+    key = (d,) + tuple(np.asarray(c, dtype=int).tobytes() for c in cams)
+    if key not in pb.groups:
+        ns = len(pb.free)
+        lut = np.full(len(pb.T0), -1)
+        for k, sl in pb.slot.items():
+            lut[k] = sl
+        slots = np.stack([lut[np.asarray(c, dtype=int)] for c in cams], 1)  # (M, cams in block)
+        M = len(slots)
+        gk = np.zeros(M, dtype=np.int64)
+        for c in range(slots.shape[1]):
+            gk = gk * (ns + 1) + (slots[:, c] + 1)
+        rows = None
+        if np.any(np.diff(gk) < 0):
+            order = np.argsort(gk, kind="stable")
+            gk, slots = gk[order], slots[order]
+            rows = (order[:, None] * d + np.arange(d)).ravel()
+        pb.groups[key] = (slots, rows, np.r_[0, np.flatnonzero(np.diff(gk)) + 1, M] * d)
+    return pb.groups[key]
+
+
 def _normal_eqs(pb: Problem, x: np.ndarray):
     """Huber cost, gradient J^T W r and normal matrix J^T W J (W: IRLS weights) at x, straight from the blocks.
 
@@ -230,29 +268,19 @@ def _normal_eqs(pb: Problem, x: np.ndarray):
     r_all = np.concatenate([b[0].ravel() for b in blocks]) if blocks else np.zeros(0)
     cost, w_all = _huber(r_all, pb.robust_k)
     ns = len(pb.free)
-    lut = np.full(len(pb.T0), -1)
-    for k, sl in pb.slot.items():
-        lut[k] = sl
     H, H_geo, g = np.zeros((6 * ns, 6 * ns)), np.zeros((6 * ns, 6 * ns)), np.zeros(6 * ns)
     at = 0
     for r, cams, geo in blocks:
         M, d = r.shape
         w = w_all[at : at + M * d]
         at += M * d
-        slots = np.stack([lut[np.asarray(c, dtype=int)] for c, _ in cams], 1)  # (M, cams in block)
+        slots, rows, cuts = _grouping(pb, [c for c, _ in cams], d)
         A = np.concatenate([J.reshape(M * d, 6) for _, J in cams], axis=1)  # (M*d, 6 * cams in block)
-        key = np.zeros(M, dtype=np.int64)
-        for c in range(slots.shape[1]):
-            key = key * (ns + 1) + (slots[:, c] + 1)
-        if np.any(np.diff(key) < 0):
-            order = np.argsort(key, kind="stable")
-            key, slots = key[order], slots[order]
-            rows = (order[:, None] * d + np.arange(d)).ravel()
-            A, w, rr = A[rows], w[rows], r.ravel()[rows]
+        if rows is not None:
+            A, w, rr = np.take(A, rows, axis=0), w[rows], r.ravel()[rows]
         else:
             rr = r.ravel()
         AW = A * w[:, None]
-        cuts = np.r_[0, np.flatnonzero(np.diff(key)) + 1, M] * d
         for lo, hi in zip(cuts[:-1], cuts[1:]):
             Hg, gg = AW[lo:hi].T @ A[lo:hi], AW[lo:hi].T @ rr[lo:hi]
             sl = slots[lo // d]
