@@ -225,13 +225,15 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
             bad = photo_failures(frames[0], T, cams, ref, assoc, cfg)
         if not bad:
             break
+        assoc = None  # cameras left (the rest solved again): associated again below
         failed.update(bad)
         cams = [k for k in cams if k not in bad]
         if variant != "prior":
             sol = run_rounds(cams, [cfg.dense_dist_end], cfg.converge_rounds)
     free = [k for k in cams if k != ref and k not in fixed]
-    assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
-    H = information(Problem(T, free, K, matches_of(cams, cfg.dense_dist_end), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
+    if assoc is None:
+        assoc = associate_all(views, T, ordered_pairs(cams), cfg.dense_dist_end, cfg)
+        H = information(Problem(T, free, K, matches_of(cams, cfg.dense_dist_end), assoc, lam=1.0, sigma_px=cfg.sigma_px, robust_k=cfg.robust_k))
     cov = sol.cov if sol is not None else np.zeros((n, 6, 6))
     if sol is None:  # prior only: the prior's own uncertainty
         for k in free:
