@@ -85,7 +85,11 @@ class Placer:
         """Camera k's cloud of the room without the people (a person in both clouds, seen from two sides, pulls an
         ICP by its thickness): static_depth over the frames."""
         if k not in self._bg:
-            d = static_depth(np.stack([fr[k] for fr in self.depths])) if len(self.depths) >= 3 else self.depth[k]
+            d = self.depth[k]
+            if len(self.depths) >= 3:  # per pixel: of the pixels P.cloud reads only (a quarter of them at VGA)
+                s = P.cloud_stride(d.shape[1])
+                d = np.zeros(d.shape)
+                d[::s, ::s] = static_depth(np.stack([fr[k][::s, ::s] for fr in self.depths]))
             self._bg[k] = P.cloud(d.astype(self.depth[k].dtype), self.K[k], self.cfg.geo_voxel)
         return self._bg[k]
 

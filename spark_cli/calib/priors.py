@@ -95,11 +95,16 @@ class Cloud:
         return self._fpfh
 
 
+def cloud_stride(image_width: int, width: int = 320) -> int:
+    """`cloud` reads every s-th pixel of each row and column only."""
+    return max(1, image_width // width)
+
+
 def cloud(depth: np.ndarray, K: np.ndarray, voxel: float, width: int = 320) -> Cloud:
     """From every s-th pixel (s: about `width` px wide): the voxel grid keeps ~1 point per voxel anyway."""
     import open3d as o3d
 
-    s = max(1, depth.shape[1] // width)
+    s = cloud_stride(depth.shape[1], width)
     d = depth[::s, ::s]
     v, u = np.nonzero(d > 0)
     pts = unproject_points(u * s, v * s, d[v, u].astype(np.float64), K)
