@@ -35,10 +35,23 @@ class DepthViews:
     sigma_scale: float = 1.0  # noise of the (smoothed) points relative to raw depth noise
     table: tuple | None = field(default=None, repr=False)  # cached source table (_sources)
     last: tuple | None = field(default=None, repr=False)  # the last projection (_project_pairs) and its poses
+    known: tuple | None = field(default=None, repr=False)  # (normal per pixel, taken yet?) of the pixels normals() was asked
 
     def normals(self, flat: torch.Tensor) -> torch.Tensor:
         """Unit normals (M,3) facing the camera at global flat pixel indices (valid pixels only: the stencil
-        of a valid pixel stays inside its own image)."""
+        of a valid pixel stays inside its own image). Each pixel's normal is taken once: the association asks for
+        mostly the same target pixels every round."""
+        if self.known is None:
+            self.known = (torch.zeros((len(self.valid), 3), dtype=self.patch.dtype, device=flat.device),
+                          torch.zeros(len(self.valid), dtype=torch.bool, device=flat.device))
+        nrm, done = self.known
+        new = flat[~done[flat]]
+        if len(new):
+            new = torch.unique(new)
+            nrm[new], done[new] = self._normals(new), True
+        return nrm[flat]
+
+    def _normals(self, flat: torch.Tensor) -> torch.Tensor:
         W, r = self.shape[2], self.radius
         P = self.patch
         dx = P[flat + r] - P[flat - r]
