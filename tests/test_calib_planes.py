@@ -127,6 +127,27 @@ def test_extract_finds_a_corner_and_floor_finds_the_floor():
     assert PL.floor(found, [[] for _ in range(5)], CalibConfig()) is None
 
 
+def test_plane_fits_are_reproducible_whatever_the_thread_setting():
+    """planes.segment: the same cloud gives the same planes bit for bit, whatever Open3D's thread count was and
+    whatever other Open3D random draws came before, and the caller's thread count is restored (the RANSAC runs on
+    one thread, seeded: with several, plain-people seed 0's planes differed run to run by 0.3 deg)."""
+    import open3d as o3d
+
+    rng = np.random.default_rng(5)
+    P = np.concatenate([rng.uniform([-2, -2, 0], [2, 2, 0], (6000, 3)), rng.uniform([-2, -2, 0], [-2, 2, 2.5], (6000, 3)),
+                        rng.uniform(-2, 2, (2000, 3))]) + rng.normal(scale=0.01, size=(14000, 3))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    before = o3d.utility.get_max_threads()
+    runs = []
+    for threads in (1, 2, before):
+        o3d.utility.set_max_threads(threads)
+        o3d.utility.random.seed(123 + threads)  # other draws from the shared generator before the fit
+        runs.append([(p.n.tobytes(), p.d, p.share) for p in PL.extract(Cloud(pc, P, 0.05), CalibConfig())])
+        assert o3d.utility.get_max_threads() == threads
+    o3d.utility.set_max_threads(before)
+    assert len(runs[0]) == 2 and runs[0] == runs[1] == runs[2]
+
+
 def test_verification_rejects_a_pose_that_lays_the_floor_onto_a_wall():
     """verify._floor_error: the true pose keeps both cameras' floors together; the same pose turned 90 deg about a
     horizontal axis (a box room's planes still line up) is reported with the floor reason."""

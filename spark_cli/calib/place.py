@@ -336,15 +336,12 @@ class Placer:
         noise at 4 m): ~0 for a bare room's walls, floor and ceiling, 12-45% in furnished synth rooms. A person
         walking is no static geometry: counted, it let a bare box pass (13% off-plane) and a camera group slid
         45 cm along its walls was placed."""
-        import open3d as o3d
-
-        o3d.utility.random.seed(self.cfg.seed)  # segment_plane samples: the same cloud, the same answer
         pc = self.background(k).pc
         n0 = len(pc.points)
         for i in range(6):
             if len(pc.points) < 0.02 * n0:
                 break
-            _, idx = pc.segment_plane(0.04, 3, 200)
+            _, idx = PL.segment(pc, 0.04, 200, self.cfg.seed + i)
             pc = pc.select_by_index(idx, invert=True)
         return len(pc.points) / max(n0, 1)
 

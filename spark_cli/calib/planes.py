@@ -38,16 +38,29 @@ class Plane:
     share: float  # of the cloud's points
 
 
-def extract(cloud: Cloud, cfg: CalibConfig) -> list[Plane]:
-    """The largest planes of a (background) cloud, largest first."""
+def segment(pc, dist: float, iterations: int, seed: int):
+    """Open3D's RANSAC plane fit (model, inlier indices), reproducible: seeded, and on one thread. Its iterations run
+    in parallel, drawing from one shared generator and stopping early by a confidence test, so with several threads
+    which samples a run tried depended on the scheduling: the same cloud gave planes 0.3 deg apart from run to run
+    (plain-people seed 0's cam01), and the placement downstream differed by up to 2 mm and one camera."""
     import open3d as o3d
 
-    o3d.utility.random.seed(cfg.seed)  # RANSAC samples: the same cloud, the same planes
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        o3d.utility.random.seed(seed)
+        return pc.segment_plane(dist, 3, iterations)
+    finally:
+        o3d.utility.set_max_threads(threads)
+
+
+def extract(cloud: Cloud, cfg: CalibConfig) -> list[Plane]:
+    """The largest planes of a (background) cloud, largest first."""
     pc = cloud.pc
     n0 = max(len(pc.points), 1)
     out: list[Plane] = []
     while len(out) < cfg.plane_max and len(pc.points) >= max(3, cfg.plane_min_share * n0):
-        m, idx = pc.segment_plane(cfg.plane_dist, 3, 300)
+        m, idx = segment(pc, cfg.plane_dist, 300, cfg.seed + len(out))
         if len(idx) < cfg.plane_min_share * n0:
             break
         n, d = np.asarray(m[:3], np.float64), float(m[3])
