@@ -341,7 +341,7 @@ class Placer:
         for i in range(6):
             if len(pc.points) < 0.02 * n0:
                 break
-            _, idx = PL.segment(pc, 0.04, 1000, self.cfg.seed + i)
+            _, idx = PL.segment(pc, 0.04, self.cfg.seed + i)
             pc = pc.select_by_index(idx, invert=True)
         return len(pc.points) / max(n0, 1)
 

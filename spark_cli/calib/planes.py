@@ -38,12 +38,12 @@ class Plane:
     share: float  # of the cloud's points
 
 
-def segment(pc, dist: float, iterations: int, seed: int):
+def segment(pc, dist: float, seed: int, iterations: int = 1000):
     """Open3D's RANSAC plane fit (model, inlier indices), reproducible: seeded, and on one thread. Its iterations run
     in parallel, drawing from one shared generator and stopping early by a confidence test, so with several threads
     which samples a run tried depended on the scheduling: the same cloud gave planes 0.3 deg apart from run to run
-    (plain-people seed 0's cam01), and the placement downstream differed by up to 2 mm and one camera. Callers use
-    1000 iterations (300 on one thread placed plain-people seed 28's cam04 a quarter turn off, flagged uncertain)."""
+    (plain-people seed 0's cam01), and the placement downstream differed by up to 2 mm and one camera. 1000 iterations:
+    300 on one thread placed plain-people seed 28's cam04 a quarter turn off (flagged uncertain)."""
     import open3d as o3d
 
     threads = o3d.utility.get_max_threads()
@@ -61,7 +61,7 @@ def extract(cloud: Cloud, cfg: CalibConfig) -> list[Plane]:
     n0 = max(len(pc.points), 1)
     out: list[Plane] = []
     while len(out) < cfg.plane_max and len(pc.points) >= max(3, cfg.plane_min_share * n0):
-        m, idx = segment(pc, cfg.plane_dist, 1000, cfg.seed + len(out))
+        m, idx = segment(pc, cfg.plane_dist, cfg.seed + len(out))
         if len(idx) < cfg.plane_min_share * n0:
             break
         n, d = np.asarray(m[:3], np.float64), float(m[3])
