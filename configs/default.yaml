@@ -94,6 +94,7 @@ calib:
   verify_dyn_weight: 1.0
   verify_max_dyn_front: 0.3
   verify_min_dyn_points: 100
+  verify_people_ratio: 4.0
   verify_floor_deg: 3.0
   verify_floor_dist: 0.05
   verify_distinct_deg: 5.0

@@ -142,6 +142,7 @@ class CalibConfig:
     verify_dyn_weight: float = 1.0  # score -= weight * share of moving points (people) in front of a partner's same-frame depth
     verify_max_dyn_front: float = 0.3  # a pose putting more of the moving points into seen-empty space fails (right poses: 0.4-20 %, turned look-alikes 76-99 %)
     verify_min_dyn_points: int = 100  # moving points landed on partners' depth needed for that evidence to count
+    verify_people_ratio: float = 4.0  # a tie within the margin goes to the pose under which this many times more moving points coincide (verify._people_tie)
     verify_floor_deg: float = 3.0  # a pose must put the floor under the people within this of a partner's (floors: ~0.2 deg)
     verify_floor_dist: float = 0.05  # metres, ... and within this of its height
     verify_distinct_deg: float = 5.0  # candidates farther apart than this (or verify_distinct_t) are distinct
@@ -413,7 +414,7 @@ RULES: dict[str, Rule] = {
     "calib.online_samples": POS, "calib.online_iters": POS, "calib.online_dist": POS, "calib.temp_window": POS,
     "calib.verify_width": POS, "calib.verify_sigmas": POS, "calib.verify_tol": POS, "calib.verify_max_front": UNIT,
     "calib.verify_min_agree": UNIT, "calib.verify_min_normals": UNIT, "calib.verify_min_points": POS, "calib.verify_front_weight": Rule(lo=0.0),
-    "calib.verify_margin": UNIT, "calib.verify_dyn_weight": Rule(lo=0.0), "calib.verify_max_dyn_front": UNIT, "calib.verify_min_dyn_points": POS, "calib.verify_floor_deg": POS, "calib.verify_floor_dist": POS, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
+    "calib.verify_margin": UNIT, "calib.verify_dyn_weight": Rule(lo=0.0), "calib.verify_max_dyn_front": UNIT, "calib.verify_min_dyn_points": POS, "calib.verify_people_ratio": Rule(lo=1.0), "calib.verify_floor_deg": POS, "calib.verify_floor_dist": POS, "calib.verify_distinct_deg": POS, "calib.verify_distinct_t": POS, "calib.min_off_plane": UNIT,
     "calib.place_max_partners": POS, "calib.plane_max": POS, "calib.plane_dist": POS, "calib.plane_min_share": UNIT, "calib.plane_min_angle": Rule(lo=1.0, hi=89.0), "calib.plane_angle_tol": POS, "calib.plane_hypotheses": POS,
     "calib.people_frames": Rule(lo=0), "calib.people_min_px": POS, "calib.people_gate": POS, "calib.people_min_spread": POS,
     "calib.people_min_frames": POS, "calib.people_opposed_deg": Rule(lo=0.0, hi=180.0), "calib.slide_search": Rule(lo=0.0), "calib.people_hypotheses": POS, "calib.people_icp_iters": POS, "calib.people_icp_gate": POS,

@@ -164,3 +164,63 @@ def test_slide_search_puts_a_plane_fit_where_the_people_fit(facing):
         assert np.linalg.norm(Y[:3, 3] - truth[:3, 3]) < 0.05, (p, k, Y[:3, 3] - truth[:3, 3])
         done += 1
     assert done >= 3
+
+
+def test_people_coincide_at_the_truth_not_under_a_turn_or_a_slide(facing):
+    """Score.dyn_agree, the moving points landing on a partner's moving points of the same frame at their depth: at
+    the truth at least verify_min_dyn_points for every camera, at least verify_people_ratio times what the room's
+    180-deg turn about its vertical centre line leaves (the people land on the walls or nowhere), and more than a
+    40 cm slide along the image x leaves."""
+    placer, G = facing
+    cfg = placer.cfg
+    up = -G[:, :3, 1].mean(0)
+    up /= np.linalg.norm(up)
+    c = G[:, :3, 3].mean(0)  # two facing walls of cameras: their centres' mean is over the room's centre
+    S = np.eye(4)
+    S[:3, :3] = Rotation.from_rotvec(np.pi * up).as_matrix()
+    S[:3, 3] = c - S[:3, :3] @ c
+    for k in (1, 2, 3):
+        ps = [j for j in range(4) if j != k]
+        slid = G[k].copy()
+        slid[:3, 3] += 0.4 * G[k][:3, 0]
+        truth = verify.score(placer.views, G, k, ps, cfg).dyn_agree
+        assert truth >= cfg.verify_min_dyn_points, (k, truth)
+        W = G.copy()
+        W[k] = S @ G[k]
+        turned = verify.score(placer.views, W, k, ps, cfg).dyn_agree
+        W[k] = slid
+        shifted = verify.score(placer.views, W, k, ps, cfg).dyn_agree
+        # measured: 0 under the turn; 34-1484 under the slide (people are ~0.5 m wide, and two walk): a slide is the
+        # pin test's to find, a tie between turns the people's
+        assert truth >= cfg.verify_people_ratio * turned and truth > shifted, (k, truth, turned, shifted)
+
+
+def _scored(score: float, dyn_agree: int, passed: bool = True) -> verify.Score:
+    return verify.Score(score, 0.9, 0.0, 0.9, 5000, 2, passed, "" if passed else "fails", 0.01, 20000, dyn_agree)
+
+
+@pytest.mark.parametrize("agree_a, agree_b, winner", [
+    (0, 19016, "b"),  # plain-people seed 9's cam04: its 180-deg turn (a) vs the truth (b)
+    (400, 1600, "b"),  # exactly the ratio (4)
+    (401, 1600, None),  # just under it: ambiguous
+    (0, 99, None),  # fewer than verify_min_dyn_points coincide: no evidence
+    (5000, 0, "a"),  # the better score and the people: placed, with the note
+])
+def test_a_tie_within_the_margin_goes_to_the_pose_the_people_confirm(agree_a, agree_b, winner):
+    """verify.choose on two distinct candidates 0.004 of score apart (within verify_margin 0.05): ambiguous unless
+    the people settle it (verify._people_tie); scores given through choose's cache, so the numbers are hand-set."""
+    cfg = CalibConfig()
+    T = np.tile(np.eye(4), (3, 1, 1))
+    a = verify.Candidate(se3.make(Rotation.from_rotvec([0, np.pi, 0]).as_matrix(), np.array([0.0, 0, 4.0])), "a")
+    b = verify.Candidate(np.eye(4), "b")
+    cache = {(1, a.T.tobytes(), (0, 2)): _scored(0.993, agree_a), (1, b.T.tobytes(), (0, 2)): _scored(0.989, agree_b)}
+    d = verify.choose(None, T, 1, [0, 2], [a, b], cfg, cache)
+    if winner is None:
+        assert not d.accepted and d.reason.startswith("ambiguous: two registrations") and not d.note, d
+    else:
+        assert d.accepted and d.source == winner and d.note.startswith("a tie within the margin settled by the people"), d
+        assert f"under {winner} {max(agree_a, agree_b)} of their points coincide" in d.note
+    # a failing candidate is never the one the people pick
+    cache[(1, b.T.tobytes(), (0, 2))] = _scored(0.989, 19016, passed=False)
+    d = verify.choose(None, T, 1, [0, 2], [a, b], cfg, cache)
+    assert d.source == "a" and not d.note

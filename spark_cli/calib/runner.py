@@ -474,9 +474,10 @@ def placement_report(st: Start, ids: list[str]) -> dict:
     """Per non-reference camera: every candidate scored (source, score, agree, free-space share), the winner, the margin."""
     out = {}
     for k, d in st.prior.decisions.items():
-        out[ids[k]] = {"winner": d.source, "accepted": d.accepted, "margin": _finite(d.margin), "reason": d.reason,
+        out[ids[k]] = {"winner": d.source, "accepted": d.accepted, "margin": _finite(d.margin), "reason": d.reason, "note": d.note,
                        "candidates": [{"source": c.source, "score": c.score.score, "agree": c.score.agree, "free_space": c.score.front,
-                                       "normals": c.score.normals, "points": c.score.landed, "passed": c.score.passed}
+                                       "normals": c.score.normals, "points": c.score.landed, "people_coincide": c.score.dyn_agree,
+                                       "passed": c.score.passed}
                                       for c in d.candidates if c.score is not None]}
     return out
 

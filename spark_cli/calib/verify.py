@@ -71,6 +71,7 @@ class Score:
     reason: str = ""
     dyn_front: float = 0.0  # share of landed moving points in front of the partner's depth of the same frame
     dyn_landed: int = 0
+    dyn_agree: int = 0  # landed moving points on a partner's moving points of the same frame, at its depth
     floor_deg: float = 0.0  # angle between k's floor and a partner's under the pose (0: unknown)
 
     def short(self) -> str:
@@ -142,17 +143,20 @@ def _moving(V: Views, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     return V.moving[k]
 
 
-def _dyn_pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig) -> tuple[int, int]:
-    """(landed, front) of k's moving points of every frame moved into j, against j's depth of the same frame."""
+def _dyn_pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig) -> tuple[int, int, int]:
+    """(landed, front, agree) of k's moving points of every frame moved into j, against j's depth of the same frame;
+    agree: on j's own moving points of that frame, within tolerance (the same person at the same place)."""
     F, N, H, W = V.dyn.shape
     pts, fr = _moving(V, k)
     if not len(pts):
-        return 0, 0
+        return 0, 0, 0
     u, v, z, inside = _project(V.K[j], pts @ T_jk[:3, :3].T + T_jk[:3, 3], H, W)
-    dj = V.depths[fr[inside], j, v, u]
+    f = fr[inside]
+    dj = V.depths[f, j, v, u]
     on = dj > 0
-    z, dj = z[on], dj[on]
-    return int(on.sum()), int((z < dj - _tolerance(z, dj, cfg)).sum())
+    z, dj, moving = z[on], dj[on], V.dyn[f[on], j, v[on], u[on]]
+    tol = _tolerance(z, dj, cfg)
+    return int(on.sum()), int((z < dj - tol).sum()), int((moving & ((z - dj).abs() <= tol)).sum())
 
 
 def dyn_line(V: Views, k: int, j: int, T_jk: np.ndarray, e: np.ndarray, steps: np.ndarray, cfg: CalibConfig) -> np.ndarray:
@@ -212,7 +216,7 @@ def _counts(fn, V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
 
 def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig) -> Score:
     """Verify camera k at pose T[k] against `partners` at T[j] (T: (N,4,4), any common frame)."""
-    land = agree = front = nok = dland = dfront = 0
+    land = agree = front = nok = dland = dfront = dagree = 0
     used = 0
     for j in partners:
         if j == k:
@@ -224,8 +228,8 @@ def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig
         if a[0] + b[0] >= cfg.verify_min_points:
             used += 1
         land, agree, front, nok = land + a[0] + b[0], agree + a[1] + b[1], front + a[2] + b[2], nok + a[3] + b[3]
-        for dl, df in (_counts(_dyn_pair, V, k, j, Tjk, cfg), _counts(_dyn_pair, V, j, k, Tkj, cfg)):
-            dland, dfront = dland + dl, dfront + df
+        for dl, df, da in (_counts(_dyn_pair, V, k, j, Tjk, cfg), _counts(_dyn_pair, V, j, k, Tkj, cfg)):
+            dland, dfront, dagree = dland + dl, dfront + df, dagree + da
     if land < cfg.verify_min_points:
         return Score(-1.0, 0.0, 0.0, 0.0, land, used, False,
                      f"too little overlap with the placed cameras to verify it ({land} points land on their depth, need {cfg.verify_min_points})")
@@ -248,7 +252,7 @@ def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig
         why = f"only {100 * nm:.0f}% of the agreeing points have agreeing normals (need {100 * cfg.verify_min_normals:.0f}%)"
     else:
         why = ""
-    return Score(s, ag, fr, nm, land, used, not why, why, dfr, dland, floor_deg)
+    return Score(s, ag, fr, nm, land, used, not why, why, dfr, dland, dagree, floor_deg)
 
 
 def _floor_error(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig) -> tuple[str, float]:
@@ -292,6 +296,7 @@ class Decision:
     reason: str  # why not accepted (empty when accepted)
     candidates: list = field(default_factory=list)
     planar: bool = False  # rejected because the camera sees only large planes (place.Placer._check)
+    note: str = ""  # how a tie within the margin was settled (_people_tie)
 
     def summary(self) -> str:
         if self.best is None:
@@ -303,6 +308,25 @@ class Decision:
 def distinct(A: np.ndarray, B: np.ndarray, cfg: CalibConfig) -> bool:
     rot, tr = se3.pose_error(A, B)
     return bool(rot > cfg.verify_distinct_deg or tr > cfg.verify_distinct_t)
+
+
+def _people_tie(order: list[Candidate], cfg: CalibConfig) -> tuple[Candidate, str]:
+    """(winner, note) of candidates sorted by score: the best, or -- where distinct poses explain the static depth
+    within the margin -- the passing one under which the people coincide: its moving points land on the partners'
+    moving points of the same frame, at their depth (Score.dyn_agree), at least verify_min_dyn_points of them and
+    verify_people_ratio times as many as under any other pose within the margin. A person cannot be in two places
+    at once: a bare room's turns and slides line up its walls, not the people (plain-people seed 9's cam04: the
+    truth's 19 016 vs 0 for its 180-deg turn, scores 0.989 vs 0.993)."""
+    best = order[0]
+    tied = [c for c in order if best.score.score - c.score.score < cfg.verify_margin and c.score.landed >= cfg.verify_min_points]
+    if not best.score.passed or not any(distinct(c.T, best.T, cfg) for c in tied):
+        return best, ""
+    top = max((c for c in tied if c.score.passed), key=lambda c: c.score.dyn_agree)
+    rest = max((c.score.dyn_agree for c in tied if distinct(c.T, top.T, cfg)), default=0)
+    if top.score.dyn_agree < cfg.verify_min_dyn_points or top.score.dyn_agree < cfg.verify_people_ratio * rest:
+        return best, ""
+    return top, (f"a tie within the margin settled by the people: under {top.source} {top.score.dyn_agree} of their points coincide "
+                 f"with the partners' in the same frames, under any other pose at most {rest}")
 
 
 def choose(V: Views, T: np.ndarray, k: int, partners: list[int], cands: list[Candidate], cfg: CalibConfig,
@@ -330,11 +354,15 @@ def choose(V: Views, T: np.ndarray, k: int, partners: list[int], cands: list[Can
                   and order[0].score.score - c.score.score < cfg.verify_margin), None)
     if given is not None:
         order = [given] + [c for c in order if c is not given]
-    best = order[0]
+    best, note = _people_tie(order, cfg)
+    if best is not order[0]:
+        order = [best] + [c for c in order if c is not best]
     rival = next((c for c in order[1:] if distinct(c.T, best.T, cfg)), None)
     margin = best.score.score - rival.score.score if rival is not None else float("nan")
-    d = Decision(best.T, False, best.source, margin, best.score, "", order)
-    if not best.score.passed:
+    d = Decision(best.T, False, best.source, margin, best.score, "", order, note=note)
+    if note:
+        d.accepted = True
+    elif not best.score.passed:
         d.reason = f"no candidate pose passes verification; best ({best.source}): {best.score.reason}"
     elif rival is not None and rival.score.landed >= cfg.verify_min_points and margin < cfg.verify_margin:
         # A rival within the margin explains the depth as well whether or not it clears a threshold by a hair.
