@@ -32,6 +32,13 @@ import numpy as np
 
 # SPARK_BENCH_CODE=DIR: import spark_cli from DIR instead of this tree (--baseline runs main's code this way)
 sys.path.insert(0, os.environ.get("SPARK_BENCH_CODE") or str(Path(__file__).resolve().parents[1]))
+if not os.environ.get("SPARK_BENCH_NO_ENV_DEFAULTS"):  # the environment the CLI sets before torch loads (--env-ab's "unset" arm skips it)
+    try:
+        from spark_cli.live.threads import omp_environment
+
+        omp_environment()
+    except ImportError:  # code from before it (a --baseline checkout): as its CLI ran
+        pass
 
 from spark_cli.config import SparkConfig, SynthConfig  # noqa: E402
 from spark_cli.fusion.fuseflow import FuseFlow  # noqa: E402
@@ -201,10 +208,13 @@ def plan_rows(png: Path, npy: Path, ex: Path, frames: int, rerun: bool) -> dict:
     return plan
 
 
-def one_row_in_subprocess(a, key: str, code: str | None, out: Path) -> dict:
-    """Row `key` in a fresh process importing spark_cli from `code` (None: this tree): back-to-back comparisons
-    of two versions of the code under the same load."""
+def one_row_in_subprocess(a, key: str, code: str | None, out: Path, env_set: dict | None = None) -> dict:
+    """Row `key` in a fresh process importing spark_cli from `code` (None: this tree), its environment changed by
+    `env_set` (name -> value, None: removed): back-to-back comparisons of two versions of the code, or of two
+    environments (variables read when torch loads), under the same load."""
     env = dict(os.environ, SPARK_BENCH_CODE=code or "")
+    for k, v in (env_set or {}).items():
+        env.pop(k, None) if v is None else env.__setitem__(k, v)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--one", key, "--rig", str(a.rig), "--frames", str(a.frames), "--out", str(out)]
     p = subprocess.run(cmd, env=env, capture_output=True, text=True)
     line = next((x for x in p.stdout.splitlines()[::-1] if x.startswith("ROW ")), None)
@@ -226,6 +236,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=1, help="run the rows this many times, interleaved; the best FPS of each is kept")
     ap.add_argument("--baseline", default="", help="a checkout of other code (e.g. /work/main): every row runs with its code and "
                                                   "this tree's, back to back, each in a fresh process")
+    ap.add_argument("--env-ab", default="", metavar="VAR=VALUE", help="every row runs twice back to back, each in a fresh process: with VAR "
+                                                                    "unset (and the CLI's own default for it not applied) and with VAR=VALUE (e.g. OMP_WAIT_POLICY=PASSIVE)")
     ap.add_argument("--one", default="", help=argparse.SUPPRESS)  # internal: one row in this process, printed as JSON
     ap.add_argument("--out", type=Path, default=REPO / "out/bench/run")
     a = ap.parse_args(argv)
@@ -239,7 +251,7 @@ def main(argv=None) -> dict:
         print("ROW " + json.dumps(r))
         return r
     res = {"machine": {"cores": os.cpu_count(), "load_start": load()}}
-    if not a.baseline:
+    if not (a.baseline or a.env_ab):
         print(f"compiling the fusion kernels once: {warm_compile(npy, ex):.1f} s (load {load()})", flush=True)
     if not a.skip_isolated:
         res["isolated"] = isolated_stages(png, npy, ex, a.reps, a.out)
@@ -253,16 +265,23 @@ def main(argv=None) -> dict:
             print(f"| {k} | {v['cpu_ms']} | {v['fps_bound']} | {v['fps_bound'] / TARGETS[k.split(' | ')[0]]:.2f}x |")
     keys = [k.strip() for k in a.rows.split(",") if k.strip()] or [k for k in plan if k not in ("run-npy-nooverlap", "fuse-npy-nooverlap", "fuse-npy-t1", "run-npy-t1")]
     keys = [k for k in keys if not (a.skip_png and k.endswith("png"))]
-    versions = [("baseline", a.baseline), ("this", None)] if a.baseline else [("this", None)]
+    # (label, code, environment changes): the first is the reference of the "vs baseline" column
+    versions = [("baseline", a.baseline, None), ("this", None, None)] if a.baseline else [("this", None, None)]
+    if a.env_ab:
+        var, _, value = a.env_ab.partition("=")
+        label = lambda n, what: f"{n} {what}" if a.baseline else what
+        versions = [(label(n, f"{var} unset"), c, {var: None, "SPARK_BENCH_NO_ENV_DEFAULTS": "1"}) for n, c, _ in versions] + \
+                   [(label(n, a.env_ab), c, {var: value}) for n, c, _ in versions]
+    sub = len(versions) > 1
     rows = {}
     for rep in range(a.repeats):  # interleaved, so that a load change hits every row alike
         for key in keys:
             cmd, container, setting, fn = plan[key]
-            for version, code in versions:
-                name = f"{cmd} | {container} | {setting}" + (f" | {version}" if a.baseline else "")
+            for version, code, env_set in versions if rep % 2 == 0 else versions[::-1]:  # A B, then B A
+                name = f"{cmd} | {container} | {setting}" + (f" | {version}" if sub else "")
                 print(f"running {name} (repeat {rep + 1}/{a.repeats}) ...", flush=True)
-                out = a.out / f"row-{key}-{version}"
-                r = one_row_in_subprocess(a, key, code, out) if a.baseline else fn(out)
+                out = a.out / f"row-{key}-{version.replace(' ', '_')}"
+                r = one_row_in_subprocess(a, key, code, out, env_set) if sub else fn(out)
                 shutil.rmtree(out, ignore_errors=True)
                 print(f"  -> {fmt(r['fps'], '.2f')} FPS, CPU {fmt(r.get('cpu_ms'))} ms/frame, stages ms "
                       + ", ".join(f"{k} {fmt(r['stages_ms'].get(k))}" for k in STAGES) + f", threads {r['threads']}, load {r['load']}", flush=True)
@@ -276,7 +295,7 @@ def main(argv=None) -> dict:
     for name, r in rows.items():
         cmd, container, setting, *v = name.split(" | ")
         version = v[0] if v else "this"
-        base = rows.get(f"{cmd} | {container} | {setting} | baseline")
+        base = rows.get(f"{cmd} | {container} | {setting} | {versions[0][0]}") if sub else None
         ratio = r["fps"] / base["fps"] if base and base["fps"] and r["fps"] else None
         st = " | ".join(fmt(r["stages_ms"].get(k)) for k in STAGES)
         print(f"| {cmd} | {container} | {setting} | {version} | {fmt(r['fps'], '.2f')} | {fmt(r['fps'] / TARGETS[cmd] if r['fps'] else None, '.2f')}x | "

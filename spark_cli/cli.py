@@ -12,10 +12,14 @@ import logging
 import signal
 import sys
 
-import click
+from spark_cli.live.threads import omp_environment
 
-from spark_cli import __version__
-from spark_cli.errors import Interrupted, SparkError
+omp_environment()  # before anything imports torch (libgomp reads it when loaded)
+
+import click  # noqa: E402
+
+from spark_cli import __version__  # noqa: E402
+from spark_cli.errors import Interrupted, SparkError  # noqa: E402
 
 # Modules under spark_cli.commands, each exposing one thin click command named `command`.
 COMMANDS = ["synth", "info", "importer", "calibrate", "fuse", "run", "view", "evaluate", "config_cmd"]

@@ -479,3 +479,13 @@ def test_overlap_auto_follows_the_idle_cores(monkeypatch):
     seen = iter([(1000.0, 4000.0), (1002.0, 4040.0)])  # others keep both CPUs busy: 0.1 idle
     monkeypatch.setattr(threads, "_cpu_times", lambda: next(seen))
     assert not threads.overlap_on("auto")
+
+
+@pytest.mark.parametrize("user, seen", [(None, "PASSIVE"), ("active", "ACTIVE")])
+def test_cli_sets_omp_wait_policy_before_torch_loads_unless_the_user_did(user, seen):
+    """libgomp reads OMP_WAIT_POLICY once, when torch loads it: what it read is what OMP_DISPLAY_ENV prints."""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    env.update(OMP_DISPLAY_ENV="TRUE", PYTHONPATH=str(REPO), **({"OMP_WAIT_POLICY": user} if user else {}))
+    p = subprocess.run([sys.executable, "-c", "import spark_cli.cli, torch"], env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert f"OMP_WAIT_POLICY = '{seen}'" in p.stderr

@@ -10,6 +10,20 @@ import threading
 from typing import Iterable, Iterator
 
 
+# Set in the environment before torch (and with it libgomp) is loaded, where the user has not set them:
+# OpenMP's waiting threads sleep instead of spinning on a core (GOMP's default spins ~0.3 ms after every parallel
+# region), so a 2-thread fusion region does not take the core that the writer, the decoders, the tracking thread
+# or another process needs (docs/performance.md stop 22-23: measured 22-41 % less CPU per frame under load).
+OMP_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
+
+
+def omp_environment(environ=os.environ) -> None:
+    """Put OMP_ENV into `environ` where it is not set (a user's value wins). Only acts before torch is imported
+    (libgomp reads its environment once, when it is loaded): the CLI calls it first thing."""
+    for k, v in OMP_ENV.items():
+        environ.setdefault(k, v)
+
+
 def cores() -> int:
     """CPU cores this process may run on (its affinity mask, e.g. under taskset), not the machine's."""
     try:
