@@ -69,16 +69,22 @@ def worker(rig: str, frames: int, dump: str, compile_: str = "on") -> None:
     for name in GRAPH:
         if hasattr(fuseflow, name):
             setattr(fuseflow, name, timed(name, getattr(fuseflow, name)))
+    from spark_cli.io.ply import ply_parts
+
     for f in fr:
         c = fu.fuse_frame(f, poses[f.index])
-        np.savez(f"{dump}_{f.index}.npz", p=c.points, c=c.colors, q=c.confidence, v=c.views)
+        np.savez(f"{dump}_{f.index}.npz", p=c.points, c=c.colors, q=c.confidence, v=c.views, b=np.frombuffer(b"".join(ply_parts(c)), np.uint8))
     print(json.dumps({"ready": True}), flush=True)
     for line in sys.stdin:
         f = fr[int(line)]
         T.clear()
         c0 = time.thread_time()
-        fu.fuse_frame(f, poses[f.index])
+        c = fu.fuse_frame(f, poses[f.index])
         T["fuse_frame (total)"] = time.thread_time() - c0
+        c0 = time.thread_time()
+        ply_parts(c)  # what the PLY writer does before writing the bytes
+        T["PLY header + records (ply_parts, writer thread)"] = time.thread_time() - c0
+        T["fuse_frame + ply_parts"] = T["fuse_frame (total)"] + T["PLY header + records (ply_parts, writer thread)"]
         print(json.dumps(T), flush=True)
 
 
@@ -175,8 +181,8 @@ def main(argv=None) -> None:
         print(f"| {k} | {med['base'].get(k, 0):.1f} | {med['this'].get(k, 0):.1f} |")
     import numpy as np
 
-    same = all(np.array_equal(np.load(a.out / f"base_{i}.npz")[k], np.load(a.out / f"this_{i}.npz")[k]) for i in range(a.frames) for k in "pcqv")
-    print(f"fused clouds bit for bit the same: {same}; load average at the end {os.getloadavg()[0]:.2f}")
+    same = all(np.array_equal(np.load(a.out / f"base_{i}.npz")[k], np.load(a.out / f"this_{i}.npz")[k]) for i in range(a.frames) for k in "pcqvb")
+    print(f"fused clouds and their PLY files bit for bit the same: {same}; load average at the end {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -100,3 +100,34 @@ def test_writer_thread_writes_in_order_and_reraises(tmp_path):
     w.submit(boom)
     with pytest.raises(OSError, match="disk full"):
         w.close()
+
+
+def attributes_of(n, seed):
+    """attributes()'s planes [x, y, z, r, g, b, confidence, views] (float32) with the edge values: colours 0 / 255,
+    confidence 0 / 1 and low bytes >= 128 (the packed words' sign bits), views 1 ... 300 (clamped to 255)."""
+    r = np.random.default_rng(seed)
+    q = [r.normal(0, 3, n) for _ in range(3)] + [r.integers(0, 256, n) for _ in range(3)] + [r.uniform(0, 1, n), r.integers(1, 301, n)]
+    q = [x.astype(np.float32) for x in q]
+    q[3][:2], q[6][:2] = (0, 255), (0.0, 1.0)
+    return q
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_records_written_by_the_fusion_give_the_same_ply_bytes_as_the_writer(seed):
+    import torch
+
+    from spark_cli.fusion.fuseflow import compact, compiled_kernel, records
+
+    n = 5000
+    q = attributes_of(n, seed)
+    ref = FusedCloud(np.stack(q[:3], 1), np.stack(q[3:6], 1).astype(np.uint8), q[6], np.minimum(q[7], 255).astype(np.uint8))
+    expected = ply.ply_bytes(ref)  # the writer's own records (cloud_records), field by field
+    sel = torch.from_numpy(np.random.default_rng(seed).permutation(2 * n)[:n])
+    dense = torch.zeros((9, 2 * n))
+    dense[:8, sel] = torch.from_numpy(np.stack(q))  # compact gathers the owners' entries of finish's planes
+    for rec in (records([torch.from_numpy(x) for x in q]), compact(sel, dense), compiled_kernel(compact)(sel, dense)):
+        c = FusedCloud.from_records(rec.numpy())
+        assert ply.ply_bytes(c) == expected
+        for a in ("points", "colors", "confidence", "views"):
+            assert np.array_equal(getattr(c, a), getattr(ref, a))
+    assert len(ply.ply_bytes(FusedCloud.from_records(records([torch.zeros(0)] * 8).numpy()))) == len(ply.ply_header(0))

@@ -296,13 +296,14 @@ class FuseFlow:
                 torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
             else:
                 comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
-            p, col, conf, views = comp(sel, dense)
+            rec = comp(sel, dense)
         else:  # eager: owners from the counts, attributes at the owners only
             counts = torch.where(touched[:, None] > 0, acc[0], 0.0)
             sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
-            p, col, conf, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
+            rec = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
         clock("fusion+output")
-        views_np = views.cpu().numpy()
+        cloud = FusedCloud.from_records(rec.cpu().numpy().astype("<i4", copy=False))
+        views_np = cloud.views
         self.last_stats = {
             "pairs": int(len(pairs)) // 2,
             "tiles_associated": int(rows),
@@ -310,12 +311,6 @@ class FuseFlow:
             "mean_views": float(views_np.mean()) if len(views_np) else 0.0,
             "seconds": clock.times,
         }
-        cloud = FusedCloud(
-            p.cpu().numpy().astype(np.float32, copy=False),
-            col.cpu().numpy(),
-            conf.cpu().numpy().astype(np.float32, copy=False),
-            views_np,
-        )
         return voxel_mean(cloud, cfg.voxel)
 
 
@@ -488,8 +483,7 @@ def finish_at(sel, tab, acc, touched, geo, shift: int):
     hit = touched[tile] > 0
     a = [torch.where(hit, x[tile, loc], 0.0) for x in acc]
     lu, lv = (loc & ((1 << shift) - 1)).to(torch.float32), (loc >> shift).to(torch.float32)
-    q = attributes(a, [tab[k][sel] for k in range(4)], [geo[tile, c] for c in range(12)], lu, lv)
-    return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
+    return records(attributes(a, [tab[k][sel] for k in range(4)], [geo[tile, c] for c in range(12)], lu, lv))
 
 
 def owner(counts, z, drop_free: bool):
@@ -522,7 +516,20 @@ def attributes(a, t, g, lu, lv):
 
 
 def compact(sel, dense):
-    """The owners `sel` (flat pixel indices) of finish's planes: points (M,3), colours (M,3) uint8, confidence (M,),
-    views (M,) uint8 (at most 255); uint8 out of the kernel: no separate conversion passes."""
-    q = [dense[c][sel] for c in range(8)]
-    return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
+    """The owners `sel` (flat pixel indices) of finish's planes, as records."""
+    return records([dense[c][sel] for c in range(8)])
+
+
+def records(q):
+    """(M, 5) int32: per point the 20 bytes of a cloud.RECORD (the PLY vertex) as five 32-bit words, from attributes'
+    [x, y, z, r, g, b, confidence, views] (M,) each: x, y, z; r + 256 g + 65536 b + 2^24 * confidence's low byte;
+    confidence's upper 3 bytes + 2^24 * views (at most 255). Written by the kernel that gathers the points, so the
+    PLY writer does not build records again (a pass per field: 15-17 ms of CPU per 8 x VGA frame). The high bytes
+    go in as signed bytes times 2^24: no int32 overflow, the same bits. Little-endian words (astype('<i4')) are
+    the record's bytes on any host."""
+    bits = [x.view(torch.int32) for x in (q[0], q[1], q[2], q[6])]
+    signed = lambda b: (b ^ 128) - 128  # a byte 0..255 as -128..127
+    rgb = q[3].to(torch.int32) + q[4].to(torch.int32) * 256 + q[5].to(torch.int32) * 65536
+    low = rgb + signed(bits[3] & 255) * 16777216
+    high = ((bits[3] >> 8) & 16777215) + signed(q[7].clamp(max=255.0).to(torch.int32)) * 16777216
+    return torch.stack(bits[:3] + [low, high], 1)

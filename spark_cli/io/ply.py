@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from spark_cli.errors import SparkError
-from spark_cli.fusion.cloud import FusedCloud
+from spark_cli.fusion.cloud import RECORD, FusedCloud
 from spark_cli.io.atomic import atomic_file
 from spark_cli.validate import regular_file
 
-VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("confidence", "<f4"), ("views", "u1")])
+VERTEX = RECORD  # the vertex element's properties, in this order (fusion/cloud.py)
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2", "int16": "<i2", "ushort": "<u2", "uint16": "<u2",
     "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4", "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8",
@@ -26,6 +26,9 @@ _HEADER_TYPES = {"x": "float", "y": "float", "z": "float", "red": "uchar", "gree
 
 
 def cloud_records(cloud: FusedCloud) -> np.ndarray:
+    """(M,) VERTEX records of `cloud`: the ones the fusion wrote itself where it did (FusedCloud.records), else built."""
+    if cloud.records is not None:
+        return cloud.records
     n = len(cloud)
     rec = np.empty(n, VERTEX)
     p = np.asarray(cloud.points, np.float32).reshape(n, 3)
