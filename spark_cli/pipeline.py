@@ -223,12 +223,12 @@ class FusePipeline:
         depth = stage.step(p, frame.depth, self.resets(p))
         return Frame(frame.index, frame.timestamp, frame.cameras, frame.color, depth, frame.camera_times)
 
-    def fuse_one(self, frame: Frame) -> tuple[FusedCloud, float]:
+    def fuse_one(self, frame: Frame, stacked=None) -> tuple[FusedCloud, float]:
         fuser = self.fuser
         if self.governor is not None:
             fuser.threads = self.governor.pick()
         t0 = time.perf_counter()
-        cloud = fuser.fuse_frame(frame, self.poses_at(frame.index))  # returns host arrays: the device is synchronized
+        cloud = fuser.fuse_frame(frame, self.poses_at(frame.index), stacked)  # returns host arrays: the device is synchronized
         dt = time.perf_counter() - t0
         if self.governor is not None:  # it leaves each thread count's first frame (compiling, allocation) untimed
             self.governor.record(fuser.threads, dt)
@@ -241,16 +241,18 @@ class FusePipeline:
         positions = list(range(len(self.reader))) if positions is None else list(positions)
         self.fuser, self.temporal  # noqa: B018 - built here, not on the temporal stage's thread
 
+        self.overlapped = self.temporal is not None and overlap_on(self.cfg.live.overlap)
+
         def denoised():
             for p, frame in zip(positions, self.reader.stream(positions, prefetch=max(1, self.cfg.reader.prefetch))):
                 t0 = time.perf_counter()
                 frame = self.denoise(p, frame)
-                yield frame, time.perf_counter() - t0
+                stacked = self.fuser.stack(frame) if self.overlapped else None  # fusion's input copy, on this thread too
+                yield frame, stacked, time.perf_counter() - t0
 
-        self.overlapped = self.temporal is not None and overlap_on(self.cfg.live.overlap)
         frames = ahead(denoised(), depth=1) if self.overlapped else denoised()
-        for frame, dt in frames:
-            cloud, dt_fuse = self.fuse_one(frame)
+        for frame, stacked, dt in frames:
+            cloud, dt_fuse = self.fuse_one(frame, stacked)
             yield frame.index, cloud, dt + dt_fuse  # compute: the temporal stage and fusion
 
     def frame_path(self, t: int) -> Path:

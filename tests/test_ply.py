@@ -125,9 +125,9 @@ def test_records_written_by_the_fusion_give_the_same_ply_bytes_as_the_writer(see
     sel = torch.from_numpy(np.random.default_rng(seed).permutation(2 * n)[:n])
     dense = torch.zeros((9, 2 * n))
     dense[:8, sel] = torch.from_numpy(np.stack(q))  # compact gathers the owners' entries of finish's planes
-    for rec in (records([torch.from_numpy(x) for x in q]), compact(sel, dense), compiled_kernel(compact)(sel, dense)):
-        c = FusedCloud.from_records(rec.numpy())
-        assert ply.ply_bytes(c) == expected
-        for a in ("points", "colors", "confidence", "views"):
-            assert np.array_equal(getattr(c, a), getattr(ref, a))
-    assert len(ply.ply_bytes(FusedCloud.from_records(records([torch.zeros(0)] * 8).numpy()))) == len(ply.ply_header(0))
+    for rec, views in (records([torch.from_numpy(x) for x in q]), compact(sel, dense), compiled_kernel(compact)(sel, dense)):
+        for c in (FusedCloud.from_records(rec.numpy()), FusedCloud.from_records(rec.numpy(), views.numpy())):
+            assert ply.ply_bytes(c) == expected
+            for a in ("points", "colors", "confidence", "views"):
+                assert np.array_equal(getattr(c, a), getattr(ref, a))
+    assert len(ply.ply_bytes(FusedCloud.from_records(records([torch.zeros(0)] * 8)[0].numpy()))) == len(ply.ply_header(0))

@@ -24,10 +24,13 @@ class FusedCloud:
         return len(self.points)
 
     @classmethod
-    def from_records(cls, rec: np.ndarray) -> "FusedCloud":
-        """A cloud whose fields are views of `rec` ((M,) RECORD, or its (M, 20) bytes / (M, 5) 32-bit words)."""
+    def from_records(cls, rec: np.ndarray, views: np.ndarray | None = None) -> "FusedCloud":
+        """A cloud whose fields are views of `rec` ((M,) RECORD, or its (M, 20) bytes / (M, 5) 32-bit words);
+        `views`: the same values as rec's views, contiguous (a mean over a 20-byte stride reads every cache line of
+        the records: 1.9 against 0.55 ms at 1.3 M points)."""
         rec = np.ascontiguousarray(rec).reshape(-1).view(np.uint8).view(RECORD)
         n, s = len(rec), RECORD.itemsize
         view = lambda dtype, offset, shape, strides: np.ndarray(shape, dtype, rec, offset, strides) if n else np.zeros(shape, dtype)
-        return cls(view("<f4", 0, (n, 3), (s, 4)), view("u1", 12, (n, 3), (s, 1)), view("<f4", 15, (n,), (s,)), view("u1", 19, (n,), (s,)), rec)
+        views = view("u1", 19, (n,), (s,)) if views is None else views
+        return cls(view("<f4", 0, (n, 3), (s, 4)), view("u1", 12, (n, 3), (s, 1)), view("<f4", 15, (n,), (s,)), views, rec)
 

@@ -196,8 +196,15 @@ class FuseFlow:
         c = rgb0.to(torch.int32)
         return Dp, c[..., 0] + 256 * c[..., 1] + 65536 * c[..., 2]
 
-    def fuse_frame(self, frame, poses: np.ndarray) -> FusedCloud:
-        """Fuse one Frame with camera-to-world poses (N,4,4) into a FusedCloud (world frame)."""
+    def stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frame's images as fuse_frame's input tensors (any thread): a stage that runs ahead of fusion on its own
+        thread (pipeline.py, live/loop.py) does this copy there, off fusion's thread (3-5 ms of CPU at 8 x VGA)."""
+        with torch.inference_mode():
+            return self._stack(frame)
+
+    def fuse_frame(self, frame, poses: np.ndarray, stacked: tuple[torch.Tensor, torch.Tensor] | None = None) -> FusedCloud:
+        """Fuse one Frame with camera-to-world poses (N,4,4) into a FusedCloud (world frame); `stacked`: stack(frame),
+        made earlier."""
         poses = np.asarray(poses, dtype=np.float64)
         if poses.shape != (self.N, 4, 4) or not np.all(np.isfinite(poses)):
             raise SparkError(f"poses must be finite ({self.N},4,4) T_world_cam, got shape {poses.shape}")
@@ -206,7 +213,7 @@ class FuseFlow:
             torch.set_num_threads(self.threads)
         try:
             with torch.inference_mode():
-                Dp, rgb = self._stack(frame)
+                Dp, rgb = self._stack(frame) if stacked is None else stacked
                 Tw = torch.as_tensor(poses, dtype=torch.float32, device=self.device)
                 if not self.compiled or self._compile_checked:
                     return self._fuse(Dp, rgb, Tw)
@@ -296,13 +303,13 @@ class FuseFlow:
                 torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
             else:
                 comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
-            rec = comp(sel, dense)
+            rec, views = comp(sel, dense)
         else:  # eager: owners from the counts, attributes at the owners only
             counts = torch.where(touched[:, None] > 0, acc[0], 0.0)
             sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
-            rec = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
+            rec, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
         clock("fusion+output")
-        cloud = FusedCloud.from_records(rec.cpu().numpy().astype("<i4", copy=False))
+        cloud = FusedCloud.from_records(rec.cpu().numpy().astype("<i4", copy=False), views.cpu().numpy())
         views_np = cloud.views
         self.last_stats = {
             "pairs": int(len(pairs)) // 2,
@@ -523,7 +530,8 @@ def compact(sel, dense):
 def records(q):
     """(M, 5) int32: per point the 20 bytes of a cloud.RECORD (the PLY vertex) as five 32-bit words, from attributes'
     [x, y, z, r, g, b, confidence, views] (M,) each: x, y, z; r + 256 g + 65536 b + 2^24 * confidence's low byte;
-    confidence's upper 3 bytes + 2^24 * views (at most 255). Written by the kernel that gathers the points, so the
+    confidence's upper 3 bytes + 2^24 * views (at most 255); and the views (M,) uint8 on their own (contiguous, for
+    the per-frame statistics). Written by the kernel that gathers the points, so the
     PLY writer does not build records again (a pass per field: 15-17 ms of CPU per 8 x VGA frame). The high bytes
     go in as signed bytes times 2^24: no int32 overflow, the same bits. Little-endian words (astype('<i4')) are
     the record's bytes on any host."""
@@ -531,5 +539,6 @@ def records(q):
     signed = lambda b: (b ^ 128) - 128  # a byte 0..255 as -128..127
     rgb = q[3].to(torch.int32) + q[4].to(torch.int32) * 256 + q[5].to(torch.int32) * 65536
     low = rgb + signed(bits[3] & 255) * 16777216
-    high = ((bits[3] >> 8) & 16777215) + signed(q[7].clamp(max=255.0).to(torch.int32)) * 16777216
-    return torch.stack(bits[:3] + [low, high], 1)
+    views = q[7].clamp(max=255.0).to(torch.int32)
+    high = ((bits[3] >> 8) & 16777215) + signed(views) * 16777216
+    return torch.stack(bits[:3] + [low, high], 1), views.to(torch.uint8)

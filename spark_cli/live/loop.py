@@ -129,8 +129,9 @@ class LiveLoop:
         t1 = time.perf_counter()
         moved = [e["camera"] for e in events if e["event"] == "moved"]
         frame = self.filter(subset(a.frame, self.keep), poses, moved)
+        stacked = self.fuser.stack(frame) if self.overlapped else None  # fusion's input copy, on the tracking thread
         t2 = time.perf_counter()
-        return Prepared(a, frame, poses, events, {"decode": a.decode_s, "gmac": t1 - t0, "filter": t2 - t1})
+        return Prepared(a, frame, poses, events, {"decode": a.decode_s, "gmac": t1 - t0, "filter": t2 - t1}, stacked)
 
     def fuse(self, x: "Prepared") -> FrameResult:
         """FUSE-Flow of a prepared frame (any thread; frames in order). The governor is told the interval since
@@ -141,7 +142,7 @@ class LiveLoop:
             threads = self.fuser.threads = self.governor.pick()
         t2 = time.perf_counter()
         with self.quiet.closed(threads > 1 and self.cfg.live.quiet_fuse):
-            cloud = self.fuser.fuse_frame(x.frame, x.poses)
+            cloud = self.fuser.fuse_frame(x.frame, x.poses, x.stacked)
         t3 = time.perf_counter()
         if self.governor is not None:  # it leaves each thread count's first frame (compiling, allocation) untimed
             self.governor.record(threads, t3 - (self._last_fused if self.overlapped else t2))
@@ -161,3 +162,4 @@ class Prepared:
     poses: np.ndarray
     events: list[dict]
     seconds: dict  # decode, gmac, filter
+    stacked: tuple | None = None  # FuseFlow.stack(frame) where it was made on the tracking thread
