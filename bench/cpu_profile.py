@@ -1,8 +1,9 @@
 """Where the CPU of a `spark fuse` / `spark run` row goes, per thread and per Python function (a sampling profiler).
 
     PYTHONPATH=. .venv/bin/python bench/cpu_profile.py --row run-npy [--frames 20] [--top 25] [--rig out/bench/live8-vga]
+    PYTHONPATH=. .venv/bin/python bench/cpu_profile.py --cli 'run data/samples/dynamic8 --out out/p --overwrite' --frames 12
 
-Runs one of bench/run.py's rows in this process (kernels compiled first, as there) while a sampler thread, every
+Runs one of bench/run.py's rows in this process (kernels compiled first, as there), or a whole `spark` command, while a sampler thread, every
 --interval seconds, reads each thread's CPU time (Linux /proc/self/task/TID/schedstat, nanoseconds on a core) and
 charges what it used since the last sample to the Python stack the thread is in now. Compiled kernels release the
 GIL, so the sampler runs while they do. Printed: CPU ms per frame per thread, then per function inclusive (the
@@ -98,21 +99,41 @@ def main(argv=None) -> None:
     ap.add_argument("--interval", type=float, default=0.002)
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--out", type=Path, default=bench_run.REPO / "out/bench/cpu_profile")
+    ap.add_argument("--cli", default="", help="profile this `spark` command line instead, whole (imports, compiling, start), e.g. "
+                                             "'run data/samples/dynamic8 --out out/p --overwrite'; --frames: what to divide by")
     a = ap.parse_args(argv)
-    png, npy, ex = bench_run.ensure_rigs(a.rig, a.frames)
-    print(f"warm-up {bench_run.warm_compile(npy, ex):.1f} s, load {bench_run.load()}", flush=True)
-    fn = bench_run.plan_rows(png, npy, ex, a.frames, "rerun" in a.row)[a.row][3]
     s = Sampler(a.interval)
-    c0 = bench_run.process_cpu()
-    s.th.start()
-    r = fn(a.out / "row")
-    s.stop.set()
-    s.th.join()
-    shutil.rmtree(a.out / "row", ignore_errors=True)
-    n = r["frames"]
+    if a.cli:
+        import shlex
+
+        from spark_cli.cli import main as spark
+
+        c0, l0, t0 = bench_run.process_cpu(), bench_run.load(), time.perf_counter()
+        s.th.start()
+        try:
+            spark(shlex.split(a.cli))
+        except SystemExit as e:
+            if e.code:
+                raise
+        s.stop.set()
+        s.th.join()
+        n = a.frames
+        print(f"\nspark {a.cli}: {time.perf_counter() - t0:.1f} s wall, load {l0}, {bench_run.load()}")
+    else:
+        png, npy, ex = bench_run.ensure_rigs(a.rig, a.frames)
+        print(f"warm-up {bench_run.warm_compile(npy, ex):.1f} s, load {bench_run.load()}", flush=True)
+        fn = bench_run.plan_rows(png, npy, ex, a.frames, "rerun" in a.row)[a.row][3]
+        c0 = bench_run.process_cpu()
+        s.th.start()
+        r = fn(a.out / "row")
+        s.stop.set()
+        s.th.join()
+        shutil.rmtree(a.out / "row", ignore_errors=True)
+        n = r["frames"]
+        print(f"\n{a.row}: {r['fps']:.2f} FPS steady, over {n} frames, load {r['load']}")
     total = 1000 * (bench_run.process_cpu() - c0) / n
     per = lambda ns: ns / 1e6 / n
-    print(f"\n{a.row}: {r['fps']:.2f} FPS steady, process CPU {total:.1f} ms / frame over {n} frames, load {r['load']}")
+    print(f"process CPU {total:.1f} ms / frame")
     print("\n| thread | CPU ms / frame |\n|---|---|")
     for k, v in s.by_thread.most_common():
         print(f"| {k} | {per(v):.1f} |")
