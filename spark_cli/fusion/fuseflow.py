@@ -182,9 +182,14 @@ class FuseFlow:
         # into RGB0; the extra byte keeps the last read inside the buffer).
         col = frame.color
         if sys.byteorder == "little" and col is not None and all(c is not None and c.shape == (H, W, 3) and c.dtype == np.uint8 for c in col) and self.same_size:
-            buf = np.empty(N * H * W * 3 + 1, np.uint8)
-            np.stack(col, out=buf[:-1].reshape(N, H, W, 3))
-            packed = torch.from_numpy(np.ndarray((N * H * W,), "<i4", buffer=buf, strides=(3,)) & 0xFFFFFF).view(N, H, W)
+            # Per camera, straight from its image into the tensor (no stacked copy of the frame first: 7.4 MB at
+            # 8 x VGA); a camera's last pixel on its own, since its 4-byte read would pass the image's end.
+            packed = torch.empty((N, H, W), dtype=torch.int32)
+            flat = packed.numpy().reshape(N, H * W)
+            for i, c in enumerate(col):  # per camera, not per pixel
+                c = np.ascontiguousarray(c)
+                np.bitwise_and(np.ndarray((H * W - 1,), "<i4", buffer=c, strides=(3,)), 0xFFFFFF, out=flat[i, :-1])
+                flat[i, -1] = int(c[-1, -1, 0]) + 256 * int(c[-1, -1, 1]) + 65536 * int(c[-1, -1, 2])
             return Dp, F.pad(packed, (0, Wp - W, 0, Hp - H)).to(dev) if (Hp, Wp) != (H, W) else packed.to(dev)
         # Otherwise RGB0 bytes read as one int32 per pixel (a byte copy, not per-pixel arithmetic on interleaved bytes).
         rgb0 = torch.zeros((N, Hp, Wp, 4), dtype=torch.uint8, device=dev)
