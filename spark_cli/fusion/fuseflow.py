@@ -179,7 +179,7 @@ class FuseFlow:
                 Dp[i, B : h + B, B : w + B] = torch.from_numpy(d.astype(np.float32, copy=False)).to(dev)
         # Colour as one int32 per pixel, r + 256 g + 65536 b. Little-endian host, same-size uint8 images: the RGB
         # bytes read as int32 at a 3-byte stride, masked to 24 bits (one pass, 4x faster than a strided byte copy
-        # into RGB0; the extra byte keeps the last read inside the buffer).
+        # into RGB0).
         col = frame.color
         if sys.byteorder == "little" and col is not None and all(c is not None and c.shape == (H, W, 3) and c.dtype == np.uint8 for c in col) and self.same_size:
             # Per camera, straight from its image into the tensor (no stacked copy of the frame first: 7.4 MB at

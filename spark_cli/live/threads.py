@@ -10,10 +10,11 @@ import threading
 from typing import Iterable, Iterator
 
 
-# Set in the environment before torch (and with it libgomp) is loaded, where the user has not set them:
-# OpenMP's waiting threads sleep instead of spinning on a core (GOMP's default spins ~0.3 ms after every parallel
-# region), so a 2-thread fusion region does not take the core that the writer, the decoders, the tracking thread
-# or another process needs (docs/performance.md stop 22-23: measured 22-41 % less CPU per frame under load).
+# Set in the environment before torch (and with it libgomp) is loaded, where the user has not set them. OpenMP's
+# waiting threads then sleep instead of spinning on a core (by default GOMP spins GOMP_SPINCOUNT, 300 000
+# iterations, after every parallel region before it sleeps). A 2-thread fusion region then leaves the core to the
+# writer, the decoders, the tracking thread or another process (docs/performance.md stops 22-23: 22-41 % less CPU
+# per 2-thread frame under load).
 OMP_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
 
 
