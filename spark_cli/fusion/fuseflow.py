@@ -179,12 +179,17 @@ class FuseFlow:
                 Dp[i, B : h + B, B : w + B] = torch.from_numpy(d.astype(np.float32, copy=False)).to(dev)
         # Colour as one int32 per pixel, r + 256 g + 65536 b. Little-endian host, same-size uint8 images: the RGB
         # bytes read as int32 at a 3-byte stride, masked to 24 bits (one pass, 4x faster than a strided byte copy
-        # into RGB0; the extra byte keeps the last read inside the buffer).
+        # into RGB0).
         col = frame.color
         if sys.byteorder == "little" and col is not None and all(c is not None and c.shape == (H, W, 3) and c.dtype == np.uint8 for c in col) and self.same_size:
-            buf = np.empty(N * H * W * 3 + 1, np.uint8)
-            np.stack(col, out=buf[:-1].reshape(N, H, W, 3))
-            packed = torch.from_numpy(np.ndarray((N * H * W,), "<i4", buffer=buf, strides=(3,)) & 0xFFFFFF).view(N, H, W)
+            # Per camera, straight from its image into the tensor (no stacked copy of the frame first: 7.4 MB at
+            # 8 x VGA); a camera's last pixel on its own, since its 4-byte read would pass the image's end.
+            packed = torch.empty((N, H, W), dtype=torch.int32)
+            flat = packed.numpy().reshape(N, H * W)
+            for i, c in enumerate(col):  # per camera, not per pixel
+                c = np.ascontiguousarray(c)
+                np.bitwise_and(np.ndarray((H * W - 1,), "<i4", buffer=c, strides=(3,)), 0xFFFFFF, out=flat[i, :-1])
+                flat[i, -1] = int(c[-1, -1, 0]) + 256 * int(c[-1, -1, 1]) + 65536 * int(c[-1, -1, 2])
             return Dp, F.pad(packed, (0, Wp - W, 0, Hp - H)).to(dev) if (Hp, Wp) != (H, W) else packed.to(dev)
         # Otherwise RGB0 bytes read as one int32 per pixel (a byte copy, not per-pixel arithmetic on interleaved bytes).
         rgb0 = torch.zeros((N, Hp, Wp, 4), dtype=torch.uint8, device=dev)
@@ -196,8 +201,15 @@ class FuseFlow:
         c = rgb0.to(torch.int32)
         return Dp, c[..., 0] + 256 * c[..., 1] + 65536 * c[..., 2]
 
-    def fuse_frame(self, frame, poses: np.ndarray) -> FusedCloud:
-        """Fuse one Frame with camera-to-world poses (N,4,4) into a FusedCloud (world frame)."""
+    def stack(self, frame) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frame's images as fuse_frame's input tensors (any thread): a stage that runs ahead of fusion on its own
+        thread (pipeline.py, live/loop.py) does this copy there, off fusion's thread (3-5 ms of CPU at 8 x VGA)."""
+        with torch.inference_mode():
+            return self._stack(frame)
+
+    def fuse_frame(self, frame, poses: np.ndarray, stacked: tuple[torch.Tensor, torch.Tensor] | None = None) -> FusedCloud:
+        """Fuse one Frame with camera-to-world poses (N,4,4) into a FusedCloud (world frame); `stacked`: stack(frame),
+        made earlier."""
         poses = np.asarray(poses, dtype=np.float64)
         if poses.shape != (self.N, 4, 4) or not np.all(np.isfinite(poses)):
             raise SparkError(f"poses must be finite ({self.N},4,4) T_world_cam, got shape {poses.shape}")
@@ -206,7 +218,7 @@ class FuseFlow:
             torch.set_num_threads(self.threads)
         try:
             with torch.inference_mode():
-                Dp, rgb = self._stack(frame)
+                Dp, rgb = self._stack(frame) if stacked is None else stacked
                 Tw = torch.as_tensor(poses, dtype=torch.float32, device=self.device)
                 if not self.compiled or self._compile_checked:
                     return self._fuse(Dp, rgb, Tw)
@@ -296,13 +308,14 @@ class FuseFlow:
                 torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
             else:
                 comp = compact  # 0 or 1 points: sizes torch.compile would specialize on
-            p, col, conf, views = comp(sel, dense)
+            rec, views = comp(sel, dense)
         else:  # eager: owners from the counts, attributes at the owners only
             counts = torch.where(touched[:, None] > 0, acc[0], 0.0)
             sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
-            p, col, conf, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
+            rec, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
         clock("fusion+output")
-        views_np = views.cpu().numpy()
+        cloud = FusedCloud.from_records(rec.cpu().numpy().astype("<i4", copy=False), views.cpu().numpy())
+        views_np = cloud.views
         self.last_stats = {
             "pairs": int(len(pairs)) // 2,
             "tiles_associated": int(rows),
@@ -310,12 +323,6 @@ class FuseFlow:
             "mean_views": float(views_np.mean()) if len(views_np) else 0.0,
             "seconds": clock.times,
         }
-        cloud = FusedCloud(
-            p.cpu().numpy().astype(np.float32, copy=False),
-            col.cpu().numpy(),
-            conf.cpu().numpy().astype(np.float32, copy=False),
-            views_np,
-        )
         return voxel_mean(cloud, cfg.voxel)
 
 
@@ -488,8 +495,7 @@ def finish_at(sel, tab, acc, touched, geo, shift: int):
     hit = touched[tile] > 0
     a = [torch.where(hit, x[tile, loc], 0.0) for x in acc]
     lu, lv = (loc & ((1 << shift) - 1)).to(torch.float32), (loc >> shift).to(torch.float32)
-    q = attributes(a, [tab[k][sel] for k in range(4)], [geo[tile, c] for c in range(12)], lu, lv)
-    return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
+    return records(attributes(a, [tab[k][sel] for k in range(4)], [geo[tile, c] for c in range(12)], lu, lv))
 
 
 def owner(counts, z, drop_free: bool):
@@ -522,7 +528,22 @@ def attributes(a, t, g, lu, lv):
 
 
 def compact(sel, dense):
-    """The owners `sel` (flat pixel indices) of finish's planes: points (M,3), colours (M,3) uint8, confidence (M,),
-    views (M,) uint8 (at most 255); uint8 out of the kernel: no separate conversion passes."""
-    q = [dense[c][sel] for c in range(8)]
-    return torch.stack(q[:3], 1), torch.stack(q[3:6], 1).to(torch.uint8), q[6], q[7].clamp(max=255.0).to(torch.uint8)
+    """The owners `sel` (flat pixel indices) of finish's planes, as records."""
+    return records([dense[c][sel] for c in range(8)])
+
+
+def records(q):
+    """(M, 5) int32: per point the 20 bytes of a cloud.RECORD (the PLY vertex) as five 32-bit words, from attributes'
+    [x, y, z, r, g, b, confidence, views] (M,) each: x, y, z; r + 256 g + 65536 b + 2^24 * confidence's low byte;
+    confidence's upper 3 bytes + 2^24 * views (at most 255); and the views (M,) uint8 on their own (contiguous, for
+    the per-frame statistics). Written by the kernel that gathers the points, so the
+    PLY writer does not build records again (a pass per field: 15-17 ms of CPU per 8 x VGA frame). The high bytes
+    go in as signed bytes times 2^24: no int32 overflow, the same bits. Little-endian words (astype('<i4')) are
+    the record's bytes on any host."""
+    bits = [x.view(torch.int32) for x in (q[0], q[1], q[2], q[6])]
+    signed = lambda b: (b ^ 128) - 128  # a byte 0..255 as -128..127
+    rgb = q[3].to(torch.int32) + q[4].to(torch.int32) * 256 + q[5].to(torch.int32) * 65536
+    low = rgb + signed(bits[3] & 255) * 16777216
+    views = q[7].clamp(max=255.0).to(torch.int32)
+    high = ((bits[3] >> 8) & 16777215) + signed(views) * 16777216
+    return torch.stack(bits[:3] + [low, high], 1), views.to(torch.uint8)
