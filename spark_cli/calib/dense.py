@@ -90,10 +90,20 @@ def depth_sigma(z: torch.Tensor, s0: float, s2: float) -> torch.Tensor:
 
 def _box(x: torch.Tensor, k: int, r: int) -> torch.Tensor:
     """k x k box mean from running sums (zero padding counts as zero; callers divide by the pooled mask)."""
-    c = F.pad(x, (r + 1, r, r + 1, r)).cumsum(-1)
-    c = c[..., k:] - c[..., :-k]
-    c = c.cumsum(-2)
-    return (c[..., k:, :] - c[..., :-k, :]) / (k * k)
+    return _window(_window(x.cumsum(-1), r, -1).cumsum(-2), r, -2) / (k * k)
+
+
+def _window(C: torch.Tensor, r: int, dim: int) -> torch.Tensor:
+    """Sums over the 2r+1 entries centred on each index along `dim`, zero beyond the ends, from the running sums C
+    along it: C[min(i + r, n - 1)] - C[i - r - 1] (0 before the start). The same bits as running sums over
+    zero-padded input (cumsum accumulates in double: leading / trailing zeros change no sum), without the padded
+    copy."""
+    n = C.shape[dim]
+    out = torch.empty_like(C)
+    out.narrow(dim, 0, r + 1).copy_(C.narrow(dim, r, r + 1))
+    torch.sub(C.narrow(dim, 2 * r + 1, n - 2 * r - 1), C.narrow(dim, 0, n - 2 * r - 1), out=out.narrow(dim, r + 1, n - 2 * r - 1))
+    torch.sub(C.narrow(dim, n - 1, 1), C.narrow(dim, n - 2 * r - 1, r), out=out.narrow(dim, n - r, r))
+    return out
 
 
 def _smoothed(D: torch.Tensor, K: torch.Tensor, r: int, max_edge: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -124,6 +124,38 @@ def _fg(V: Views, k: int) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros((0, 4))
 
 
+def _shifted(x: np.ndarray, t: np.ndarray, sign: float = 1.0) -> np.ndarray:
+    """x + t (sign 1) or x - t (sign -1) for points x (M,3) and a vector t: column by column (the same bits; numpy's
+    broadcast over rows of 3 is ~3x slower), into a new C-ordered array (the layout the matmuls after it see)."""
+    out = np.empty(x.shape)
+    op = np.add if sign > 0 else np.subtract
+    for c in range(3):
+        op(x[:, c], t[c], out=out[:, c])
+    return out
+
+
+def _rows(blocks: list) -> tuple[np.ndarray, np.ndarray]:
+    """Stacked Jacobian rows sign * (p x a, a) (M,6) and residuals (M,) of the row blocks (points (m,3), axis (m,3) or
+    (3,), residuals (m,), sign +-1): block by block into one array (the same bits as stacking the points and axes
+    first, without the copies)."""
+    m = sum(len(b[2]) for b in blocks)
+    J, r = np.empty((m, 6)), np.empty(m)
+    o = 0
+    for p, a, rr, sign in blocks:
+        e = o + len(rr)
+        ax = a if a.ndim == 2 else a[None]
+        c = J[o:e]
+        c[:, 0] = p[:, 1] * ax[:, 2] - p[:, 2] * ax[:, 1]  # solver.cross's arithmetic
+        c[:, 1] = p[:, 2] * ax[:, 0] - p[:, 0] * ax[:, 2]
+        c[:, 2] = p[:, 0] * ax[:, 1] - p[:, 1] * ax[:, 0]
+        c[:, 3:] = ax
+        if sign < 0:
+            np.negative(c, out=c)
+        r[o:e] = rr
+        o = e
+    return J, r
+
+
 class Tracks:
     """What proposals for camera k share: blobs and foreground points per camera (built on demand)."""
 
@@ -133,6 +165,7 @@ class Tracks:
         self._fg: dict[int, np.ndarray] = {}
         self._dt: dict = {}
         self._tgt: dict = {}
+        self._icp: dict = {}  # track_icp results by (camera, start, partners, their poses, use_people)
         self._depth, self._dyn = np.ascontiguousarray(V.depths.numpy()), np.ascontiguousarray(V.dyn.numpy())  # flat gathers in _pull
         self._K = V.K.numpy().astype(np.float64)
 
@@ -173,15 +206,15 @@ class Tracks:
         empty (nearer than j's depth by > 10 cm, off j's foreground) with their offset in j's image plane to j's
         nearest foreground pixel of the same frame, metric at their depth. Returns (index, rx, ry)."""
         near = self._nearest(j)
-        _, _, H, W = self._dyn.shape
-        pj = (x - Tj[:3, 3]) @ Tj[:3, :3]
+        _, N, H, W = self._dyn.shape
+        pj = _shifted(x, Tj[:3, 3], -1.0) @ Tj[:3, :3]
         Kj = self._K[j]
         z = pj[:, 2]
         zc = np.maximum(z, 1e-6)
         uf, vf = Kj[0, 0] * pj[:, 0] / zc + Kj[0, 2], Kj[1, 1] * pj[:, 1] / zc + Kj[1, 2]
         u, v = np.round(uf).astype(np.int64), np.round(vf).astype(np.int64)
-        ii = np.flatnonzero((z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
-        N = self._dyn.shape[1]
+        # 0 <= u < W as one unsigned compare (a negative u wraps above W)
+        ii = np.flatnonzero((z > 0.1) & (u.view(np.uint64) < W) & (v.view(np.uint64) < H))
         pix = v[ii] * W + u[ii]  # flat indices: one gather per array instead of four-index fancy indexing
         at = (fr[ii] * N + j) * (H * W) + pix
         dj = self._depth.reshape(-1)[at]
@@ -189,11 +222,12 @@ class Tracks:
         nr = near.reshape(-1)[nat]
         # Only points in seen-empty space pull: j's silhouette misses parts of a person (mixed pixels, feet at the
         # floor's depth), and a point behind j's surface may be hidden there -- neither says anything.
-        free = (dj > 0) & (z[ii] < dj - 0.1) & ~self._dyn.reshape(-1)[at] & (nr >= 0)
-        ii, nat, nr = ii[free], nat[free], nr[free]
-        rx = (uf[ii] - near.reshape(-1)[nat + H * W]) * z[ii] / Kj[0, 0]
-        ry = (vf[ii] - nr) * z[ii] / Kj[1, 1]
-        keep = np.hypot(rx, ry) < gate
+        zi = z[ii]
+        free = np.flatnonzero((dj > 0) & (zi < dj - 0.1) & ~self._dyn.reshape(-1)[at] & (nr >= 0))
+        ii, nat, nr, zi = ii[free], nat[free], nr[free], zi[free]
+        rx = (uf[ii] - near.reshape(-1)[nat + H * W]) * zi / Kj[0, 0]
+        ry = (vf[ii] - nr) * zi / Kj[1, 1]
+        keep = np.flatnonzero(np.hypot(rx, ry) < gate)
         return ii[keep], rx[keep], ry[keep]
 
     def _targets(self, T: np.ndarray, partners: list[int]):
@@ -240,6 +274,14 @@ class Tracks:
         person seen from two sides has its surfaces 10-20 cm apart in depth, not across the image: matching the
         surfaces in 3-D pulled the pose by that much). The static gate shrinks from people_icp_gate. use_people=False:
         the static term alone (what the walls pin without the people)."""
+        # The same ICP is asked for twice (a candidate's people pull, then the pin test's unshifted start from the
+        # winner it became): cached on the exact inputs.
+        key = (k, np.asarray(T0, np.float64).tobytes(), tuple(partners), np.stack([T[j] for j in partners]).tobytes(), use_people)
+        if key not in self._icp:
+            self._icp[key] = self._track_icp(k, T0, T, partners, use_people)
+        return self._icp[key].copy()
+
+    def _track_icp(self, k: int, T0: np.ndarray, T: np.ndarray, partners: list[int], use_people: bool) -> np.ndarray:
         cfg = self.cfg
         S = self.cloud(k).pts
         Q, Nq, ts, theirs = self._targets(T, partners)
@@ -252,33 +294,31 @@ class Tracks:
         for it in range(cfg.people_icp_iters):
             gate = max(cfg.people_icp_gate * (0.7 ** it), cfg.people_icp_min_static_gate)
             R, t = X[:3, :3], X[:3, 3]
-            xs = S @ R.T + t
+            xs = _shifted(S @ R.T, t)
             d, idx = ts.query(xs, distance_upper_bound=gate)
             ok = np.isfinite(d)
             if ok.sum() < 50:
                 break
-            xs_, q_, n_ = xs[ok], Q[idx[ok]], Nq[idx[ok]]
-            # rows (point, axis, residual, sign): residual = sign * (axis . point') + const, Jacobian sign * (p x a, a)
-            P, A, r, sg = [xs_], [n_], [((xs_ - q_) * n_).sum(1)], [np.ones(len(xs_))]
-            xw = Fk[:, :3] @ R.T + t
+            io = idx[ok]
+            xs_, q_, n_ = xs[ok], Q[io], Nq[io]
+            # row blocks (points, axis, residual, sign): residual = sign * (axis . point') + const, Jacobian sign * (p x a, a);
+            # an axis is per point (the static normals) or one vector for the block (an image axis of the pull)
+            blocks = [(xs_, n_, ((xs_ - q_) * n_).sum(1), 1.0)]
+            xw = _shifted(Fk[:, :3] @ R.T, t)
             for j in partners if use_people else []:
                 # k's points into j (r along j's image axes); j's points into k (the moved frame is k's: sign -1)
                 for (pts, fr), Tc, c, sign in (((xw, fk), T[j], j, 1.0), (theirs[j], X, k, -1.0)):
                     if not len(pts):
                         continue
                     idx_, rx, ry = self._pull(pts, fr, Tc, c, cfg.people_icp_min_gate)
-                    for e, rr in ((Tc[:3, 0], rx), (Tc[:3, 1], ry)):
-                        P.append(pts[idx_])
-                        A.append(np.broadcast_to(e, (len(rr), 3)))
-                        r.append(rr)
-                        sg.append(np.full(len(rr), sign))
-            P, A, sg = np.concatenate(P), np.concatenate(A), np.concatenate(sg)
-            J = sg[:, None] * np.c_[cross(P, A), A]
-            w = np.full(len(P), w_dyn)
+                    p = pts[idx_]
+                    blocks += [(p, Tc[:3, 0], rx, sign), (p, Tc[:3, 1], ry, sign)]
+            J, r = _rows(blocks)
+            w = np.full(len(J), w_dyn)
             w[: len(xs_)] = 1.0
-            r = np.concatenate(r)
             w[len(xs_):] *= np.minimum(1.0, cfg.people_icp_sigma / np.maximum(np.abs(r[len(xs_):]), 1e-9))  # Huber
-            delta = -np.linalg.solve((J * w[:, None]).T @ J + 1e-6 * np.eye(6), (J * w[:, None]).T @ r)
+            Jw = J * w[:, None]
+            delta = -np.linalg.solve(Jw.T @ J + 1e-6 * np.eye(6), Jw.T @ r)
             X = se3.from_rotvec_t(delta) @ X
             if np.linalg.norm(delta) < 1e-4:  # 0.006 deg / 0.1 mm a step: a candidate needs no more (the refinement follows)
                 break

@@ -130,6 +130,17 @@ def _project(K: torch.Tensor, p: torch.Tensor, H: int, W: int):
     return u[inside], v[inside], z[inside], inside
 
 
+def _pixels(K: torch.Tensor, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, H: int, W: int):
+    """_project without compaction, for counts: the flat pixel index (0 where not inside) and the inside mask of
+    points with coordinates x, y, z (any shape) in a camera with intrinsics K. The in-image test is on the rounded
+    floats (the same pixels: indices < 2^24 are exact) and the masked counts need no boolean gathers."""
+    zc = z.clamp(min=1e-6)
+    uf = torch.round(K[0, 0] * x / zc + K[0, 2])
+    vf = torch.round(K[1, 1] * y / zc + K[1, 2])
+    inside = (z > 0.1) & (uf >= 0) & (uf < W) & (vf >= 0) & (vf < H)
+    return torch.where(inside, vf * W + uf, 0.0).long(), inside
+
+
 def _tolerance(z: torch.Tensor, dj: torch.Tensor, cfg: CalibConfig) -> torch.Tensor:
     sig = torch.sqrt(depth_sigma(z, cfg.depth_sigma0, cfg.depth_sigma2) ** 2 + depth_sigma(dj, cfg.depth_sigma0, cfg.depth_sigma2) ** 2)
     return torch.clamp(cfg.verify_sigmas * sig, min=cfg.verify_tol)
@@ -171,17 +182,20 @@ def dyn_line(V: Views, k: int, j: int, T_jk: np.ndarray, e: np.ndarray, steps: n
         pts, fr = _moving(V, a)
         if not len(pts):
             continue
-        # into b: R p + t + s e (k into j), or R^T (p - t - s e) (j into k)
-        P = (pts @ R.T + t)[None] + off[:, None] if fwd else ((pts - t)[None] - off[:, None]) @ R
-        S, M = P.shape[:2]
-        u, v, z, inside = _project(V.K[b], P.reshape(-1, 3), H, W)
-        ff = fr.repeat(S)[inside]
-        dj = V.depths[ff, b, v, u]
-        on = dj > 0
-        step = torch.arange(S).repeat_interleave(M)[inside][on]
-        z, dj = z[on], dj[on]
-        out[:, 0] += torch.bincount(step, minlength=S).numpy()
-        out[:, 1] += torch.bincount(step[z < dj - _tolerance(z, dj, cfg)], minlength=S).numpy()
+        # into b: R p + t + s e (k into j), or R^T (p - t - s e) (j into k); (S,M) per coordinate
+        if fwd:
+            base = pts @ R.T + t
+            x, y, z = (base[:, c][None] + off[:, c, None] for c in range(3))
+        else:
+            P = ((pts - t)[None] - off[:, None]) @ R
+            x, y, z = P[..., 0], P[..., 1], P[..., 2]
+        pix, inside = _pixels(V.K[b], x, y, z, H, W)
+        dj = V.depths[:, b].reshape(-1)[fr * (H * W) + pix]
+        on = inside & (dj > 0)
+        out[:, 0] += on.sum(1).numpy()
+        i = on.reshape(-1).nonzero().squeeze(1)  # the tolerance only where a point landed
+        zo, do = z.reshape(-1)[i], dj.reshape(-1)[i]
+        out[:, 1] += torch.bincount(i[zo < do - _tolerance(zo, do, cfg)] // len(pts), minlength=len(steps)).numpy()
     return out
 
 
@@ -193,16 +207,15 @@ def _pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
     pk, nk = V.usable[k]
     p = pk @ T_jk[:3, :3].T + T_jk[:3, 3]
     nk = nk @ T_jk[:3, :3].T
-    u, v, z, inside = _project(V.K[j], p, H, W)
-    nk = nk[inside]
-    land = V.ok[j][v, u]
-    u, v, z, nk = u[land], v[land], z[land], nk[land]
-    dj = V.depth[j][v, u]
+    pix, inside = _pixels(V.K[j], p[:, 0], p[:, 1], p[:, 2], H, W)
+    i = (inside & V.ok[j].reshape(-1)[pix]).nonzero().squeeze(1)
+    pix, z, nk = pix[i], p[i, 2], nk[i]
+    dj = V.depth[j].reshape(-1)[pix]
     tol = _tolerance(z, dj, cfg)
     agree = (z - dj).abs() <= tol
     front = z < dj - tol
-    nok = ((nk[agree] * V.nrm[j][v[agree], u[agree]]).sum(-1) > 0.8).sum()
-    return int(land.sum()), int(agree.sum()), int(front.sum()), int(nok)
+    nok = ((nk[agree] * V.nrm[j].reshape(-1, 3)[pix[agree]]).sum(-1) > 0.8).sum()
+    return len(i), int(agree.sum()), int(front.sum()), int(nok)
 
 
 def _counts(fn, V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig):
