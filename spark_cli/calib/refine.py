@@ -128,10 +128,9 @@ def photo_failures(frame: Frame, T: np.ndarray, cams: list[int], ref: int, assoc
             cache[key] = pair_ncc(frame, np.linalg.inv(T[i]) @ T[j], i, j, step=step).ncc
         return cache[key]
 
-    support = {}
-    for a, b in zip(assoc.i, assoc.j):
-        key = (min(a, b), max(a, b))
-        support[key] = support.get(key, 0) + 1
+    i, j = np.asarray(assoc.i, np.int64), np.asarray(assoc.j, np.int64)
+    pairs, counts = np.unique(np.stack([np.minimum(i, j), np.maximum(i, j)], 1).reshape(-1, 2), axis=0, return_counts=True)
+    support = {(int(a), int(b)): int(c) for (a, b), c in zip(pairs, counts)}  # associations per unordered pair
     ok, todo, changed = {ref}, [k for k in cams if k != ref], True
     while changed and todo:
         changed = False

@@ -83,7 +83,7 @@ def prepare(depths: list[list[np.ndarray]], K: np.ndarray, width: int = 160, edg
     A pixel whose depth changes by more than `moving` x z between the frames (moving people) is not used."""
     D = torch.as_tensor(np.stack([np.stack(fr) for fr in depths]), dtype=torch.float32)  # (F,N,H,W)
     s = max(1, D.shape[-1] // width)
-    D = D[..., ::s, ::s]
+    D = D[..., ::s, ::s].contiguous()  # flat gathers below index it without a copy
     Kt = torch.as_tensor(np.asarray(K), dtype=torch.float32).clone()
     Kt[:, :2] /= s  # pixel m of the strided grid is pixel s*m of the original (centres shift by < 1 px: negligible)
     d = D[0]
@@ -163,9 +163,10 @@ def _dyn_pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig) ->
         return 0, 0, 0
     u, v, z, inside = _project(V.K[j], pts @ T_jk[:3, :3].T + T_jk[:3, 3], H, W)
     f = fr[inside]
-    dj = V.depths[f, j, v, u]
+    at = ((f * N + j) * H + v) * W + u  # flat gathers (4-index: ~3x slower)
+    dj = V.depths.reshape(-1)[at]
     on = dj > 0
-    z, dj, moving = z[on], dj[on], V.dyn[f[on], j, v[on], u[on]]
+    z, dj, moving = z[on], dj[on], V.dyn.reshape(-1)[at[on]]
     tol = _tolerance(z, dj, cfg)
     return int(on.sum()), int((z < dj - tol).sum()), int((moving & ((z - dj).abs() <= tol)).sum())
 
@@ -190,7 +191,7 @@ def dyn_line(V: Views, k: int, j: int, T_jk: np.ndarray, e: np.ndarray, steps: n
             P = ((pts - t)[None] - off[:, None]) @ R
             x, y, z = P[..., 0], P[..., 1], P[..., 2]
         pix, inside = _pixels(V.K[b], x, y, z, H, W)
-        dj = V.depths[:, b].reshape(-1)[fr * (H * W) + pix]
+        dj = V.depths.reshape(-1)[(fr * V.dyn.shape[1] + b) * (H * W) + pix]
         on = inside & (dj > 0)
         out[:, 0] += on.sum(1).numpy()
         i = on.reshape(-1).nonzero().squeeze(1)  # the tolerance only where a point landed
