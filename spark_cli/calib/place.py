@@ -73,6 +73,7 @@ class Placer:
         self._floors: dict[int, PL.Plane | None] = {}
         self._plane_pairs: dict[tuple[int, int], list[np.ndarray]] = {}
         self._scores: dict = {}  # verify.choose's cache: placed cameras never move during a placement
+        self._off: dict[int, float] = {}  # off_planes per camera (its background cloud and the seeded fits are fixed)
         for k in range(len(self.depth)):  # the floors the verification checks every candidate against
             self.floor(k)
 
@@ -336,6 +337,11 @@ class Placer:
         noise at 4 m): ~0 for a bare room's walls, floor and ceiling, 12-45% in furnished synth rooms. A person
         walking is no static geometry: counted, it let a bare box pass (13% off-plane) and a camera group slid
         45 cm along its walls was placed."""
+        if k not in self._off:
+            self._off[k] = self._off_planes(k)
+        return self._off[k]
+
+    def _off_planes(self, k: int) -> float:
         pc = self.background(k).pc
         n0 = len(pc.points)
         for i in range(6):

@@ -157,15 +157,23 @@ def photo_failures(frame: Frame, T: np.ndarray, cams: list[int], ref: int, assoc
 
 def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: int, prior_poses: np.ndarray, prior_covs: list,
                   matches: list[PairMatches], cfg: CalibConfig, variant: str, photo: bool = False,
-                  fixed: tuple = ()) -> tuple[np.ndarray, dict, dict, dense.Associations]:
+                  fixed: tuple = (), prepared: dict | None = None) -> tuple[np.ndarray, dict, dict, dense.Associations]:
     """Joint solve over `frames` (static rig). Returns poses, per-camera stats, failures {cam: reason}, final associations.
     `fixed`: cameras that take part (associations) but keep their pose (like the reference).
+    `prepared`: the caller's cache of the frames' depth views, for solves over the same frames (runner.resolve_ties:
+    the same views, drawn from the same seed, as preparing them again).
 
     photo: color is registered to depth; a camera must also pass the photometric check (photo_failures)."""
     n = len(T)
     K = frames[0].K
-    rng = np.random.default_rng(cfg.seed)
-    views = [dense.prepare(f.depth, K, cfg.dense_samples, rng, device=dense.resolve_device(cfg.device)) for f in frames]
+    device = dense.resolve_device(cfg.device)
+    key = (tuple(id(f) for f in frames), cfg.seed, cfg.dense_samples, device)
+    views = None if prepared is None else prepared.get(key)
+    if views is None:
+        rng = np.random.default_rng(cfg.seed)
+        views = [dense.prepare(f.depth, K, cfg.dense_samples, rng, device=device) for f in frames]
+        if prepared is not None:
+            prepared[key] = views
     L_prior = prior_sqrt_infos(prior_covs, n, cfg)
     failed: dict[int, str] = {}
     T = T.copy()

@@ -194,14 +194,15 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
         rcfg = dataclasses.replace(cfg, outer_iters=cfg.rig_outer_iters, dense_samples=cfg.rig_dense_samples)
     else:
         rcfg = cfg
+    prepared: dict = {}  # the dense frames' depth views, for resolve_ties' solves over the same frames
     T, stats, bad, assoc = refine_static(dense_frames, T, active, ref, prior_poses, prior.covs, prior.matches, rcfg, variant,
-                                         photo=registered)
+                                         photo=registered, prepared=prepared)
     for k in bad:
         guess[k] = T[k].copy()
     failed.update(bad)
     active = [k for k in active if k not in failed]
     if variant != "prior":
-        for k, (Tk, sk, why) in resolve_ties(dense_frames, T, active, ref, failed, prior, rcfg, variant, registered).items():
+        for k, (Tk, sk, why) in resolve_ties(dense_frames, T, active, ref, failed, prior, rcfg, variant, registered, prepared).items():
             T[k], stats[k], prior_poses[k] = Tk, sk, Tk
             prior.source[k] = _source_name(prior.decisions[k].source)
             del failed[k]
@@ -233,7 +234,7 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
 
 
 def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dict, prior: P.Prior, cfg: CalibConfig, variant: str,
-                 registered: bool = False) -> dict:
+                 registered: bool = False, prepared: dict | None = None) -> dict:
     """Cameras the placement left "ambiguous" between passing candidates, settled where other evidence can:
     {camera: (pose, stats, note)}; the final verification still scores every pose placed here.
 
@@ -255,7 +256,8 @@ def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dic
         W = T.copy()
         W[k] = Tk
         cv = [np.zeros((6, 6)) if j != k else 1e6 * np.eye(6) for j in range(n)]  # no pull towards the start
-        Tr, stats, bad, _ = refine_static(frames, W, active + [k], ref, W.copy(), cv, prior.matches, cfg, variant, fixed=tuple(active))
+        Tr, stats, bad, _ = refine_static(frames, W, active + [k], ref, W.copy(), cv, prior.matches, cfg, variant, fixed=tuple(active),
+                                          prepared=prepared)
         return (None, None) if k in bad else (Tr[k], stats[k])
 
     for k, why in list(failed.items()):
