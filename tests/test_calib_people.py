@@ -224,3 +224,23 @@ def test_a_tie_within_the_margin_goes_to_the_pose_the_people_confirm(agree_a, ag
     cache[(1, b.T.tobytes(), (0, 2))] = _scored(0.989, 19016, passed=False)
     d = verify.choose(None, T, 1, [0, 2], [a, b], cfg, cache)
     assert d.source == "a" and not d.note
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_icp_rows_are_the_stacked_jacobian(seed):
+    """people._rows builds the time-constrained ICP's rows block by block: the same bits as stacking points, axes and
+    signs first and taking sign * (p x a, a) (what track_icp solved before), and the cross product is p x a."""
+    from spark_cli.calib.solver import cross
+
+    rng = np.random.default_rng(seed)
+    blocks = [(rng.normal(size=(50, 3)), rng.normal(size=(50, 3)), rng.normal(size=50), 1.0)]
+    for m, sign in ((7, 1.0), (0, -1.0), (13, -1.0)):
+        blocks.append((rng.normal(size=(m, 3)), rng.normal(size=3), rng.normal(size=m), sign))
+    J, r = people._rows(blocks)
+    P = np.concatenate([b[0] for b in blocks])
+    A = np.concatenate([np.broadcast_to(b[1], (len(b[2]), 3)) for b in blocks])
+    sg = np.concatenate([np.full(len(b[2]), b[3]) for b in blocks])
+    assert np.array_equal(J, sg[:, None] * np.c_[cross(P, A), A]) and np.array_equal(r, np.concatenate([b[2] for b in blocks]))
+    np.testing.assert_allclose(J[:, :3], sg[:, None] * np.cross(P, A), atol=1e-12)
+    x, t = rng.normal(size=(9, 3)), rng.normal(size=3)
+    assert np.array_equal(people._shifted(x, t), x + t) and np.array_equal(people._shifted(x, t, -1.0), x - t)

@@ -182,3 +182,27 @@ def test_a_creeping_camera_is_flagged_uncertain_with_the_reason():
     assert uncertainty(dataclasses.replace(s, creep=(0.0, 0.9 * lim)), cfg) == ""
     why = uncertainty(dataclasses.replace(s, creep=(0.0, 1.1 * lim)), cfg)
     assert "still creeping" in why and f"{1.1 * lim:.1f} mm" in why
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_box_sums_are_window_sums_with_the_padded_bits(seed):
+    """dense._box: the k x k mean with zeros beyond the image (against a float64 loop) and bit for bit the running
+    sums over a zero-padded copy it replaced (so the refinement's results did not move)."""
+    import torch.nn.functional as F
+
+    from spark_cli.calib.dense import _box
+
+    rng = np.random.default_rng(seed)
+    x = torch.as_tensor(rng.normal(0, 3, (2, 3, 17, 23)), dtype=torch.float32)
+    x[0, 1, :4] = -0.0
+    for r in (1, 3):
+        k = 2 * r + 1
+        c = F.pad(x, (r + 1, r, r + 1, r)).cumsum(-1)
+        c = c[..., k:] - c[..., :-k]
+        c = c.cumsum(-2)
+        padded = (c[..., k:, :] - c[..., :-k, :]) / (k * k)
+        got = _box(x, k, r)
+        assert torch.equal(got.view(torch.int32), padded.view(torch.int32))
+        xp = np.pad(x.double().numpy(), ((0, 0), (0, 0), (r, r), (r, r)))
+        ref = sum(xp[..., dy : dy + 17, dx : dx + 23] for dy in range(k) for dx in range(k)) / (k * k)
+        np.testing.assert_allclose(got.numpy(), ref, atol=1e-5)

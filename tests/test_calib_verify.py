@@ -189,3 +189,24 @@ def test_fuse_leaves_failed_cameras_out(rig, tmp_path):
     del doc["failed"]
     f.write_text(json.dumps(doc))
     assert load_extrinsics(f).failed == {}
+
+
+def test_pixels_are_the_projected_pixels():
+    """verify._pixels (the counts' projection, no compaction) lands the same points on the same pixels as _project,
+    including points on the rounding edges of the image, behind the camera and at NaN."""
+    import torch
+
+    rng = np.random.default_rng(0)
+    H, W = 12, 16
+    K = torch.tensor([[10.0, 0, 7.5], [0, 10.0, 5.5], [0, 0, 1]])
+    z = torch.as_tensor(rng.uniform(-0.5, 3, 4000), dtype=torch.float32)
+    u = torch.as_tensor(rng.uniform(-2, W + 2, 4000), dtype=torch.float32)
+    v = torch.as_tensor(rng.uniform(-2, H + 2, 4000), dtype=torch.float32)
+    u[:8] = torch.tensor([-0.5, -0.51, W - 0.5, W - 0.51, 0.5, 1.5, -1.5, float("nan")])
+    v[:8] = torch.tensor([-0.5, H - 0.5, H - 0.51, -0.49, 2.5, 3.5, 4.0, 4.0])
+    z[:8] = 2.0
+    p = torch.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1)
+    uu, vv, zz, inside = verify._project(K, p, H, W)
+    pix, ins = verify._pixels(K, p[:, 0], p[:, 1], p[:, 2], H, W)
+    assert torch.equal(ins, inside) and torch.equal(pix[ins], vv * W + uu) and bool((pix[~ins] == 0).all())
+    assert 0 < int(inside.sum()) < len(z)

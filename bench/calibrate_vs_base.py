@@ -1,0 +1,69 @@
+"""Benchmark: `spark calibrate` of this tree against another tree (e.g. `git archive <commit>` of main) on rendered rigs,
+back to back per rig (the order alternates, so that the load of a shared machine hits both alike), and whether the
+two wrote the same extrinsics file bit for bit (poses and report; only report.timing may differ).
+
+    git archive 59fbc2b | tar -x -C /tmp/base
+    PYTHONPATH=. .venv/bin/python bench/calibrate_vs_base.py --base /tmp/base --rigs /work/rigs \
+        --names plain-people-seed0,plain-people-seed4,textured-seed11 [--out /tmp/cvb] [--json out.json]
+
+Per rig: CPU seconds of calibrate (`report.timing.cpu_s`, all threads) and of the whole process (user + sys,
+imports included) of each tree, the ratio this / base, and IDENTICAL / DIFFERENT. A speed-up that is meant to change
+nothing must print IDENTICAL on every rig.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run(tree: Path, rig: Path, out: Path) -> dict:
+    """calibrate `rig` with the spark_cli of `tree` into `out`: CPU seconds (report, process) and the file minus timing."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run([sys.executable, "-m", "spark_cli.cli", "calibrate", str(rig), "--out", str(out), "--no-progress"], cwd=tree, env=env,
+                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    doc = json.loads(out.read_text())
+    cpu = doc["report"].pop("timing")["cpu_s"]
+    return {"cpu_s": cpu, "process_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), "doc": doc}
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--base", type=Path, required=True, help="tree of the base version (a checkout with spark_cli/)")
+    ap.add_argument("--tree", type=Path, default=REPO, help="tree of this version [this checkout]")
+    ap.add_argument("--rigs", type=Path, required=True, help="folder of rendered rigs")
+    ap.add_argument("--names", required=True, help="comma-separated rig folder names")
+    ap.add_argument("--out", type=Path, default=Path("/tmp/calibrate_vs_base"))
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    trees = {"base": a.base.resolve(), "this": a.tree.resolve()}
+    rows = []
+    print(f"{'rig':<22}{'base cpu':>10}{'this cpu':>10}{'ratio':>7}{'base proc':>11}{'this proc':>11}  result")
+    for i, name in enumerate(n for n in a.names.split(",") if n):
+        res = {}
+        for side in (("base", "this") if i % 2 == 0 else ("this", "base")):
+            (a.out / side).mkdir(parents=True, exist_ok=True)
+            res[side] = run(trees[side], a.rigs / name, a.out / side / f"{name}.json")
+        same = res["base"]["doc"] == res["this"]["doc"]
+        row = {"rig": name, "identical": same, **{f"{s}_{k}": res[s][k] for s in res for k in ("cpu_s", "process_s")}}
+        rows.append(row)
+        print(f"{name:<22}{row['base_cpu_s']:>10.2f}{row['this_cpu_s']:>10.2f}{row['this_cpu_s'] / row['base_cpu_s']:>7.2f}"
+              f"{row['base_process_s']:>11.2f}{row['this_process_s']:>11.2f}  {'IDENTICAL' if same else 'DIFFERENT'}", flush=True)
+    tb, tt = sum(r["base_cpu_s"] for r in rows), sum(r["this_cpu_s"] for r in rows)
+    print(f"{'all':<22}{tb:>10.2f}{tt:>10.2f}{tt / max(tb, 1e-9):>7.2f}  identical {sum(r['identical'] for r in rows)} / {len(rows)}")
+    if a.json:
+        a.json.write_text(json.dumps(rows, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
