@@ -132,8 +132,9 @@ def _project(K: torch.Tensor, p: torch.Tensor, H: int, W: int):
 
 def _pixels(K: torch.Tensor, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, H: int, W: int):
     """_project without compaction, for counts: the flat pixel index (0 where not inside) and the inside mask of
-    points with coordinates x, y, z (any shape) in a camera with intrinsics K. The in-image test is on the rounded
-    floats (the same pixels: indices < 2^24 are exact) and the masked counts need no boolean gathers."""
+    points with coordinates x, y, z (any shape, e.g. (steps, points) planes) in a camera with intrinsics K. The
+    in-image test is on the rounded floats (the same pixels: indices < 2^24 are exact); callers gather once, where
+    they need to, instead of four boolean gathers per projection."""
     zc = z.clamp(min=1e-6)
     uf = torch.round(K[0, 0] * x / zc + K[0, 2])
     vf = torch.round(K[1, 1] * y / zc + K[1, 2])
