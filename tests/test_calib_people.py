@@ -244,3 +244,16 @@ def test_icp_rows_are_the_stacked_jacobian(seed):
     np.testing.assert_allclose(J[:, :3], sg[:, None] * np.cross(P, A), atol=1e-12)
     x, t = rng.normal(size=(9, 3)), rng.normal(size=3)
     assert np.array_equal(people._shifted(x, t), x + t) and np.array_equal(people._shifted(x, t, -1.0), x - t)
+
+
+def test_the_report_says_which_tie_the_people_settled():
+    """format_report prints the placement note of a camera a people tie placed, and nothing for the others."""
+    from spark_cli.calib.runner import format_report
+    from spark_cli.io.extrinsics import Extrinsics
+
+    note = "a tie within the margin settled by the people: under people:3 19016 of their points coincide"
+    rep = {"reference": "cam00", "world": "w", "prior": "auto", "variant": "full", "cameras": {},
+           "placement": {"cam04": {"winner": "people:3", "accepted": True, "note": note},
+                         "cam05": {"winner": "depth:4", "accepted": True, "note": ""}}}
+    text = format_report(Extrinsics([], np.zeros((0, 4, 4)), None, None, rep))
+    assert f"placement: cam04 people:3: {note}" in text.splitlines() and "cam05" not in text

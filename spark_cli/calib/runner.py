@@ -497,6 +497,9 @@ def format_report(ex: Extrinsics) -> str:
         lines.append(f"{cid:<10}{r['prior']:<12}{fmt(r['residual_mm'], '12.2f')}{fmt(r['rms_mm'], '9.2f')}{r['inliers']:>9d}{r['matches']:>9d}"
                      f"{fmt(r['sigma_rot_deg'], '11.3f')}{fmt(r['sigma_t_mm'], '10.2f')}"
                      f"{r.get('candidates', 0):>7d}{fmt(r.get('margin'), '8.2f')}{fmt(r.get('verify'), '8.2f')}")
+    for cid, p in rep.get("placement", {}).items():
+        if p.get("note") and p.get("accepted"):
+            lines.append(f"placement: {cid} {p['winner']}: {p['note']}")
     for e in rep.get("events", []):
         lines.append(f"event: {e['detail']}")
     if "reference_check" in rep:
