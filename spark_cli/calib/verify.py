@@ -17,7 +17,8 @@ frame (the rig is synchronized): at the right pose a person k sees is where j se
 wrong one it floats in space j saw empty. In bare,
 symmetric rooms (plain walls, a square box) that is the only evidence that tells turned poses apart.
 A wrong pose puts points into free space (front) or on nothing; a symmetric alternative (a bare room turned
-180 deg) agrees as well as the truth: that is what the margin rule of `choose` reports as ambiguous.
+180 deg) agrees as well as the truth: that is what the margin rule of `choose` reports as ambiguous, unless the
+people settle it (`_people_tie`: under one pose they coincide with the partners' people, under the others not).
 """
 
 from __future__ import annotations
