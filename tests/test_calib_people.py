@@ -257,3 +257,26 @@ def test_the_report_says_which_tie_the_people_settled():
                          "cam05": {"winner": "depth:4", "accepted": True, "note": ""}}}
     text = format_report(Extrinsics([], np.zeros((0, 4, 4)), None, None, rep))
     assert f"placement: cam04 people:3: {note}" in text.splitlines() and "cam05" not in text
+
+
+def test_a_coarse_people_hypothesis_is_polished_like_any_proposal(facing, monkeypatch):
+    """A track hypothesis 2 deg off (they are coarse: a few deg / cm) puts its points in front of the partners'
+    walls and fails as proposed; Placer.people polishes it with the static ICP, as every other proposal, and the
+    polished pose passes within 0.3 deg of the truth (plain-people seed 0's cam06: 1.8 deg, 15.9 % in free space,
+    before; 0.02 deg after)."""
+    placer, G = facing
+    cfg = placer.cfg
+    k, ps = 1, [0, 2, 3]
+    off = G[k] @ se3.make(Rotation.from_rotvec(np.radians(2.0) * np.array([1.0, 0.0, 0.0])).as_matrix(), np.zeros(3))
+    W = G.copy()
+    W[k] = off
+    raw = verify.score(placer.views, W, k, ps, cfg)
+    assert not raw.passed, raw
+    monkeypatch.setattr(placer.tracks, "propose", lambda *a, **kw: [off])
+    monkeypatch.setattr(placer.tracks, "moving", lambda *a, **kw: cfg.people_min_frames)
+    monkeypatch.setattr(placer, "on_floor", lambda k, X, T, partners: X)
+    out = [c for c in placer.people(k, G, ps, 0, []) if c.source == "people:0"]
+    assert len(out) == 1
+    W[k] = out[0].T
+    s = verify.score(placer.views, W, k, ps, cfg)
+    assert s.passed and se3.pose_error(out[0].T, G[k])[0] < 0.3, (s, se3.pose_error(out[0].T, G[k]))

@@ -222,7 +222,11 @@ class Placer:
             return []
         key = (k, p, tuple(partners))
         if key not in self._people:  # a camera left pending is decided again next round: same partners, same answer
-            self._people[key] = [verify.Candidate(self.on_floor(k, X, T, partners), f"people:{p}") for X in self.tracks.propose(k, T, partners, p)]
+            # Polished like every other proposal where it fails as proposed: a track hypothesis is coarse (a few deg /
+            # cm), and plain-people seed 0's cam06 failed at 1.8 deg (15.9 % in free space) where its static ICP
+            # polish passes at 0.02 deg / 8 mm.
+            self._people[key] = [self._better(k, T, partners, self.on_floor(k, X, T, partners), f"people:{p}")
+                                 for X in self.tracks.propose(k, T, partners, p)]
         out = list(self._people[key])
         verify.choose(self.views, T, k, partners, cands, self.cfg, self._scores)  # scores
         # The best passing candidate, pulled by the people (a slide along a plain wall). Not one that fails by where
