@@ -331,7 +331,7 @@ def _people_tie(order: list[Candidate], cfg: CalibConfig) -> tuple[Candidate, st
     within the margin -- the passing one under which the people coincide: its moving points land on the partners'
     moving points of the same frame, at their depth (Score.dyn_agree), at least verify_min_dyn_points of them and
     verify_people_ratio times as many as under any other pose within the margin. A person cannot be in two places
-    at once: a bare room's turns and slides line up its walls, not the people (plain-people seed 9's cam04: the
+    at once: a bare room's turns line up its walls, not the people (plain-people seed 9's cam04: the
     truth's 19 016 vs 0 for its 180-deg turn, scores 0.989 vs 0.993)."""
     best = order[0]
     tied = [c for c in order if best.score.score - c.score.score < cfg.verify_margin and c.score.landed >= cfg.verify_min_points]
