@@ -191,9 +191,19 @@ def test_fuse_leaves_failed_cameras_out(rig, tmp_path):
     assert load_extrinsics(f).failed == {}
 
 
+def _project(K, p, H: int, W: int):
+    """The plain projection (integer pixels, in-image test on them, compacted): what verify._pixels must equal."""
+    z = p[:, 2]
+    zc = z.clamp(min=1e-6)
+    u = (K[0, 0] * p[:, 0] / zc + K[0, 2]).round().long()
+    v = (K[1, 1] * p[:, 1] / zc + K[1, 2]).round().long()
+    inside = (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    return u[inside], v[inside], z[inside], inside
+
+
 def test_pixels_are_the_projected_pixels():
-    """verify._pixels (the counts' projection, no compaction) lands the same points on the same pixels as _project,
-    including points on the rounding edges of the image, behind the camera and at NaN."""
+    """verify._pixels (the counts' projection, no compaction) lands the same points on the same pixels as the plain
+    projection, including points on the rounding edges of the image, behind the camera and at NaN."""
     import torch
 
     rng = np.random.default_rng(0)
@@ -206,7 +216,7 @@ def test_pixels_are_the_projected_pixels():
     v[:8] = torch.tensor([-0.5, H - 0.5, H - 0.51, -0.49, 2.5, 3.5, 4.0, 4.0])
     z[:8] = 2.0
     p = torch.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1)
-    uu, vv, zz, inside = verify._project(K, p, H, W)
+    uu, vv, zz, inside = _project(K, p, H, W)
     pix, ins = verify._pixels(K, p[:, 0], p[:, 1], p[:, 2], H, W)
     assert torch.equal(ins, inside) and torch.equal(pix[ins], vv * W + uu) and bool((pix[~ins] == 0).all())
     assert 0 < int(inside.sum()) < len(z)

@@ -121,19 +121,9 @@ def prepare(depths: list[list[np.ndarray]], K: np.ndarray, width: int = 160, edg
     return Views(PF, n, ok, Kt, D, dyn)
 
 
-def _project(K: torch.Tensor, p: torch.Tensor, H: int, W: int):
-    """Pixel (u, v), depth z and the inside mask of camera-frame points p (M,3) in a camera with intrinsics K."""
-    z = p[:, 2]
-    zc = z.clamp(min=1e-6)
-    u = torch.round(K[0, 0] * p[:, 0] / zc + K[0, 2]).long()
-    v = torch.round(K[1, 1] * p[:, 1] / zc + K[1, 2]).long()
-    inside = (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    return u[inside], v[inside], z[inside], inside
-
-
 def _pixels(K: torch.Tensor, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, H: int, W: int):
-    """_project without compaction, for counts: the flat pixel index (0 where not inside) and the inside mask of
-    points with coordinates x, y, z (any shape, e.g. (steps, points) planes) in a camera with intrinsics K. The
+    """The projection of the counts: the flat pixel index (0 where not inside) and the inside mask of points with
+    coordinates x, y, z (any shape, e.g. (steps, points) planes) in a camera with intrinsics K. The
     in-image test is on the rounded floats (the same pixels: indices < 2^24 are exact); callers gather once, where
     they need to, instead of four boolean gathers per projection."""
     zc = z.clamp(min=1e-6)
@@ -163,9 +153,10 @@ def _dyn_pair(V: Views, k: int, j: int, T_jk: torch.Tensor, cfg: CalibConfig) ->
     pts, fr = _moving(V, k)
     if not len(pts):
         return 0, 0, 0
-    u, v, z, inside = _project(V.K[j], pts @ T_jk[:3, :3].T + T_jk[:3, 3], H, W)
-    f = fr[inside]
-    at = ((f * N + j) * H + v) * W + u  # flat gathers (4-index: ~3x slower)
+    q = pts @ T_jk[:3, :3].T + T_jk[:3, 3]
+    pix, inside = _pixels(V.K[j], q[:, 0], q[:, 1], q[:, 2], H, W)
+    i = inside.nonzero().squeeze(1)
+    z, at = q[i, 2], (fr[i] * N + j) * (H * W) + pix[i]  # flat gathers (4-index: ~3x slower)
     dj = V.depths.reshape(-1)[at]
     on = dj > 0
     z, dj, moving = z[on], dj[on], V.dyn.reshape(-1)[at[on]]
