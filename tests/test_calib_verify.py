@@ -220,3 +220,34 @@ def test_pixels_are_the_projected_pixels():
     pix, ins = verify._pixels(K, p[:, 0], p[:, 1], p[:, 2], H, W)
     assert torch.equal(ins, inside) and torch.equal(pix[ins], vv * W + uu) and bool((pix[~ins] == 0).all())
     assert 0 < int(inside.sum()) < len(z)
+
+
+def test_a_group_wrong_together_contradicts_the_others_pair_by_pair(rig):
+    """Cameras 2 and 3 moved as one (a group turned together): they agree with each other, and their depth
+    contradicts cameras 0 and 1 pair by pair; at the true poses no pair contradicts."""
+    fr = RigReader(rig)[0]
+    T = gt_rel(rig)
+    V = verify.prepare([fr.depth], fr.K)
+    cfg = CalibConfig()
+    assert verify.contradictions(V, T, [0, 1, 2, 3], cfg) == []
+    W = T.copy()
+    D = se3.make(Rotation.from_rotvec(np.radians(8.0) * np.array([0.0, 1.0, 0.0])).as_matrix(), np.array([0.15, 0.0, 0.0]))
+    W[2], W[3] = D @ T[2], D @ T[3]
+    found = verify.contradictions(V, W, [0, 1, 2, 3], cfg)
+    pairs = {(k, j) for k, j, _, _ in found}
+    assert pairs and pairs <= {(0, 2), (0, 3), (1, 2), (1, 3)}, found
+    for k, j, share, land in found:
+        assert share > cfg.verify_max_front and land >= cfg.verify_min_points
+
+
+def test_contradictions_fail_cameras_against_the_reference_and_flag_the_rest():
+    from spark_cli.calib.runner import _contradicted
+
+    ids = ["cam00", "cam01", "cam02", "cam03", "cam04"]
+    out = _contradicted([(0, 2, 0.14, 9000), (1, 3, 0.12, 5000), (2, 3, 0.08, 700)], 0, ids, CalibConfig())
+    assert set(out) == {1, 2, 3, 4}  # every camera but the reference
+    assert out[2].startswith("its depth contradicts the reference camera cam00") and "14% of the 9000 points" in out[2]
+    assert out[3].startswith("its depth contradicts other cameras' at the refined poses (12% of the 5000 points it and cam01")
+    assert "8% of the 700 points it and cam02" in out[3] and "12% of the 5000 points it and cam03" in out[1]
+    assert out[4].startswith("the refined poses contradict each other (cam00-cam02 14%, cam01-cam03 12%, cam02-cam03 8%")
+    assert _contradicted([], 0, ids, CalibConfig()) == {}

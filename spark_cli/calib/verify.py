@@ -262,6 +262,24 @@ def score(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig
     return Score(s, ag, fr, nm, land, used, not why, why, dfr, dland, dagree, floor_deg)
 
 
+def contradictions(V: Views, T: np.ndarray, cams: list[int], cfg: CalibConfig) -> list[tuple[int, int, float, int]]:
+    """Pairs of cameras whose depth contradicts each other at poses T: (k, j, free-space share, landed points) where
+    at least verify_min_points of their usable points land on the other's depth (both directions) and more than
+    verify_max_front of them lie in space the other saw empty. `score` pools a camera's partners, so a camera that is
+    wrong together with some of them (a group turned as one) passes on their agreement although one partner's depth
+    rules it out (plain-people seed 35: 12-15 % against the reference camera, pooled 0.7 %). At right poses the
+    largest share was 2.6 % (1126 pairs of 46 calibrated rooms)."""
+    out = []
+    for a, k in enumerate(cams):
+        for j in cams[a + 1 :]:
+            Tjk = torch.as_tensor(se3.inverse(T[j]) @ T[k], dtype=torch.float32)
+            x, y = _counts(_pair, V, k, j, Tjk, cfg), _counts(_pair, V, j, k, torch.linalg.inv(Tjk), cfg)
+            land, front = x[0] + y[0], x[2] + y[2]
+            if land >= cfg.verify_min_points and front > cfg.verify_max_front * land:
+                out.append((k, j, front / land, land))
+    return out
+
+
 def _floor_error(V: Views, T: np.ndarray, k: int, partners: list[int], cfg: CalibConfig) -> tuple[str, float]:
     """Why the pose puts the floor camera k sees people walk on elsewhere than a partner's floor ('' when it
     does not) and the largest angle between the floors: a room's walls and floor line up under turns that lay the
