@@ -23,7 +23,7 @@ from spark_cli.calib.refine import ordered_pairs, prior_sqrt_infos
 from spark_cli.calib.solver import Problem, information, solve
 from spark_cli.config import CalibConfig
 from spark_cli.geometry import se3
-from spark_cli.rig.reader import Frame
+from spark_cli.rig.reader import Frame, on_one_grid
 
 
 def downsample(depths: list[np.ndarray], K: np.ndarray, f: int) -> tuple[list[np.ndarray], np.ndarray]:
@@ -112,7 +112,7 @@ class OnlineCalibrator:
         d = placer.decide(k, self.T, partners, fixed, [], False)  # a bump of a few deg / cm: the ICP polish suffices
         edges: list = []
         if not d.accepted and self.use_features:  # decoding colors and matching keypoints cost ~1 s at 8 x VGA
-            frame = self.with_color(frame)
+            frame = on_one_grid(self.with_color(frame))
             edges, _ = feature_edges(feature_matches([frame], [k] + partners, cfg, [(k, p) for p in partners]), cfg)
             d = placer.decide(k, self.T, partners, fixed, edges, False)
         if not d.accepted:
@@ -131,6 +131,7 @@ class OnlineCalibrator:
         cfg = self.cfg
         if self.variant == "prior":
             return self.T.copy()
+        frame = on_one_grid(frame)
         f = cfg.online_downsample or max(1, frame.depth[0].shape[1] // 160)
         depths, K = downsample(frame.depth, frame.K, f)
         views = dense.prepare(depths, K, cfg.online_samples, self.rng, device=dense.resolve_device(cfg.device))

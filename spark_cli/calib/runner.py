@@ -26,7 +26,7 @@ from spark_cli.config import CalibConfig
 from spark_cli.errors import SparkError
 from spark_cli.geometry import se3
 from spark_cli.io.extrinsics import Extrinsics
-from spark_cli.rig.reader import RigReader
+from spark_cli.rig.reader import RigReader, on_one_grid
 
 VARIANTS = ("prior", "no_geo", "no_temp", "full")
 PRIORS = ("auto", "features", "geometric", "file", "rig")
@@ -138,6 +138,7 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
     """Depth check, verified placement (`start`, or the given `start_poses` -- verified the same way), the joint
     refinement and a final verification of every refined pose (a camera it rejects is failed, with its pose kept
     as the best guess). Shared by `calibrate` and the live tracker."""
+    frames, motion = [on_one_grid(f) for f in frames], [on_one_grid(f) for f in motion or []]  # mixed sensors: one image grid
     n = len(frames[0].cameras)
     ids = [c.id for c in frames[0].cameras]
     timing = {}

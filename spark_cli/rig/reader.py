@@ -8,6 +8,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import os
 from collections import deque
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -44,6 +45,26 @@ class Frame:
     def timestamps(self) -> list[float]:
         """Per-camera capture time (s): timestamps.csv of an imported recording, else `timestamp` for all."""
         return list(self.camera_times) if self.camera_times is not None else [self.timestamp] * len(self.cameras)
+
+
+def on_one_grid(frame: Frame) -> Frame:
+    """The frame with every camera's images padded at the bottom and right to the largest camera's height and width:
+    depth with 0 (no measurement), colour by repeating its edge (no false corners for the keypoints). The intrinsics
+    stay, so every pixel keeps its ray and a point projected past a smaller camera's image lands on no measurement.
+    Calibration stacks the cameras' images; a rig of mixed sensors (a Kinect v2's 512x424 beside 640x480) needs one
+    grid. The same frame where the cameras agree."""
+    H = max(d.shape[0] for d in frame.depth)
+    W = max(d.shape[1] for d in frame.depth)
+    if all(d.shape == (H, W) for d in frame.depth):
+        return frame
+
+    def pad(a, mode, **kw):
+        if a is None or a.shape[:2] == (H, W):
+            return a
+        return np.pad(a, ((0, H - a.shape[0]), (0, W - a.shape[1])) + ((0, 0),) * (a.ndim - 2), mode=mode, **kw)
+
+    return dataclasses.replace(frame, depth=[pad(d, "constant", constant_values=0) for d in frame.depth],
+                               color=[pad(c, "edge") for c in frame.color])
 
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
