@@ -51,8 +51,8 @@ def test_spanning_tree_composes_strongest_chain():
 
 
 def _problem(rng, T0, x_true=None):
-    """3 cameras; sparse matches and point-to-plane associations generated from the true poses G."""
-    N = 3
+    """len(T0) cameras (free: 1 and 2); sparse matches and point-to-plane associations generated from the true poses G."""
+    N = len(T0)
     K = np.tile(np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), (N, 1, 1))
     G = T0 if x_true is None else x_true
     M = 300
@@ -98,29 +98,33 @@ def test_solver_recovers_poses_and_methods_agree(method):
     assert r.max() < 1e-5 and t.max() < 1e-6, (r, t)
 
 
-def test_normal_equations_equal_the_sparse_jacobian_products():
-    """The LM forms J^T W J and J^T W r straight from the residual blocks (grouped by camera pair, unsorted
-    input included); they must equal the products of the sparse Jacobian least_squares gets, Huber weights W."""
+@pytest.mark.parametrize("seed,ncam", [(4, 3), (5, 3), (6, 4), (7, 5), (8, 5)])
+def test_normal_equations_equal_the_sparse_jacobian_products(seed, ncam):
+    """The LM forms J^T W J and J^T W r straight from the residual blocks (the dense ones per camera pair in the
+    target's frame, _dense_normal; unsorted input, pairs with fixed cameras included); they must equal the
+    products of the sparse Jacobian least_squares gets (checked against finite differences above), Huber weights W.
+    With and without the keypoint matches (their rows would otherwise dwarf the dense ones' errors)."""
     from spark_cli.calib.solver import _huber, _normal_eqs
 
-    rng = np.random.default_rng(4)
-    G = np.stack([np.eye(4), random_pose(rng), random_pose(rng)])
+    rng = np.random.default_rng(seed)
+    G = np.stack([np.eye(4)] + [random_pose(rng, 0.1, 0.3) for _ in range(ncam - 1)])  # all see the points
     start = np.stack([G[0]] + [g @ random_pose(rng, 0.02, 0.02) for g in G[1:]])  # some residuals beyond Huber's k
-    pb = _problem(rng, G)
-    pb.T0 = start
-    pb.prior, pb.prior_sqrt_info = G, np.tile(np.eye(6) * 5, (3, 1, 1))
-    pb.temp, pb.temp_sqrt_info, pb.mu = G, np.tile(np.eye(6) * 2, (3, 1, 1)), 0.5
+    full = _problem(rng, G)
     x = rng.normal(0, 1e-3, 12)
-    r, J = residuals(pb, x)
-    cost, w = _huber(r, pb.robust_k)
-    assert 0 < (w < 1).sum() < len(w)  # both branches of the robust loss are exercised
-    J = J.toarray()
-    c2, g, H, H_geo, m = _normal_eqs(pb, x)
-    assert m == len(r) and c2 == pytest.approx(cost, rel=1e-12)
-    np.testing.assert_allclose(H, J.T @ (w[:, None] * J), rtol=1e-10, atol=1e-8 * np.abs(H).max())
-    np.testing.assert_allclose(g, J.T @ (w * r), rtol=1e-10, atol=1e-8 * np.abs(g).max())
-    geo = slice(0, len(r) - 24)  # the last rows: L_net and L_temp, 6 each for the two free cameras
-    np.testing.assert_allclose(H_geo, J[geo].T @ (w[geo, None] * J[geo]), rtol=1e-10, atol=1e-8 * np.abs(H_geo).max())
+    for matches in (full.matches, None):
+        pb = Problem(start, [1, 2], full.K, matches, full.dense, lam=1.7)  # cameras 3, 4: associated, fixed (like the reference)
+        pb.prior, pb.prior_sqrt_info = G, np.tile(np.eye(6) * 5, (ncam, 1, 1))
+        pb.temp, pb.temp_sqrt_info, pb.mu = G, np.tile(np.eye(6) * 2, (ncam, 1, 1)), 0.5
+        r, J = residuals(pb, x)
+        cost, w = _huber(r, pb.robust_k)
+        assert 0 < (w < 1).sum() < len(w)  # both branches of the robust loss are exercised
+        J = J.toarray()
+        c2, g, H, H_geo, m = _normal_eqs(pb, x)
+        assert m == len(r) and c2 == pytest.approx(cost, rel=1e-12)
+        np.testing.assert_allclose(H, J.T @ (w[:, None] * J), rtol=1e-9, atol=1e-9 * np.abs(H).max())
+        np.testing.assert_allclose(g, J.T @ (w * r), rtol=1e-9, atol=1e-9 * np.abs(g).max())
+        geo = slice(0, len(r) - 24)  # the last rows: L_net and L_temp, 6 each for the two free cameras
+        np.testing.assert_allclose(H_geo, J[geo].T @ (w[geo, None] * J[geo]), rtol=1e-9, atol=1e-9 * np.abs(H_geo).max())
 
 
 def test_dense_points_and_normals_on_a_tilted_plane():

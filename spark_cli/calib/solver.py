@@ -188,8 +188,26 @@ def _reproj_block(T: np.ndarray, K: np.ndarray, a, b, p_a, uv_b, w: float):
     return w * (uv - uv_b), [(a, Ja), (b, -Ja)]
 
 
-def _blocks(pb: Problem, T: np.ndarray):
-    """Residual blocks at poses T: (r (M,d), [(camera per residual (M,), Jacobian (M,d,6)), ...], geometric?)."""
+def _dense_block(pb: Problem, T: np.ndarray, sl: float):
+    """Point-to-plane residuals of the dense associations and their Jacobians (per residual row, world frame)."""
+    d = pb.dense
+    # take from contiguous copies: the same values as T[d.i, :3, :3], several times faster (and j's once)
+    R, t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
+    Rj = np.take(R, d.j, axis=0)
+    X = np.einsum("mij,mj->mi", np.take(R, d.i, axis=0), d.p) + np.take(t, d.i, axis=0)
+    Q = np.einsum("mij,mj->mi", Rj, d.q) + np.take(t, d.j, axis=0)
+    nw = np.einsum("mij,mj->mi", Rj, d.n)
+    w = (sl / d.sigma)[:, None]
+    r = w[:, 0] * (nw * (X - Q)).sum(1)
+    # d r / d xi_j = -d r / d xi_i: moving both cameras alike moves nothing (the rotation part of j's,
+    # nw x (X - Q) - Q x nw, is nw x X)
+    Ji = w[:, :, None] * np.concatenate([cross(X, nw), nw], axis=1)[:, None, :]
+    return r[:, None], [(d.i, Ji), (d.j, -Ji)], True
+
+
+def _blocks(pb: Problem, T: np.ndarray, dense: bool = True):
+    """Residual blocks at poses T: (r (M,d), [(camera per residual (M,), Jacobian (M,d,6)), ...], geometric?).
+    dense=False leaves the dense associations out (_normal_eqs forms theirs per camera pair, _dense_normal)."""
     out = []
     sl = np.sqrt(pb.lam)
     m = pb.matches
@@ -197,20 +215,8 @@ def _blocks(pb: Problem, T: np.ndarray):
         w = sl / pb.sigma_px
         out.append(_reproj_block(T, pb.K, m.i, m.j, m.p_i, m.uv_j, w) + (True,))
         out.append(_reproj_block(T, pb.K, m.j, m.i, m.p_j, m.uv_i, w) + (True,))
-    d = pb.dense
-    if d is not None and len(d) and pb.lam > 0:
-        # take from contiguous copies: the same values as T[d.i, :3, :3], several times faster (and j's once)
-        R, t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
-        Rj = np.take(R, d.j, axis=0)
-        X = np.einsum("mij,mj->mi", np.take(R, d.i, axis=0), d.p) + np.take(t, d.i, axis=0)
-        Q = np.einsum("mij,mj->mi", Rj, d.q) + np.take(t, d.j, axis=0)
-        nw = np.einsum("mij,mj->mi", Rj, d.n)
-        w = (sl / d.sigma)[:, None]
-        XQ = X - Q
-        r = w[:, 0] * (nw * XQ).sum(1)
-        Ji = w[:, :, None] * np.concatenate([cross(X, nw), nw], axis=1)[:, None, :]
-        Jj = w[:, :, None] * np.concatenate([cross(nw, XQ) - cross(Q, nw), -nw], axis=1)[:, None, :]
-        out.append((r[:, None], [(d.i, Ji), (d.j, Jj)], True))
+    if dense and pb.dense is not None and len(pb.dense) and pb.lam > 0:
+        out.append(_dense_block(pb, T, sl))
     free = np.array(pb.free, dtype=int)
     for target, L, scale in ((pb.prior, pb.prior_sqrt_info, 1.0), (pb.temp, pb.temp_sqrt_info, np.sqrt(pb.mu))):
         if target is None or L is None or scale == 0 or not len(free):
@@ -257,18 +263,88 @@ def _grouping(pb: Problem, cams: list[np.ndarray], d: int):
     return pb.groups[key]
 
 
+def _dense_groups(pb: Problem):
+    """The dense associations sorted by camera pair (stable: they come in pair order per frame), coordinates first
+    ((3,M) p, q, n, in the target camera's frame as they are), with their noise sigma and the pairs' row cuts: the
+    same at every evaluation of a problem, so cached on it."""
+    if "dense" not in pb.groups:
+        d = pb.dense
+        key = np.asarray(d.i, np.int64) * len(pb.T0) + np.asarray(d.j, np.int64)
+        order = np.argsort(key, kind="stable") if np.any(np.diff(key) < 0) else slice(None)
+        key = key[order]
+        cuts = np.r_[0, np.flatnonzero(np.diff(key)) + 1, len(key)]
+        ij = np.stack(np.divmod(key[cuts[:-1]], len(pb.T0)), 1)
+        pb.groups["dense"] = (ij, cuts, *(np.ascontiguousarray(a[order].T) for a in (d.p, d.q, d.n)), d.sigma[order])
+    return pb.groups["dense"]
+
+
+def _dense_normal(pb: Problem, T: np.ndarray, H: np.ndarray, H_geo: np.ndarray, g: np.ndarray) -> tuple[float, int]:
+    """Adds the dense point-to-plane terms to H, H_geo and g (in place); returns their Huber cost and row count.
+
+    The same J^T W J and J^T W r as _dense_block's rows, formed per camera pair (i, j) in j's frame, where the
+    rotations are constant: Y = R_ji p + t_ji is one (3,3)x(3,m) product per pair and the residual is
+    w n . (Y - q). The world-frame Jacobian row of camera i is w Ad_j b with b = [Y x n, n] (Ad_j = [[R_j,
+    [t_j]x R_j], [0, R_j]], the adjoint of T_j) and camera j's is its negative, so a pair's 12x12 block is
+    [[A, -A], [-A, A]] with A = Ad_j (sum W w^2 b b^T) Ad_j^T: one 6x7 product per pair, no gathered rotations.
+    """
+    ij, cuts, p, q, n, sigma = _dense_groups(pb)
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    Rj_T = np.swapaxes(R[ij[:, 1]], 1, 2)
+    Rji = Rj_T @ R[ij[:, 0]]
+    tji = np.einsum("gab,gb->ga", Rj_T, t[ij[:, 0]] - t[ij[:, 1]])
+    Y = np.empty_like(p)
+    for k, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
+        np.matmul(Rji[k], p[:, lo:hi], out=Y[:, lo:hi])
+        Y[:, lo:hi] += tji[k][:, None]
+    w = np.sqrt(pb.lam) / sigma
+    E = np.empty((7, len(sigma)))  # rows: w b (6), r
+    E[0], E[1], E[2] = Y[1] * n[2] - Y[2] * n[1], Y[2] * n[0] - Y[0] * n[2], Y[0] * n[1] - Y[1] * n[0]
+    E[3:6] = n
+    E[:6] *= w
+    Y -= q
+    np.multiply(w, n[0] * Y[0] + n[1] * Y[1] + n[2] * Y[2], out=E[6])
+    cost, W = _huber(E[6], pb.robust_k)
+    EW = E[:6] * W
+    lut = np.full(len(pb.T0), -1)
+    for k, s in pb.slot.items():
+        lut[k] = s
+    si, sj = lut[ij[:, 0]], lut[ij[:, 1]]
+    Ad = np.zeros((len(ij), 6, 6))
+    Ad[:, :3, :3] = Ad[:, 3:, 3:] = R[ij[:, 1]]
+    Ad[:, :3, 3:] = skew(t[ij[:, 1]]) @ R[ij[:, 1]]
+    for k, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
+        if si[k] < 0 and sj[k] < 0:
+            continue
+        B = EW[:, lo:hi] @ E[:, lo:hi].T  # (6,7): sum W w^2 b b^T | sum W w r b
+        A, v = Ad[k] @ B[:, :6] @ Ad[k].T, Ad[k] @ B[:, 6]
+        for s, sg in ((si[k], 1.0), (sj[k], -1.0)):
+            if s < 0:
+                continue
+            g[6 * s : 6 * s + 6] += sg * v
+            for o, so in ((si[k], 1.0), (sj[k], -1.0)):
+                if o >= 0:
+                    H[6 * s : 6 * s + 6, 6 * o : 6 * o + 6] += sg * so * A
+                    H_geo[6 * s : 6 * s + 6, 6 * o : 6 * o + 6] += sg * so * A
+    return cost, len(sigma)
+
+
 def _normal_eqs(pb: Problem, x: np.ndarray):
     """Huber cost, gradient J^T W r and normal matrix J^T W J (W: IRLS weights) at x, straight from the blocks.
 
     Also the part of the normal matrix from the geometric terms alone (the information L_temp accumulates).
-    Residuals are grouped by the cameras they touch (dense associations come in pair order), and each group
-    is one small dense product: no sparse Jacobian is built.
+    Residuals are grouped by the cameras they touch, and each group is one small dense product: no sparse
+    Jacobian is built. The dense associations (most rows) are formed per camera pair by _dense_normal.
     """
-    blocks = _blocks(pb, _poses(pb, x))
+    T = _poses(pb, x)
+    blocks = _blocks(pb, T, dense=False)
     r_all = np.concatenate([b[0].ravel() for b in blocks]) if blocks else np.zeros(0)
     cost, w_all = _huber(r_all, pb.robust_k)
     ns = len(pb.free)
     H, H_geo, g = np.zeros((6 * ns, 6 * ns)), np.zeros((6 * ns, 6 * ns)), np.zeros(6 * ns)
+    count = len(r_all)
+    if pb.dense is not None and len(pb.dense) and pb.lam > 0:
+        c, m = _dense_normal(pb, T, H, H_geo, g)
+        cost, count = cost + c, count + m
     at = 0
     for r, cams, geo in blocks:
         M, d = r.shape
@@ -295,7 +371,9 @@ def _normal_eqs(pb: Problem, x: np.ndarray):
                     H[6 * sa : 6 * sa + 6, 6 * sb : 6 * sb + 6] += blk
                     if geo:
                         H_geo[6 * sa : 6 * sa + 6, 6 * sb : 6 * sb + 6] += blk
-    return cost, g, H, H_geo, len(r_all)
+    return cost, g, H, H_geo, count
+
+
 
 
 @dataclass
