@@ -8,7 +8,10 @@ two wrote the same extrinsics file bit for bit (poses and report; only report.ti
 
 Per rig: CPU seconds of calibrate (`report.timing.cpu_s`, all threads) and of the whole process (user + sys,
 imports included) of each tree, the ratio this / base, and IDENTICAL / DIFFERENT. A speed-up that is meant to change
-nothing must print IDENTICAL on every rig.
+nothing must print IDENTICAL on every rig. Where DIFFERENT: the largest difference of a camera's pose between the two
+(deg / mm, over the cameras both wrote) and whether the outcome changed: the cameras written, failed or uncertain, or
+how each was placed (report.cameras[*].prior / candidate). A speed-up that changes the floating-point order may print DIFFERENT,
+but then with the same outcome and pose differences far below the accuracy (<< 0.01 deg / 0.1 mm).
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ import resource
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -34,6 +39,25 @@ def run(tree: Path, rig: Path, out: Path) -> dict:
     doc = json.loads(out.read_text())
     cpu = doc["report"].pop("timing")["cpu_s"]
     return {"cpu_s": cpu, "process_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), "doc": doc}
+
+
+def pose_diff(a: dict, b: dict) -> tuple[float, float]:
+    """Largest rotation (deg) and translation (mm) difference between the poses of the cameras both files hold."""
+    rot, tr = 0.0, 0.0
+    for c in set(a["T_world_cam"]) & set(b["T_world_cam"]):
+        A, B = np.asarray(a["T_world_cam"][c]), np.asarray(b["T_world_cam"][c])
+        cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2
+        rot = max(rot, float(np.degrees(np.arccos(np.clip(cos, -1, 1)))))
+        tr = max(tr, 1000 * float(np.linalg.norm(A[:3, 3] - B[:3, 3])))
+    return rot, tr
+
+
+def outcome(doc: dict) -> tuple:
+    """What a user acts on: the cameras written, failed and uncertain, and how each camera was placed."""
+    rep = doc["report"]
+    cams = rep.get("cameras", {})
+    placed = tuple(sorted((c, str(v.get("prior")), str(v.get("candidate"))) for c, v in cams.items()))
+    return (tuple(sorted(doc["T_world_cam"])), tuple(sorted(rep.get("failed", {}))), tuple(sorted(rep.get("uncertain", {}))), placed)
 
 
 def main(argv=None) -> list[dict]:
@@ -55,9 +79,15 @@ def main(argv=None) -> list[dict]:
             res[side] = run(trees[side], a.rigs / name, a.out / side / f"{name}.json")
         same = res["base"]["doc"] == res["this"]["doc"]
         row = {"rig": name, "identical": same, **{f"{s}_{k}": res[s][k] for s in res for k in ("cpu_s", "process_s")}}
+        verdict = "IDENTICAL"
+        if not same:
+            row["max_rot_deg"], row["max_t_mm"] = pose_diff(res["base"]["doc"], res["this"]["doc"])
+            row["same_outcome"] = outcome(res["base"]["doc"]) == outcome(res["this"]["doc"])
+            verdict = (f"DIFFERENT: poses <= {row['max_rot_deg']:.2g} deg / {row['max_t_mm']:.2g} mm, "
+                       f"{'same outcome' if row['same_outcome'] else 'OUTCOME CHANGED (placed / failed / uncertain)'}")
         rows.append(row)
         print(f"{name:<22}{row['base_cpu_s']:>10.2f}{row['this_cpu_s']:>10.2f}{row['this_cpu_s'] / row['base_cpu_s']:>7.2f}"
-              f"{row['base_process_s']:>11.2f}{row['this_process_s']:>11.2f}  {'IDENTICAL' if same else 'DIFFERENT'}", flush=True)
+              f"{row['base_process_s']:>11.2f}{row['this_process_s']:>11.2f}  {verdict}", flush=True)
     tb, tt = sum(r["base_cpu_s"] for r in rows), sum(r["this_cpu_s"] for r in rows)
     print(f"{'all':<22}{tb:>10.2f}{tt:>10.2f}{tt / max(tb, 1e-9):>7.2f}  identical {sum(r['identical'] for r in rows)} / {len(rows)}")
     if a.json:
