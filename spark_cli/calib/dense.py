@@ -45,20 +45,20 @@ class DepthViews:
             self.known = (torch.zeros((len(self.valid), 3), dtype=self.patch.dtype, device=flat.device),
                           torch.zeros(len(self.valid), dtype=torch.bool, device=flat.device))
         nrm, done = self.known
-        new = flat[~done[flat]]
+        new = flat[~done.index_select(0, flat)]
         if len(new):
             new = torch.unique(new)
             nrm[new], done[new] = self._normals(new), True
-        return nrm[flat]
+        return nrm.index_select(0, flat)
 
     def _normals(self, flat: torch.Tensor) -> torch.Tensor:
         W, r = self.shape[2], self.radius
-        P = self.patch
-        dx = P[flat + r] - P[flat - r]
-        dy = P[flat + r * W] - P[flat - r * W]
+        at = lambda f: self.patch.index_select(0, f)
+        dx = at(flat + r) - at(flat - r)
+        dy = at(flat + r * W) - at(flat - r * W)
         c = torch.cross(dx, dy, dim=-1)
         c = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-        return torch.where(((c * P[flat]).sum(-1) > 0)[:, None], -c, c)
+        return torch.where(((c * at(flat)).sum(-1) > 0)[:, None], -c, c)
 
 
 @dataclass
@@ -168,7 +168,8 @@ def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.rando
 
 
 def _sources(views: DepthViews):
-    """(N,S) sampled pixel indices, their liveness and the samples' normals (N,S,3), built once per frame."""
+    """(N,S) sampled pixel indices, their liveness, the samples' normals (N*S,3) and points coordinates first
+    (3,N,S), built once per frame."""
     if views.table is None:
         N, H, W = views.shape
         dev = views.pts.device
@@ -182,36 +183,38 @@ def _sources(views: DepthViews):
         flat = idx + (torch.arange(N, device=dev) * (H * W))[:, None]  # global indices: never copy images per pair
         nrm = torch.zeros((N, S, 3), device=dev)
         nrm[live] = views.normals(flat[live])
-        views.table = (flat, live, nrm)
+        views.table = (flat, live, nrm.reshape(N * S, 3), views.pts[flat].permute(2, 0, 1).contiguous())
     return views.table
 
 
 def _project_pairs(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]]):
     """All pairs at once: source samples of i moved into j, their target pixel, and target validity.
 
-    Returns (I, J, flat_src, pj, dst, ok): I, J (P,), global source indices (P,S), the sources in camera j
-    (P,S,3), global target pixel indices (P,S) and whether the target is a valid pixel (P,S); S = samples per
-    camera (cameras with fewer valid pixels repeat samples, masked out by `live`).
+    Returns (I, J, pj, R, dst, ok): I, J (P,), the sources in camera j coordinates first (3,P,S), the rotations
+    R_ji (P,3,3), global target pixel indices (P,S) and whether the target is a valid pixel (P,S); S = samples per
+    camera (cameras with fewer valid pixels repeat samples, masked out by `live`). The rotation is written out per coordinate plane: the same sums as a batched (S,3)x(3,3) matmul,
+    which torch runs several times slower for an inner size of 3.
     """
     key = (np.asarray(T, dtype=np.float64).tobytes(), tuple(pairs))
     if views.last is not None and views.last[0] == key:  # the same poses again (bump check, then association)
         return views.last[1]
     N, H, W = views.shape
     dev = views.pts.device
-    flat, live, _ = _sources(views)
+    _, live, _, pts = _sources(views)
     I = torch.as_tensor([i for i, _ in pairs], device=dev)
     J = torch.as_tensor([j for _, j in pairs], device=dev)
     Tn = np.asarray(T, dtype=np.float64)
     Tji = np.linalg.inv(Tn[[j for _, j in pairs]]) @ Tn[[i for i, _ in pairs]]
     Tji = torch.as_tensor(Tji, dtype=torch.float32, device=dev)
-    src = flat[I]
     R, t = Tji[:, :3, :3], Tji[:, :3, 3]
-    pj = views.pts[src] @ R.transpose(1, 2) + t[:, None]
-    u, v, z = project(pj, views.K[J])
+    x, y, z = pts.index_select(1, I)
+    Rc = R[:, :, :, None]
+    pj = torch.stack([x * Rc[:, c, 0] + y * Rc[:, c, 1] + z * Rc[:, c, 2] + t[:, c, None] for c in range(3)])
+    u, v, z = project(pj.permute(1, 2, 0), views.K[J])
     c, r = torch.round(u).long(), torch.round(v).long()
-    inside = (z > 0.05) & (c >= 0) & (c < W) & (r >= 0) & (r < H) & live[I]
+    inside = (z > 0.05) & (c >= 0) & (c < W) & (r >= 0) & (r < H) & live.index_select(0, I)
     dst = J[:, None] * (H * W) + r.clamp(0, H - 1) * W + c.clamp(0, W - 1)
-    out = (I, J, src, pj, R, dst, inside & views.valid[dst])
+    out = (I, J, pj, R, dst, inside & views.valid.index_select(0, dst.reshape(-1)).reshape(dst.shape))
     views.last = (key, out)
     return out
 
@@ -220,24 +223,33 @@ def associate(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], ma
               min_cos: float = 0.7, gate_sigmas: float = 3.0) -> Associations:
     """Projective association for ordered pairs (i -> j) at poses T (N,4,4) (T_ref_cam).
 
-    Returned in pair order (the solver's normal equations group residuals by camera pair)."""
+    Returned in pair order (the solver's normal equations group residuals by camera pair). Candidates are carried
+    as flat indices into the (P,S) pair x sample tables and every selection is one index_select (boolean masks on
+    several tensors, and gathers of (M,3,3) rotations, cost more than the arithmetic)."""
     if not pairs or not any(len(s) for s in views.samples):
         z3 = np.zeros((0, 3))
         return Associations(np.zeros(0, int), np.zeros(0, int), z3, z3, z3, np.zeros(0))
-    I, J, src, pj, R, dst, ok = _project_pairs(views, T, pairs)
-    a, b = torch.nonzero(ok, as_tuple=True)
-    s, d = src[a, b], dst[a, b]
-    p, q = views.pts[s], views.pts[d]
+    I, J, pj, R, dst, ok = _project_pairs(views, T, pairs)
+    S = ok.shape[1]
+    k = torch.nonzero(ok.reshape(-1)).squeeze(1)  # pair * S + sample
+    pair = torch.div(k, S, rounding_mode="floor")
+    smp = I.index_select(0, pair) * S + k - pair * S  # source camera * S + sample: rows of the (small) sample tables
+    d = dst.reshape(-1).index_select(0, k)
+    p, q = _sources(views)[3].reshape(3, -1).index_select(1, smp).T, views.pts.index_select(0, d)
     sig = views.sigma_scale * torch.sqrt(depth_sigma(p[:, 2], s0, s2) ** 2 + depth_sigma(q[:, 2], s0, s2) ** 2)
     # The gate never cuts into the noise (3 sigma): a gate narrower than the noise keeps only the samples
     # that happen to agree with the current poses and so anchors the solution where it started.
-    keep = (pj[a, b] - q).norm(dim=-1) < torch.clamp(gate_sigmas * sig, min=max_dist)
-    a, b, s, d, p, q, sig = a[keep], b[keep], s[keep], d[keep], p[keep], q[keep], sig[keep]
+    gap = (pj.reshape(3, -1).index_select(1, k).T - q).contiguous()  # (the norm of a transposed layout is ~20x slower)
+    keep = torch.nonzero(gap.norm(dim=-1) < torch.clamp(gate_sigmas * sig, min=max_dist)).squeeze(1)
+    pair, smp, d, pqs = pair.index_select(0, keep), smp.index_select(0, keep), d.index_select(0, keep), torch.cat([p, q, sig[:, None]], 1).index_select(0, keep)
     n = views.normals(d)  # target normals only where a pair survived the gate
-    pn = (_sources(views)[2][I[a], b][:, None, :] @ R[a].transpose(1, 2))[:, 0]  # source normal, in camera j
-    keep = (pn * n).sum(-1) > min_cos
-    f = lambda x: x[keep].double().cpu().numpy()
-    return Associations(I[a][keep].cpu().numpy(), J[a][keep].cpu().numpy(), f(p), f(q), f(n), f(sig))
+    ni = _sources(views)[2].index_select(0, smp)  # source normal, camera i
+    Rk = R.reshape(-1, 9).index_select(0, pair)
+    pn = torch.stack([ni[:, 0] * Rk[:, 3 * c] + ni[:, 1] * Rk[:, 3 * c + 1] + ni[:, 2] * Rk[:, 3 * c + 2] for c in range(3)], 1)  # in camera j
+    keep = torch.nonzero((pn * n).sum(-1) > min_cos).squeeze(1)
+    out = torch.cat([pqs, n], 1).index_select(0, keep).double().cpu().numpy()
+    pair = pair.index_select(0, keep)
+    return Associations(I.index_select(0, pair).cpu().numpy(), J.index_select(0, pair).cpu().numpy(), out[:, 0:3], out[:, 3:6], out[:, 7:10], out[:, 6])
 
 
 def consistency(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], inlier: float) -> np.ndarray:
@@ -248,8 +260,8 @@ def consistency(views: DepthViews, T: np.ndarray, pairs: list[tuple[int, int]], 
     """
     if not pairs:
         return np.zeros(0)
-    I, J, src, pj, R, dst, ok = _project_pairs(views, T, pairs)
-    good = ok & ((pj - views.pts[dst]).norm(dim=-1) < inlier)
+    I, J, pj, R, dst, ok = _project_pairs(views, T, pairs)
+    good = ok & ((pj.permute(1, 2, 0) - views.pts[dst]).norm(dim=-1) < inlier)
     cnt = ok.sum(1).double()
     frac = (good.sum(1).double() / cnt.clamp(min=1)).cpu().numpy()
     frac[(cnt < 20).cpu().numpy()] = np.nan
