@@ -166,6 +166,7 @@ class Tracks:
         self._dt: dict = {}
         self._tgt: dict = {}
         self._icp: dict = {}  # track_icp results by (camera, start, partners, their poses, use_people)
+        self._ord: dict[int, np.ndarray] = {}
         self._depth, self._dyn = np.ascontiguousarray(V.depths.numpy()), np.ascontiguousarray(V.dyn.numpy())  # flat gathers in _pull
         self._K = V.K.numpy().astype(np.float64)
 
@@ -190,10 +191,11 @@ class Tracks:
         return [self.track_icp(k, T[p] @ H, T, partners) for H in hyps]
 
     def _nearest(self, j: int) -> np.ndarray:
-        """(F,2,H,W): row and column of camera j's nearest foreground pixel in each frame (-1: none that frame)."""
+        """(F,2,H,W): row and column of camera j's nearest foreground pixel in each frame (-1: none that frame).
+        int16 where the image allows (a quarter of int64's memory: _pull's random gathers miss the cache less)."""
         if j not in self._dt:
             F, _, H, W = self.V.dyn.shape
-            out = np.full((F, 2, H, W), -1, np.int64)
+            out = np.full((F, 2, H, W), -1, np.int16 if max(H, W) < 2**15 else np.int64)
             for f in range(F):
                 m = self._dyn[f, j]
                 if m.any():
@@ -229,6 +231,14 @@ class Tracks:
         ry = (vf[ii] - nr) * zi / Kj[1, 1]
         keep = np.flatnonzero(np.hypot(rx, ry) < gate)
         return ii[keep], rx[keep], ry[keep]
+
+    def _order(self, k: int) -> np.ndarray:
+        """Camera k's cloud points in the order of a k-d tree over them: neighbours in space next to each other, so
+        that queries in that order walk the partners' tree mostly where the previous one did (~20 % faster queries;
+        the answers, per point, are the same in any order)."""
+        if k not in self._ord:
+            self._ord[k] = cKDTree(self.cloud(k).pts).indices
+        return self._ord[k]
 
     def _targets(self, T: np.ndarray, partners: list[int]):
         """The partners' static clouds and normals in the common frame, their k-d tree, and their moving points with
@@ -291,11 +301,13 @@ class Tracks:
         fk = Fk[:, 3].astype(np.int64)
         X = np.asarray(T0, np.float64).copy()
         w_dyn = (cfg.people_icp_static_sigma / cfg.people_icp_sigma) ** 2
+        order = self._order(k)
+        d, idx = np.empty(len(S)), np.empty(len(S), np.int64)
         for it in range(cfg.people_icp_iters):
             gate = max(cfg.people_icp_gate * (0.7 ** it), cfg.people_icp_min_static_gate)
             R, t = X[:3, :3], X[:3, 3]
             xs = _shifted(S @ R.T, t)
-            d, idx = ts.query(xs, distance_upper_bound=gate)
+            d[order], idx[order] = ts.query(xs[order], distance_upper_bound=gate)  # in space order: each point alike
             ok = np.isfinite(d)
             if ok.sum() < 50:
                 break
