@@ -88,18 +88,23 @@ def depth_sigma(z: torch.Tensor, s0: float, s2: float) -> torch.Tensor:
     return s0 + s2 * (z - 0.4).clamp(min=0) ** 2
 
 
-def _box(x: torch.Tensor, k: int, r: int) -> torch.Tensor:
-    """k x k box mean from running sums (zero padding counts as zero; callers divide by the pooled mask)."""
-    return _window(_window(x.cumsum(-1), r, -1).cumsum(-2), r, -2) / (k * k)
+def _box(x: torch.Tensor, k: int, r: int, consume: bool = False) -> torch.Tensor:
+    """k x k box mean from running sums (zero padding counts as zero; callers divide by the pooled mask).
+    Two buffers in turn, in place where the sums allow (consume: x itself is the first; a fresh map of this size
+    costs more in first-touch page faults than the arithmetic on it)."""
+    A = x.cumsum_(-1) if consume else x.cumsum(-1)
+    B = _window(A, r, -1)
+    _window(B.cumsum_(-2), r, -2, out=A)
+    return A.div_(k * k)
 
 
-def _window(C: torch.Tensor, r: int, dim: int) -> torch.Tensor:
+def _window(C: torch.Tensor, r: int, dim: int, out: torch.Tensor | None = None) -> torch.Tensor:
     """Sums over the 2r+1 entries centred on each index along `dim`, zero beyond the ends, from the running sums C
     along it: C[min(i + r, n - 1)] - C[i - r - 1] (0 before the start). The same bits as running sums over
     zero-padded input (cumsum accumulates in double: leading / trailing zeros change no sum), without the padded
-    copy."""
+    copy. Into `out` (not C itself) when given."""
     n = C.shape[dim]
-    out = torch.empty_like(C)
+    out = torch.empty_like(C) if out is None else out
     out.narrow(dim, 0, r + 1).copy_(C.narrow(dim, r, r + 1))
     torch.sub(C.narrow(dim, 2 * r + 1, n - 2 * r - 1), C.narrow(dim, 0, n - 2 * r - 1), out=out.narrow(dim, r + 1, n - 2 * r - 1))
     torch.sub(C.narrow(dim, n - 1, 1), C.narrow(dim, n - 2 * r - 1, r), out=out.narrow(dim, n - r, r))
@@ -117,10 +122,14 @@ def _smoothed(D: torch.Tensor, K: torch.Tensor, r: int, max_edge: float) -> tupl
     k = 2 * r + 1
     B, H, W = D.shape
     valid_d = D > 0
+    # Channels (count, x, y, z, edge flag) written in place into the one map the box sums then run on.
+    X = torch.empty((B, 5, H, W), dtype=D.dtype, device=D.device)
+    X[:, 0] = valid_d
     # Back-projection channel-first (zero depth gives a zero point, so the sums need no mask).
     u, v = pixel_grid(H, W, D.device, D.dtype)
-    x = (u - K[:, 0, 2].view(B, 1, 1)) / K[:, 0, 0].view(B, 1, 1) * D
-    y = (v - K[:, 1, 2].view(B, 1, 1)) / K[:, 1, 1].view(B, 1, 1) * D
+    torch.mul((u - K[:, 0, 2].view(B, 1, 1)) / K[:, 0, 0].view(B, 1, 1), D, out=X[:, 1])
+    torch.mul((v - K[:, 1, 2].view(B, 1, 1)) / K[:, 1, 1].view(B, 1, 1), D, out=X[:, 2])
+    X[:, 3] = D
     # Depth edges: the largest jump between adjacent pixels, relative to depth (a slanted floor has many small
     # steps and passes; an occlusion boundary or a flying pixel has one big one).
     jump = torch.zeros_like(D)
@@ -130,7 +139,8 @@ def _smoothed(D: torch.Tensor, K: torch.Tensor, r: int, max_edge: float) -> tupl
     torch.maximum(jump[:, :, :-1], jx, out=jump[:, :, :-1])
     torch.maximum(jump[:, 1:], jy, out=jump[:, 1:])
     torch.maximum(jump[:, :-1], jy, out=jump[:, :-1])
-    Bx = _box(torch.stack([valid_d.to(D.dtype), x, y, D, (jump >= max_edge * D).to(D.dtype)], 1), k, r)
+    X[:, 4] = jump >= max_edge * D
+    Bx = _box(X, k, r, consume=True)
     cnt = Bx[:, 0]
     ok = valid_d & (cnt > 0.9) & (Bx[:, 4] < 0.5 / (k * k))
     # Room for the normal's stencil (r pixels each way) inside the image. The stencil's patches themselves may
@@ -139,7 +149,8 @@ def _smoothed(D: torch.Tensor, K: torch.Tensor, r: int, max_edge: float) -> tupl
     # sparse rigs and real Kinect depth that the 4-camera ring failed and 7-Scenes ended 2.7 deg off.
     valid = torch.zeros_like(ok)
     valid[:, r:-r, r:-r] = ok[:, r:-r, r:-r]
-    S = (Bx[:, 1:4] / cnt.clamp(min=1e-6)[:, None]).permute(0, 2, 3, 1).contiguous()
+    S = torch.empty((B, H, W, 3), dtype=D.dtype, device=D.device)
+    torch.div(Bx[:, 1:4], cnt.clamp(min=1e-6)[:, None], out=S.permute(0, 3, 1, 2))  # straight into points-last layout
     return S, valid
 
 
