@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -46,8 +47,9 @@ def pose_diff(a: dict, b: dict) -> tuple[float, float]:
     rot, tr = 0.0, 0.0
     for c in set(a["T_world_cam"]) & set(b["T_world_cam"]):
         A, B = np.asarray(a["T_world_cam"][c]), np.asarray(b["T_world_cam"][c])
-        cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2
-        rot = max(rot, float(np.degrees(np.arccos(np.clip(cos, -1, 1)))))
+        # the rotation vector's length, not arccos((trace - 1) / 2): the written rotations are orthonormal to ~3e-7
+        # only, which arccos near 1 turns into ~0.01 deg
+        rot = max(rot, float(np.degrees(Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).magnitude())))
         tr = max(tr, 1000 * float(np.linalg.norm(A[:3, 3] - B[:3, 3])))
     return rot, tr
 
