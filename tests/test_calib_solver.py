@@ -210,3 +210,19 @@ def test_box_sums_are_window_sums_with_the_padded_bits(seed):
         xp = np.pad(x.double().numpy(), ((0, 0), (0, 0), (r, r), (r, r)))
         ref = sum(xp[..., dy : dy + 17, dx : dx + 23] for dy in range(k) for dx in range(k)) / (k * k)
         np.testing.assert_allclose(got.numpy(), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_covariance_inverse_is_pinv(seed):
+    """solver._pinv: the LU inverse where no singular value is cut, np.linalg.pinv itself where one is (a camera
+    the geometry does not pin: its covariance must stay finite, as before)."""
+    from spark_cli.calib.solver import _pinv
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(42, 60))
+    H = A @ A.T * 1e6 + 1e-12 * np.eye(42)  # well conditioned
+    np.testing.assert_allclose(_pinv(H), np.linalg.pinv(H), rtol=0, atol=1e-10 * np.abs(np.linalg.pinv(H)).max())
+    B = rng.normal(size=(42, 30))
+    Hs = B @ B.T * 1e6 + 1e-12 * np.eye(42)  # rank 30: twelve directions at 1e-12
+    np.testing.assert_array_equal(_pinv(Hs), np.linalg.pinv(Hs))
+    assert np.abs(_pinv(Hs)).max() < 1e3

@@ -428,6 +428,20 @@ def _blocks_of(H: np.ndarray, pb: Problem) -> np.ndarray:
     return out
 
 
+def _pinv(A: np.ndarray) -> np.ndarray:
+    """np.linalg.pinv of a square matrix, as its inverse where that is the same: 1-norm condition number below 1e12
+    (so the 2-norm one is below n 1e12 << 1e15, pinv's cut-off: no singular value is dropped). The SVD's matrix
+    products run on all BLAS threads, which on the shared 2-core machine made a 42 x 42 pinv cost ~50 ms of CPU
+    where the LU inverse costs 0.05 ms."""
+    try:
+        inv = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(A)
+    if np.all(np.isfinite(inv)) and np.abs(A).sum(0).max() * np.abs(inv).sum(0).max() < 1e12:
+        return inv
+    return np.linalg.pinv(A)
+
+
 def solve(pb: Problem, max_nfev: int = 30, method: str = "lm", cov: bool = True) -> Solution:
     """Refine from the current estimate; method 'lm' (own normal-equation LM) or 'scipy' (least_squares, trf).
 
@@ -456,7 +470,7 @@ def solve(pb: Problem, max_nfev: int = 30, method: str = "lm", cov: bool = True)
     else:
         raise ValueError(f"unknown solver {method!r} (lm | scipy)")
     # Covariance from the robustly weighted normal matrix at the solution (unitless residuals: sigma = 1).
-    cov_all = np.linalg.pinv(H + 1e-12 * np.eye(n)) if cov else np.zeros((n, n))
+    cov_all = _pinv(H + 1e-12 * np.eye(n)) if cov else np.zeros((n, n))
     return Solution(_poses(pb, x), cost, _blocks_of(cov_all, pb), nfev, m, _blocks_of(H_geo, pb))
 
 
