@@ -285,7 +285,8 @@ def _dense_normal(pb: Problem, T: np.ndarray, H: np.ndarray, H_geo: np.ndarray, 
     rotations are constant: Y = R_ji p + t_ji is one (3,3)x(3,m) product per pair and the residual is
     w n . (Y - q). The world-frame Jacobian row of camera i is w Ad_j b with b = [Y x n, n] (Ad_j = [[R_j,
     [t_j]x R_j], [0, R_j]], the adjoint of T_j) and camera j's is its negative, so a pair's 12x12 block is
-    [[A, -A], [-A, A]] with A = Ad_j (sum W w^2 b b^T) Ad_j^T: one 6x7 product per pair, no gathered rotations.
+    [[A, -A], [-A, A]] with A = Ad_j (sum W w^2 b b^T) Ad_j^T: one 6x7 product per pair, no gathered rotations,
+    and the pairs' blocks are turned and added all at once.
     """
     ij, cuts, p, q, n, sigma = _dense_groups(pb)
     R, t = T[:, :3, :3], T[:, :3, 3]
@@ -309,22 +310,26 @@ def _dense_normal(pb: Problem, T: np.ndarray, H: np.ndarray, H_geo: np.ndarray, 
     for k, s in pb.slot.items():
         lut[k] = s
     si, sj = lut[ij[:, 0]], lut[ij[:, 1]]
-    Ad = np.zeros((len(ij), 6, 6))
-    Ad[:, :3, :3] = Ad[:, 3:, 3:] = R[ij[:, 1]]
-    Ad[:, :3, 3:] = skew(t[ij[:, 1]]) @ R[ij[:, 1]]
-    for k, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
-        if si[k] < 0 and sj[k] < 0:
-            continue
-        B = EW[:, lo:hi] @ E[:, lo:hi].T  # (6,7): sum W w^2 b b^T | sum W w r b
-        A, v = Ad[k] @ B[:, :6] @ Ad[k].T, Ad[k] @ B[:, 6]
-        for s, sg in ((si[k], 1.0), (sj[k], -1.0)):
-            if s < 0:
-                continue
-            g[6 * s : 6 * s + 6] += sg * v
-            for o, so in ((si[k], 1.0), (sj[k], -1.0)):
-                if o >= 0:
-                    H[6 * s : 6 * s + 6, 6 * o : 6 * o + 6] += sg * so * A
-                    H_geo[6 * s : 6 * s + 6, 6 * o : 6 * o + 6] += sg * so * A
+    live = np.flatnonzero((si >= 0) | (sj >= 0))
+    if len(live):
+        B = np.stack([EW[:, cuts[k] : cuts[k + 1]] @ E[:, cuts[k] : cuts[k + 1]].T for k in live])  # (G,6,7): sum W w^2 b b^T | sum W w r b
+        Rj, tj = R[ij[live, 1]], t[ij[live, 1]]
+        Ad = np.zeros((len(live), 6, 6))
+        Ad[:, :3, :3] = Ad[:, 3:, 3:] = Rj
+        Ad[:, :3, 3:] = skew(tj) @ Rj
+        A = Ad @ B[:, :, :6] @ np.swapaxes(Ad, 1, 2)
+        v = (Ad @ B[:, :, 6:])[:, :, 0]
+        ns = len(pb.free)
+        Hd, g6 = np.zeros((ns, ns, 6, 6)), g.reshape(ns, 6)  # Hd[a, b]: block (a, b) of the dense terms
+        si, sj = si[live], sj[live]
+        for sa, sb, sign in ((si, si, 1.0), (sj, sj, 1.0), (si, sj, -1.0), (sj, si, -1.0)):
+            both = (sa >= 0) & (sb >= 0)
+            np.add.at(Hd, (sa[both], sb[both]), sign * A[both])
+        np.add.at(g6, si[si >= 0], v[si >= 0])
+        np.subtract.at(g6, sj[sj >= 0], v[sj >= 0])
+        Hd = Hd.transpose(0, 2, 1, 3).reshape(6 * ns, 6 * ns)
+        H += Hd
+        H_geo += Hd
     return cost, len(sigma)
 
 
