@@ -127,6 +127,38 @@ def test_normal_equations_equal_the_sparse_jacobian_products(seed, ncam):
         np.testing.assert_allclose(H_geo, J[geo].T @ (w[geo, None] * J[geo]), rtol=1e-9, atol=1e-9 * np.abs(H_geo).max())
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_grouped_dense_rows_are_the_per_row_formula_bit_for_bit(seed):
+    """solver._dense_sorted (the normal equations' dense rows, turned per camera-pair run, coordinates first) gives
+    exactly the bits of _dense_block's per-row formula (gathered rotations, np.einsum), in group order: the solver's
+    path through a calibration, and so its outcome, does not move (a plain-wall rig's refinement sits in a shallow
+    valley where a last-bit change of the normal equations moved a camera 0.4 mm and flipped its creep check)."""
+    from spark_cli.calib.solver import _dense_block, _dense_sorted, _poses
+
+    rng = np.random.default_rng(seed)
+    N = 5
+    G = np.stack([np.eye(4)] + [random_pose(rng, 0.3, 1.0) for _ in range(N - 1)])
+    M = 4000
+    i = rng.integers(0, N, M)
+    j = (i + rng.integers(1, N, M)) % N
+    if seed % 2:  # in pair order (one frame's associate): no reordering needed; even seeds: in any order
+        o = np.lexsort((j, i))
+        i, j = i[o], j[o]
+    n = rng.normal(size=(M, 3))
+    d = Associations(i, j, rng.normal(size=(M, 3)) + [0, 0, 3], rng.normal(size=(M, 3)) + [0, 0, 3], n / np.linalg.norm(n, axis=1, keepdims=True),
+                     rng.uniform(0.002, 0.02, M))
+    # even seeds: camera 3 fixed like the reference (its rows and the reference's share groups: runs interleave)
+    pb = Problem(G, [1, 2, 3, 4] if seed % 2 else [1, 2, 4], np.tile(np.eye(3), (N, 1, 1)), None, d, lam=1.3)
+    for _ in range(2):  # the second evaluation reuses the cached order and buffer
+        T = _poses(pb, rng.normal(0, 1e-2, 6 * len(pb.free)))
+        r0, cams, _ = _dense_block(pb, T, np.sqrt(pb.lam))
+        r1, _, _, (A, rows, rr, _, _) = _dense_sorted(pb, T, np.sqrt(pb.lam))
+        A0 = np.concatenate([J.reshape(M, 6) for _, J in cams], axis=1)
+        order = np.arange(M) if rows is None else rows
+        assert (rows is None) == bool(seed % 2)
+        assert np.array_equal(r1, r0) and np.array_equal(rr, r0[order, 0]) and np.array_equal(A, A0[order])
+
+
 def test_dense_points_and_normals_on_a_tilted_plane():
     """Depth of a tilted plane with a step: the patch-mean points stay on the plane, the normals (taken only at
     looked-up pixels) are the plane's, facing the camera; pixels whose patch meets the step or the border are

@@ -188,8 +188,18 @@ def _reproj_block(T: np.ndarray, K: np.ndarray, a, b, p_a, uv_b, w: float):
     return w * (uv - uv_b), [(a, Ja), (b, -Ja)]
 
 
+def _p2plane(X: np.ndarray, Q: np.ndarray, nw: np.ndarray, w: np.ndarray):
+    """Point-to-plane rows of points X (source), Q (target) and target normals nw, all in the reference frame, with
+    whitening w (M,1): residuals (M,) and the Jacobians (M,1,6) of the source and the target camera."""
+    XQ = X - Q
+    r = w[:, 0] * (nw * XQ).sum(1)
+    Ji = w[:, :, None] * np.concatenate([cross(X, nw), nw], axis=1)[:, None, :]
+    Jj = w[:, :, None] * np.concatenate([cross(nw, XQ) - cross(Q, nw), -nw], axis=1)[:, None, :]
+    return r, Ji, Jj
+
+
 def _dense_block(pb: Problem, T: np.ndarray, sl: float):
-    """Point-to-plane residuals of the dense associations and their Jacobians (per residual row, world frame)."""
+    """The dense associations' residual block, rows in their order (residuals(); _normal_eqs uses _dense_sorted)."""
     d = pb.dense
     # take from contiguous copies: the same values as T[d.i, :3, :3], several times faster (and j's once)
     R, t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
@@ -197,17 +207,64 @@ def _dense_block(pb: Problem, T: np.ndarray, sl: float):
     X = np.einsum("mij,mj->mi", np.take(R, d.i, axis=0), d.p) + np.take(t, d.i, axis=0)
     Q = np.einsum("mij,mj->mi", Rj, d.q) + np.take(t, d.j, axis=0)
     nw = np.einsum("mij,mj->mi", Rj, d.n)
-    w = (sl / d.sigma)[:, None]
-    r = w[:, 0] * (nw * (X - Q)).sum(1)
-    # d r / d xi_j = -d r / d xi_i: moving both cameras alike moves nothing (the rotation part of j's,
-    # nw x (X - Q) - Q x nw, is nw x X)
-    Ji = w[:, :, None] * np.concatenate([cross(X, nw), nw], axis=1)[:, None, :]
-    return r[:, None], [(d.i, Ji), (d.j, -Ji)], True
+    r, Ji, Jj = _p2plane(X, Q, nw, (sl / d.sigma)[:, None])
+    return r[:, None], [(d.i, Ji), (d.j, Jj)], True
 
 
-def _blocks(pb: Problem, T: np.ndarray, dense: bool = True):
+def _turn(C: np.ndarray, t: np.ndarray | None, p: np.ndarray) -> list[np.ndarray]:
+    """Rows R p (+ t) of points p (3,M) by per-row rotations C (9,M) and translations t (3,M), coordinates first:
+    the bits of np.einsum("mij,mj->mi", R, p) (+ t), whose sum over j of 3 runs as (j0 + j2) + j1."""
+    out = []
+    for c in range(3):
+        v = C[3 * c] * p[0]
+        v += C[3 * c + 2] * p[2]
+        v += C[3 * c + 1] * p[1]
+        if t is not None:
+            v += t[c]
+        out.append(v)
+    return out
+
+
+def _dense_sorted(pb: Problem, T: np.ndarray, sl: float):
+    """_dense_block for _normal_eqs, bit for bit (the same arithmetic per row, test_calib_solver), but formed in the
+    order of the normal equations' camera-pair groups (_grouping) and coordinates first: no (M,3,3) rotations
+    gathered per row, no (M,1,6) broadcasts, no reordering of the (M,12) Jacobian. Returns the block with its
+    residuals in the associations' order (the cost sums them in that order) and, as a 4th element, (the block's
+    (M,12) Jacobian in group order, that order (None: as they are), the residuals in it, slots, group cuts)."""
+    d = pb.dense
+    slots, rows, cuts = _grouping(pb, [d.i, d.j], 1)
+    if "dense" not in pb.groups:
+        take = (lambda a: np.asarray(a)) if rows is None else (lambda a: np.take(a, rows, axis=0))
+        i, j = take(np.asarray(d.i, np.int64)), take(np.asarray(d.j, np.int64))
+        runs = np.r_[0, np.flatnonzero((np.diff(i) != 0) | (np.diff(j) != 0)) + 1, len(i)]
+        planar = lambda a: np.ascontiguousarray(take(a).T)
+        pb.groups["dense"] = (i[runs[:-1]], j[runs[:-1]], np.diff(runs), planar(d.p), planar(d.q), planar(d.n), take(d.sigma))
+    ri, rj, cnt, p, q, n, sigma = pb.groups["dense"]
+    per_row = lambda a: np.repeat(a.reshape(len(a), -1).T, cnt, axis=1)  # (per run ...) -> (k, M), run by run
+    Ci, Cj = per_row(T[ri, :3, :3]), per_row(T[rj, :3, :3])
+    X, Q, nw = _turn(Ci, per_row(T[ri, :3, 3]), p), _turn(Cj, per_row(T[rj, :3, 3]), q), _turn(Cj, None, n)
+    w = sl / sigma
+    e = [X[c] - Q[c] for c in range(3)]
+    r = w * ((nw[0] * e[0] + nw[1] * e[1]) + nw[2] * e[2])  # (nw * XQ).sum(1)
+    cr = lambda a, b, c: a[(c + 1) % 3] * b[(c + 2) % 3] - a[(c + 2) % 3] * b[(c + 1) % 3]  # cross()'s arithmetic
+    if "dense_A" not in pb.groups:  # one buffer per problem (each evaluation's is used up before the next)
+        pb.groups["dense_A"] = np.empty((len(r), 12))
+    A = pb.groups["dense_A"]
+    for c in range(3):
+        A[:, c] = w * cr(X, nw, c)
+        A[:, 3 + c] = w * nw[c]
+        A[:, 6 + c] = w * (cr(nw, e, c) - cr(Q, nw, c))
+        A[:, 9 + c] = w * -nw[c]
+    r_orig = r
+    if rows is not None:
+        r_orig = np.empty_like(r)
+        r_orig[rows] = r
+    return r_orig[:, None], [(d.i, None), (d.j, None)], True, (A, rows, r, slots, cuts)
+
+
+def _blocks(pb: Problem, T: np.ndarray, grouped: bool = False):
     """Residual blocks at poses T: (r (M,d), [(camera per residual (M,), Jacobian (M,d,6)), ...], geometric?).
-    dense=False leaves the dense associations out (_normal_eqs forms theirs per camera pair, _dense_normal)."""
+    grouped: the dense block as _dense_sorted gives it (for _normal_eqs)."""
     out = []
     sl = np.sqrt(pb.lam)
     m = pb.matches
@@ -215,8 +272,8 @@ def _blocks(pb: Problem, T: np.ndarray, dense: bool = True):
         w = sl / pb.sigma_px
         out.append(_reproj_block(T, pb.K, m.i, m.j, m.p_i, m.uv_j, w) + (True,))
         out.append(_reproj_block(T, pb.K, m.j, m.i, m.p_j, m.uv_i, w) + (True,))
-    if dense and pb.dense is not None and len(pb.dense) and pb.lam > 0:
-        out.append(_dense_block(pb, T, sl))
+    if pb.dense is not None and len(pb.dense) and pb.lam > 0:
+        out.append((_dense_sorted if grouped else _dense_block)(pb, T, sl))
     free = np.array(pb.free, dtype=int)
     for target, L, scale in ((pb.prior, pb.prior_sqrt_info, 1.0), (pb.temp, pb.temp_sqrt_info, np.sqrt(pb.mu))):
         if target is None or L is None or scale == 0 or not len(free):
@@ -263,104 +320,34 @@ def _grouping(pb: Problem, cams: list[np.ndarray], d: int):
     return pb.groups[key]
 
 
-def _dense_groups(pb: Problem):
-    """The dense associations sorted by camera pair (stable: they come in pair order per frame), coordinates first
-    ((3,M) p, q, n, in the target camera's frame as they are), with their noise sigma and the pairs' row cuts: the
-    same at every evaluation of a problem, so cached on it."""
-    if "dense" not in pb.groups:
-        d = pb.dense
-        key = np.asarray(d.i, np.int64) * len(pb.T0) + np.asarray(d.j, np.int64)
-        order = np.argsort(key, kind="stable") if np.any(np.diff(key) < 0) else slice(None)
-        key = key[order]
-        cuts = np.r_[0, np.flatnonzero(np.diff(key)) + 1, len(key)]
-        ij = np.stack(np.divmod(key[cuts[:-1]], len(pb.T0)), 1)
-        pb.groups["dense"] = (ij, cuts, *(np.ascontiguousarray(a[order].T) for a in (d.p, d.q, d.n)), d.sigma[order])
-    return pb.groups["dense"]
-
-
-def _dense_normal(pb: Problem, T: np.ndarray, H: np.ndarray, H_geo: np.ndarray, g: np.ndarray) -> tuple[float, int]:
-    """Adds the dense point-to-plane terms to H, H_geo and g (in place); returns their Huber cost and row count.
-
-    The same J^T W J and J^T W r as _dense_block's rows, formed per camera pair (i, j) in j's frame, where the
-    rotations are constant: Y = R_ji p + t_ji is one (3,3)x(3,m) product per pair and the residual is
-    w n . (Y - q). The world-frame Jacobian row of camera i is w Ad_j b with b = [Y x n, n] (Ad_j = [[R_j,
-    [t_j]x R_j], [0, R_j]], the adjoint of T_j) and camera j's is its negative, so a pair's 12x12 block is
-    [[A, -A], [-A, A]] with A = Ad_j (sum W w^2 b b^T) Ad_j^T: one 6x7 product per pair, no gathered rotations,
-    and the pairs' blocks are turned and added all at once.
-    """
-    ij, cuts, p, q, n, sigma = _dense_groups(pb)
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    Rj_T = np.swapaxes(R[ij[:, 1]], 1, 2)
-    Rji = Rj_T @ R[ij[:, 0]]
-    tji = np.einsum("gab,gb->ga", Rj_T, t[ij[:, 0]] - t[ij[:, 1]])
-    Y = np.empty_like(p)
-    for k, (lo, hi) in enumerate(zip(cuts[:-1], cuts[1:])):
-        np.matmul(Rji[k], p[:, lo:hi], out=Y[:, lo:hi])
-        Y[:, lo:hi] += tji[k][:, None]
-    w = np.sqrt(pb.lam) / sigma
-    E = np.empty((7, len(sigma)))  # rows: w b (6), r
-    E[0], E[1], E[2] = Y[1] * n[2] - Y[2] * n[1], Y[2] * n[0] - Y[0] * n[2], Y[0] * n[1] - Y[1] * n[0]
-    E[3:6] = n
-    E[:6] *= w
-    Y -= q
-    np.multiply(w, n[0] * Y[0] + n[1] * Y[1] + n[2] * Y[2], out=E[6])
-    cost, W = _huber(E[6], pb.robust_k)
-    EW = E[:6] * W
-    lut = np.full(len(pb.T0), -1)
-    for k, s in pb.slot.items():
-        lut[k] = s
-    si, sj = lut[ij[:, 0]], lut[ij[:, 1]]
-    live = np.flatnonzero((si >= 0) | (sj >= 0))
-    if len(live):
-        B = np.stack([EW[:, cuts[k] : cuts[k + 1]] @ E[:, cuts[k] : cuts[k + 1]].T for k in live])  # (G,6,7): sum W w^2 b b^T | sum W w r b
-        Rj, tj = R[ij[live, 1]], t[ij[live, 1]]
-        Ad = np.zeros((len(live), 6, 6))
-        Ad[:, :3, :3] = Ad[:, 3:, 3:] = Rj
-        Ad[:, :3, 3:] = skew(tj) @ Rj
-        A = Ad @ B[:, :, :6] @ np.swapaxes(Ad, 1, 2)
-        v = (Ad @ B[:, :, 6:])[:, :, 0]
-        ns = len(pb.free)
-        Hd, g6 = np.zeros((ns, ns, 6, 6)), g.reshape(ns, 6)  # Hd[a, b]: block (a, b) of the dense terms
-        si, sj = si[live], sj[live]
-        for sa, sb, sign in ((si, si, 1.0), (sj, sj, 1.0), (si, sj, -1.0), (sj, si, -1.0)):
-            both = (sa >= 0) & (sb >= 0)
-            np.add.at(Hd, (sa[both], sb[both]), sign * A[both])
-        np.add.at(g6, si[si >= 0], v[si >= 0])
-        np.subtract.at(g6, sj[sj >= 0], v[sj >= 0])
-        Hd = Hd.transpose(0, 2, 1, 3).reshape(6 * ns, 6 * ns)
-        H += Hd
-        H_geo += Hd
-    return cost, len(sigma)
-
-
 def _normal_eqs(pb: Problem, x: np.ndarray):
     """Huber cost, gradient J^T W r and normal matrix J^T W J (W: IRLS weights) at x, straight from the blocks.
 
     Also the part of the normal matrix from the geometric terms alone (the information L_temp accumulates).
-    Residuals are grouped by the cameras they touch, and each group is one small dense product: no sparse
-    Jacobian is built. The dense associations (most rows) are formed per camera pair by _dense_normal.
+    Residuals are grouped by the cameras they touch (dense associations come in pair order, and _dense_sorted
+    forms them in group order), and each group is one small dense product: no sparse Jacobian is built.
     """
-    T = _poses(pb, x)
-    blocks = _blocks(pb, T, dense=False)
+    blocks = _blocks(pb, _poses(pb, x), grouped=True)
     r_all = np.concatenate([b[0].ravel() for b in blocks]) if blocks else np.zeros(0)
     cost, w_all = _huber(r_all, pb.robust_k)
     ns = len(pb.free)
     H, H_geo, g = np.zeros((6 * ns, 6 * ns)), np.zeros((6 * ns, 6 * ns)), np.zeros(6 * ns)
-    count = len(r_all)
-    if pb.dense is not None and len(pb.dense) and pb.lam > 0:
-        c, m = _dense_normal(pb, T, H, H_geo, g)
-        cost, count = cost + c, count + m
     at = 0
-    for r, cams, geo in blocks:
+    for r, cams, geo, *pre in blocks:
         M, d = r.shape
         w = w_all[at : at + M * d]
         at += M * d
-        slots, rows, cuts = _grouping(pb, [c for c, _ in cams], d)
-        A = np.concatenate([J.reshape(M * d, 6) for _, J in cams], axis=1)  # (M*d, 6 * cams in block)
-        if rows is not None:
-            A, w, rr = np.take(A, rows, axis=0), w[rows], r.ravel()[rows]
+        if pre:  # rows already in group order
+            A, rows, rr, slots, cuts = pre[0]
+            if rows is not None:
+                w = w[rows]
         else:
-            rr = r.ravel()
+            slots, rows, cuts = _grouping(pb, [c for c, _ in cams], d)
+            A = np.concatenate([J.reshape(M * d, 6) for _, J in cams], axis=1)  # (M*d, 6 * cams in block)
+            if rows is not None:
+                A, w, rr = np.take(A, rows, axis=0), w[rows], r.ravel()[rows]
+            else:
+                rr = r.ravel()
         AW = A * w[:, None]
         for lo, hi in zip(cuts[:-1], cuts[1:]):
             Hg, gg = AW[lo:hi].T @ A[lo:hi], AW[lo:hi].T @ rr[lo:hi]
@@ -376,9 +363,7 @@ def _normal_eqs(pb: Problem, x: np.ndarray):
                     H[6 * sa : 6 * sa + 6, 6 * sb : 6 * sb + 6] += blk
                     if geo:
                         H_geo[6 * sa : 6 * sa + 6, 6 * sb : 6 * sb + 6] += blk
-    return cost, g, H, H_geo, count
-
-
+    return cost, g, H, H_geo, len(r_all)
 
 
 @dataclass
