@@ -11,7 +11,8 @@ imports included) of each tree, the ratio this / base, and IDENTICAL / DIFFERENT
 nothing must print IDENTICAL on every rig. Where DIFFERENT: the largest difference of a camera's pose between the two
 (deg / mm, over the cameras both wrote) and whether the outcome changed: the cameras written, failed or uncertain, or
 how each was placed (report.cameras[*].prior / candidate). A speed-up that changes the floating-point order may print DIFFERENT,
-but then with the same outcome and pose differences far below the accuracy (<< 0.01 deg / 0.1 mm).
+but then with the same outcome and pose differences far below the accuracy (<< 0.01 deg / 0.1 mm); it also lists
+the fields that differ with their largest relative difference.
 """
 
 from __future__ import annotations
@@ -47,11 +48,30 @@ def pose_diff(a: dict, b: dict) -> tuple[float, float]:
     rot, tr = 0.0, 0.0
     for c in set(a["T_world_cam"]) & set(b["T_world_cam"]):
         A, B = np.asarray(a["T_world_cam"][c]), np.asarray(b["T_world_cam"][c])
+        if np.array_equal(A, B):
+            continue
         # the rotation vector's length, not arccos((trace - 1) / 2): the written rotations are orthonormal to ~3e-7
         # only, which arccos near 1 turns into ~0.01 deg
         rot = max(rot, float(np.degrees(Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).magnitude())))
         tr = max(tr, 1000 * float(np.linalg.norm(A[:3, 3] - B[:3, 3])))
     return rot, tr
+
+
+def field_diffs(a, b, path: str = "") -> dict:
+    """Leaf fields (by name) where the two files differ, with the largest relative difference where both are numbers."""
+    out: dict = {}
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in set(a) | set(b):
+            for f, v in field_diffs(a.get(k), b.get(k), k).items():
+                out[f] = max(out.get(f, 0.0), v)
+    elif isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for x, y in zip(a, b):
+            for f, v in field_diffs(x, y, path).items():
+                out[f] = max(out.get(f, 0.0), v)
+    elif a != b:
+        num = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (a, b))
+        out[path] = abs(a - b) / max(abs(a), abs(b), 1e-300) if num else float("inf")
+    return out
 
 
 def outcome(doc: dict) -> tuple:
@@ -85,8 +105,12 @@ def main(argv=None) -> list[dict]:
         if not same:
             row["max_rot_deg"], row["max_t_mm"] = pose_diff(res["base"]["doc"], res["this"]["doc"])
             row["same_outcome"] = outcome(res["base"]["doc"]) == outcome(res["this"]["doc"])
-            verdict = (f"DIFFERENT: poses <= {row['max_rot_deg']:.2g} deg / {row['max_t_mm']:.2g} mm, "
-                       f"{'same outcome' if row['same_outcome'] else 'OUTCOME CHANGED (placed / failed / uncertain)'}")
+            row["fields"] = field_diffs(res["base"]["doc"], res["this"]["doc"])
+            poses = ("poses bit-identical" if "T_world_cam" not in str(row["fields"]) and not (row["max_rot_deg"] or row["max_t_mm"])
+                     else f"poses <= {row['max_rot_deg']:.2g} deg / {row['max_t_mm']:.2g} mm")
+            fields = ", ".join(f"{f} {v:.1g}" for f, v in sorted(row["fields"].items()))
+            verdict = (f"DIFFERENT: {poses}, {'same outcome' if row['same_outcome'] else 'OUTCOME CHANGED (placed / failed / uncertain)'}"
+                       f" (fields differing, max relative: {fields})")
         rows.append(row)
         print(f"{name:<22}{row['base_cpu_s']:>10.2f}{row['this_cpu_s']:>10.2f}{row['this_cpu_s'] / row['base_cpu_s']:>7.2f}"
               f"{row['base_process_s']:>11.2f}{row['this_process_s']:>11.2f}  {verdict}", flush=True)
