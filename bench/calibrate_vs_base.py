@@ -6,6 +6,10 @@ two wrote the same extrinsics file bit for bit (poses and report; only report.ti
     PYTHONPATH=. .venv/bin/python bench/calibrate_vs_base.py --base /tmp/base --rigs /work/rigs \
         --names plain-people-seed0,plain-people-seed4,textured-seed11 [--out /tmp/cvb] [--json out.json]
 
+--paired: both trees at the same time, each pinned to one of the two cores (taskset; cores swapped from rig to rig;
+OMP / OpenBLAS / MKL on one thread), so that the load of a shared machine hits both alike (run it twice, or list a rig
+twice, to have each tree on each core).
+
 Per rig: CPU seconds of calibrate (`report.timing.cpu_s`, all threads) and of the whole process (user + sys,
 imports included) of each tree, the ratio this / base, and IDENTICAL / DIFFERENT. A speed-up that is meant to change
 nothing must print IDENTICAL on every rig. Where DIFFERENT: the largest difference of a camera's pose between the two
@@ -31,16 +35,43 @@ from scipy.spatial.transform import Rotation
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run(tree: Path, rig: Path, out: Path) -> dict:
-    """calibrate `rig` with the spark_cli of `tree` into `out`: CPU seconds (report, process) and the file minus timing."""
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    subprocess.run([sys.executable, "-m", "spark_cli.cli", "calibrate", str(rig), "--out", str(out), "--no-progress"], cwd=tree, env=env,
-                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+def _cmd(tree: Path, rig: Path, out: Path) -> tuple[list, dict]:
+    return ([sys.executable, "-m", "spark_cli.cli", "calibrate", str(rig), "--out", str(out), "--no-progress"],
+            dict(os.environ, PYTHONPATH=str(tree)))
+
+
+def _result(out: Path, process_s: float) -> dict:
     doc = json.loads(out.read_text())
     cpu = doc["report"].pop("timing")["cpu_s"]
-    return {"cpu_s": cpu, "process_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), "doc": doc}
+    return {"cpu_s": cpu, "process_s": process_s, "doc": doc}
+
+
+def run(tree: Path, rig: Path, out: Path) -> dict:
+    """calibrate `rig` with the spark_cli of `tree` into `out`: CPU seconds (report, process) and the file minus timing."""
+    cmd, env = _cmd(tree, rig, out)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run(cmd, cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return _result(out, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
+
+
+def run_paired(trees: dict, rig: Path, outs: dict, cores: dict) -> dict:
+    """Both trees at the same time, each pinned to one core (taskset) with one thread per library: the machine's
+    load, whatever it is, hits both alike (process CPU seconds per child from os.wait4)."""
+    procs = {}
+    for side in trees:
+        cmd, env = _cmd(trees[side], rig, outs[side])
+        env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        procs[side] = subprocess.Popen(["taskset", "-c", str(cores[side])] + cmd, cwd=trees[side], env=env,
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    used = {}
+    for side, p in procs.items():
+        _, status, ru = os.wait4(p.pid, 0)
+        p.returncode = os.waitstatus_to_exitcode(status)
+        if p.returncode != 0:
+            raise SystemExit(f"{side} calibrate failed on {rig}")
+        used[side] = ru.ru_utime + ru.ru_stime
+    return {side: _result(outs[side], used[side]) for side in trees}
 
 
 def pose_diff(a: dict, b: dict) -> tuple[float, float]:
@@ -90,15 +121,22 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--names", required=True, help="comma-separated rig folder names")
     ap.add_argument("--out", type=Path, default=Path("/tmp/calibrate_vs_base"))
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--paired", action="store_true",
+                    help="run both trees at the same time, pinned to cores 0 and 1 (then swapped on the next rig), one thread each")
     a = ap.parse_args(argv)
     trees = {"base": a.base.resolve(), "this": a.tree.resolve()}
     rows = []
     print(f"{'rig':<22}{'base cpu':>10}{'this cpu':>10}{'ratio':>7}{'base proc':>11}{'this proc':>11}  result")
     for i, name in enumerate(n for n in a.names.split(",") if n):
         res = {}
-        for side in (("base", "this") if i % 2 == 0 else ("this", "base")):
+        outs = {side: a.out / side / f"{name}.json" for side in trees}
+        for side in trees:
             (a.out / side).mkdir(parents=True, exist_ok=True)
-            res[side] = run(trees[side], a.rigs / name, a.out / side / f"{name}.json")
+        if a.paired:
+            res = run_paired(trees, a.rigs / name, outs, {"base": i % 2, "this": 1 - i % 2})
+        else:
+            for side in (("base", "this") if i % 2 == 0 else ("this", "base")):
+                res[side] = run(trees[side], a.rigs / name, outs[side])
         same = res["base"]["doc"] == res["this"]["doc"]
         row = {"rig": name, "identical": same, **{f"{s}_{k}": res[s][k] for s in res for k in ("cpu_s", "process_s")}}
         verdict = "IDENTICAL"
