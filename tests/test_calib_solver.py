@@ -51,8 +51,8 @@ def test_spanning_tree_composes_strongest_chain():
 
 
 def _problem(rng, T0, x_true=None):
-    """3 cameras; sparse matches and point-to-plane associations generated from the true poses G."""
-    N = 3
+    """len(T0) cameras (free: 1 and 2); sparse matches and point-to-plane associations generated from the true poses G."""
+    N = len(T0)
     K = np.tile(np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), (N, 1, 1))
     G = T0 if x_true is None else x_true
     M = 300
@@ -98,29 +98,65 @@ def test_solver_recovers_poses_and_methods_agree(method):
     assert r.max() < 1e-5 and t.max() < 1e-6, (r, t)
 
 
-def test_normal_equations_equal_the_sparse_jacobian_products():
-    """The LM forms J^T W J and J^T W r straight from the residual blocks (grouped by camera pair, unsorted
-    input included); they must equal the products of the sparse Jacobian least_squares gets, Huber weights W."""
+@pytest.mark.parametrize("seed,ncam", [(4, 3), (5, 3), (6, 4), (7, 5), (8, 5)])
+def test_normal_equations_equal_the_sparse_jacobian_products(seed, ncam):
+    """The LM forms J^T W J and J^T W r straight from the residual blocks (the dense ones per camera pair in the
+    target's frame, _dense_normal; unsorted input, pairs with fixed cameras included); they must equal the
+    products of the sparse Jacobian least_squares gets (checked against finite differences above), Huber weights W.
+    With and without the keypoint matches (their rows would otherwise dwarf the dense ones' errors)."""
     from spark_cli.calib.solver import _huber, _normal_eqs
 
-    rng = np.random.default_rng(4)
-    G = np.stack([np.eye(4), random_pose(rng), random_pose(rng)])
+    rng = np.random.default_rng(seed)
+    G = np.stack([np.eye(4)] + [random_pose(rng, 0.1, 0.3) for _ in range(ncam - 1)])  # all see the points
     start = np.stack([G[0]] + [g @ random_pose(rng, 0.02, 0.02) for g in G[1:]])  # some residuals beyond Huber's k
-    pb = _problem(rng, G)
-    pb.T0 = start
-    pb.prior, pb.prior_sqrt_info = G, np.tile(np.eye(6) * 5, (3, 1, 1))
-    pb.temp, pb.temp_sqrt_info, pb.mu = G, np.tile(np.eye(6) * 2, (3, 1, 1)), 0.5
+    full = _problem(rng, G)
     x = rng.normal(0, 1e-3, 12)
-    r, J = residuals(pb, x)
-    cost, w = _huber(r, pb.robust_k)
-    assert 0 < (w < 1).sum() < len(w)  # both branches of the robust loss are exercised
-    J = J.toarray()
-    c2, g, H, H_geo, m = _normal_eqs(pb, x)
-    assert m == len(r) and c2 == pytest.approx(cost, rel=1e-12)
-    np.testing.assert_allclose(H, J.T @ (w[:, None] * J), rtol=1e-10, atol=1e-8 * np.abs(H).max())
-    np.testing.assert_allclose(g, J.T @ (w * r), rtol=1e-10, atol=1e-8 * np.abs(g).max())
-    geo = slice(0, len(r) - 24)  # the last rows: L_net and L_temp, 6 each for the two free cameras
-    np.testing.assert_allclose(H_geo, J[geo].T @ (w[geo, None] * J[geo]), rtol=1e-10, atol=1e-8 * np.abs(H_geo).max())
+    for matches in (full.matches, None):
+        pb = Problem(start, [1, 2], full.K, matches, full.dense, lam=1.7)  # cameras 3, 4: associated, fixed (like the reference)
+        pb.prior, pb.prior_sqrt_info = G, np.tile(np.eye(6) * 5, (ncam, 1, 1))
+        pb.temp, pb.temp_sqrt_info, pb.mu = G, np.tile(np.eye(6) * 2, (ncam, 1, 1)), 0.5
+        r, J = residuals(pb, x)
+        cost, w = _huber(r, pb.robust_k)
+        assert 0 < (w < 1).sum() < len(w)  # both branches of the robust loss are exercised
+        J = J.toarray()
+        c2, g, H, H_geo, m = _normal_eqs(pb, x)
+        assert m == len(r) and c2 == pytest.approx(cost, rel=1e-12)
+        np.testing.assert_allclose(H, J.T @ (w[:, None] * J), rtol=1e-9, atol=1e-9 * np.abs(H).max())
+        np.testing.assert_allclose(g, J.T @ (w * r), rtol=1e-9, atol=1e-9 * np.abs(g).max())
+        geo = slice(0, len(r) - 24)  # the last rows: L_net and L_temp, 6 each for the two free cameras
+        np.testing.assert_allclose(H_geo, J[geo].T @ (w[geo, None] * J[geo]), rtol=1e-9, atol=1e-9 * np.abs(H_geo).max())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_grouped_dense_rows_are_the_per_row_formula_bit_for_bit(seed):
+    """solver._dense_sorted (the normal equations' dense rows, turned per camera-pair run, coordinates first) gives
+    exactly the bits of _dense_block's per-row formula (gathered rotations, np.einsum), in group order: the solver's
+    path through a calibration, and so its outcome, does not move (a plain-wall rig's refinement sits in a shallow
+    valley where a last-bit change of the normal equations moved a camera 0.4 mm and flipped its creep check)."""
+    from spark_cli.calib.solver import _dense_block, _dense_sorted, _poses
+
+    rng = np.random.default_rng(seed)
+    N = 5
+    G = np.stack([np.eye(4)] + [random_pose(rng, 0.3, 1.0) for _ in range(N - 1)])
+    M = 4000
+    i = rng.integers(0, N, M)
+    j = (i + rng.integers(1, N, M)) % N
+    if seed % 2:  # in pair order (one frame's associate): no reordering needed; even seeds: in any order
+        o = np.lexsort((j, i))
+        i, j = i[o], j[o]
+    n = rng.normal(size=(M, 3))
+    d = Associations(i, j, rng.normal(size=(M, 3)) + [0, 0, 3], rng.normal(size=(M, 3)) + [0, 0, 3], n / np.linalg.norm(n, axis=1, keepdims=True),
+                     rng.uniform(0.002, 0.02, M))
+    # even seeds: camera 3 fixed like the reference (its rows and the reference's share groups: runs interleave)
+    pb = Problem(G, [1, 2, 3, 4] if seed % 2 else [1, 2, 4], np.tile(np.eye(3), (N, 1, 1)), None, d, lam=1.3)
+    for _ in range(2):  # the second evaluation reuses the cached order and buffer
+        T = _poses(pb, rng.normal(0, 1e-2, 6 * len(pb.free)))
+        r0, cams, _ = _dense_block(pb, T, np.sqrt(pb.lam))
+        r1, _, _, (A, rows, rr, _, _) = _dense_sorted(pb, T, np.sqrt(pb.lam))
+        A0 = np.concatenate([J.reshape(M, 6) for _, J in cams], axis=1)
+        order = np.arange(M) if rows is None else rows
+        assert (rows is None) == bool(seed % 2)
+        assert np.array_equal(r1, r0) and np.array_equal(rr, r0[order, 0]) and np.array_equal(A, A0[order])
 
 
 def test_dense_points_and_normals_on_a_tilted_plane():
@@ -206,3 +242,19 @@ def test_box_sums_are_window_sums_with_the_padded_bits(seed):
         xp = np.pad(x.double().numpy(), ((0, 0), (0, 0), (r, r), (r, r)))
         ref = sum(xp[..., dy : dy + 17, dx : dx + 23] for dy in range(k) for dx in range(k)) / (k * k)
         np.testing.assert_allclose(got.numpy(), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_covariance_inverse_is_pinv(seed):
+    """solver._pinv: the LU inverse where no singular value is cut, np.linalg.pinv itself where one is (a camera
+    the geometry does not pin: its covariance must stay finite, as before)."""
+    from spark_cli.calib.solver import _pinv
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(42, 60))
+    H = A @ A.T * 1e6 + 1e-12 * np.eye(42)  # well conditioned
+    np.testing.assert_allclose(_pinv(H), np.linalg.pinv(H), rtol=0, atol=1e-10 * np.abs(np.linalg.pinv(H)).max())
+    B = rng.normal(size=(42, 30))
+    Hs = B @ B.T * 1e6 + 1e-12 * np.eye(42)  # rank 30: twelve directions at 1e-12
+    np.testing.assert_array_equal(_pinv(Hs), np.linalg.pinv(Hs))
+    assert np.abs(_pinv(Hs)).max() < 1e3

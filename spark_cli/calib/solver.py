@@ -188,8 +188,83 @@ def _reproj_block(T: np.ndarray, K: np.ndarray, a, b, p_a, uv_b, w: float):
     return w * (uv - uv_b), [(a, Ja), (b, -Ja)]
 
 
-def _blocks(pb: Problem, T: np.ndarray):
-    """Residual blocks at poses T: (r (M,d), [(camera per residual (M,), Jacobian (M,d,6)), ...], geometric?)."""
+def _p2plane(X: np.ndarray, Q: np.ndarray, nw: np.ndarray, w: np.ndarray):
+    """Point-to-plane rows of points X (source), Q (target) and target normals nw, all in the reference frame, with
+    whitening w (M,1): residuals (M,) and the Jacobians (M,1,6) of the source and the target camera."""
+    XQ = X - Q
+    r = w[:, 0] * (nw * XQ).sum(1)
+    Ji = w[:, :, None] * np.concatenate([cross(X, nw), nw], axis=1)[:, None, :]
+    Jj = w[:, :, None] * np.concatenate([cross(nw, XQ) - cross(Q, nw), -nw], axis=1)[:, None, :]
+    return r, Ji, Jj
+
+
+def _dense_block(pb: Problem, T: np.ndarray, sl: float):
+    """The dense associations' residual block, rows in their order (residuals(); _normal_eqs uses _dense_sorted)."""
+    d = pb.dense
+    # take from contiguous copies: the same values as T[d.i, :3, :3], several times faster (and j's once)
+    R, t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
+    Rj = np.take(R, d.j, axis=0)
+    X = np.einsum("mij,mj->mi", np.take(R, d.i, axis=0), d.p) + np.take(t, d.i, axis=0)
+    Q = np.einsum("mij,mj->mi", Rj, d.q) + np.take(t, d.j, axis=0)
+    nw = np.einsum("mij,mj->mi", Rj, d.n)
+    r, Ji, Jj = _p2plane(X, Q, nw, (sl / d.sigma)[:, None])
+    return r[:, None], [(d.i, Ji), (d.j, Jj)], True
+
+
+def _turn(C: np.ndarray, t: np.ndarray | None, p: np.ndarray) -> list[np.ndarray]:
+    """Rows R p (+ t) of points p (3,M) by per-row rotations C (9,M) and translations t (3,M), coordinates first:
+    the bits of np.einsum("mij,mj->mi", R, p) (+ t), whose sum over j of 3 runs as (j0 + j2) + j1."""
+    out = []
+    for c in range(3):
+        v = C[3 * c] * p[0]
+        v += C[3 * c + 2] * p[2]
+        v += C[3 * c + 1] * p[1]
+        if t is not None:
+            v += t[c]
+        out.append(v)
+    return out
+
+
+def _dense_sorted(pb: Problem, T: np.ndarray, sl: float):
+    """_dense_block for _normal_eqs, bit for bit (the same arithmetic per row, test_calib_solver), but formed in the
+    order of the normal equations' camera-pair groups (_grouping) and coordinates first: no (M,3,3) rotations
+    gathered per row, no (M,1,6) broadcasts, no reordering of the (M,12) Jacobian. Returns the block with its
+    residuals in the associations' order (the cost sums them in that order) and, as a 4th element, (the block's
+    (M,12) Jacobian in group order, that order (None: as they are), the residuals in it, slots, group cuts)."""
+    d = pb.dense
+    slots, rows, cuts = _grouping(pb, [d.i, d.j], 1)
+    if "dense" not in pb.groups:
+        take = (lambda a: np.asarray(a)) if rows is None else (lambda a: np.take(a, rows, axis=0))
+        i, j = take(np.asarray(d.i, np.int64)), take(np.asarray(d.j, np.int64))
+        runs = np.r_[0, np.flatnonzero((np.diff(i) != 0) | (np.diff(j) != 0)) + 1, len(i)]
+        planar = lambda a: np.ascontiguousarray(take(a).T)
+        pb.groups["dense"] = (i[runs[:-1]], j[runs[:-1]], np.diff(runs), planar(d.p), planar(d.q), planar(d.n), take(d.sigma))
+    ri, rj, cnt, p, q, n, sigma = pb.groups["dense"]
+    per_row = lambda a: np.repeat(a.reshape(len(a), -1).T, cnt, axis=1)  # (per run ...) -> (k, M), run by run
+    Ci, Cj = per_row(T[ri, :3, :3]), per_row(T[rj, :3, :3])
+    X, Q, nw = _turn(Ci, per_row(T[ri, :3, 3]), p), _turn(Cj, per_row(T[rj, :3, 3]), q), _turn(Cj, None, n)
+    w = sl / sigma
+    e = [X[c] - Q[c] for c in range(3)]
+    r = w * ((nw[0] * e[0] + nw[1] * e[1]) + nw[2] * e[2])  # (nw * XQ).sum(1)
+    cr = lambda a, b, c: a[(c + 1) % 3] * b[(c + 2) % 3] - a[(c + 2) % 3] * b[(c + 1) % 3]  # cross()'s arithmetic
+    if "dense_A" not in pb.groups:  # one buffer per problem (each evaluation's is used up before the next)
+        pb.groups["dense_A"] = np.empty((len(r), 12))
+    A = pb.groups["dense_A"]
+    for c in range(3):
+        A[:, c] = w * cr(X, nw, c)
+        A[:, 3 + c] = w * nw[c]
+        A[:, 6 + c] = w * (cr(nw, e, c) - cr(Q, nw, c))
+        A[:, 9 + c] = w * -nw[c]
+    r_orig = r
+    if rows is not None:
+        r_orig = np.empty_like(r)
+        r_orig[rows] = r
+    return r_orig[:, None], [(d.i, None), (d.j, None)], True, (A, rows, r, slots, cuts)
+
+
+def _blocks(pb: Problem, T: np.ndarray, grouped: bool = False):
+    """Residual blocks at poses T: (r (M,d), [(camera per residual (M,), Jacobian (M,d,6)), ...], geometric?).
+    grouped: the dense block as _dense_sorted gives it (for _normal_eqs)."""
     out = []
     sl = np.sqrt(pb.lam)
     m = pb.matches
@@ -197,20 +272,8 @@ def _blocks(pb: Problem, T: np.ndarray):
         w = sl / pb.sigma_px
         out.append(_reproj_block(T, pb.K, m.i, m.j, m.p_i, m.uv_j, w) + (True,))
         out.append(_reproj_block(T, pb.K, m.j, m.i, m.p_j, m.uv_i, w) + (True,))
-    d = pb.dense
-    if d is not None and len(d) and pb.lam > 0:
-        # take from contiguous copies: the same values as T[d.i, :3, :3], several times faster (and j's once)
-        R, t = np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3])
-        Rj = np.take(R, d.j, axis=0)
-        X = np.einsum("mij,mj->mi", np.take(R, d.i, axis=0), d.p) + np.take(t, d.i, axis=0)
-        Q = np.einsum("mij,mj->mi", Rj, d.q) + np.take(t, d.j, axis=0)
-        nw = np.einsum("mij,mj->mi", Rj, d.n)
-        w = (sl / d.sigma)[:, None]
-        XQ = X - Q
-        r = w[:, 0] * (nw * XQ).sum(1)
-        Ji = w[:, :, None] * np.concatenate([cross(X, nw), nw], axis=1)[:, None, :]
-        Jj = w[:, :, None] * np.concatenate([cross(nw, XQ) - cross(Q, nw), -nw], axis=1)[:, None, :]
-        out.append((r[:, None], [(d.i, Ji), (d.j, Jj)], True))
+    if pb.dense is not None and len(pb.dense) and pb.lam > 0:
+        out.append((_dense_sorted if grouped else _dense_block)(pb, T, sl))
     free = np.array(pb.free, dtype=int)
     for target, L, scale in ((pb.prior, pb.prior_sqrt_info, 1.0), (pb.temp, pb.temp_sqrt_info, np.sqrt(pb.mu))):
         if target is None or L is None or scale == 0 or not len(free):
@@ -261,25 +324,30 @@ def _normal_eqs(pb: Problem, x: np.ndarray):
     """Huber cost, gradient J^T W r and normal matrix J^T W J (W: IRLS weights) at x, straight from the blocks.
 
     Also the part of the normal matrix from the geometric terms alone (the information L_temp accumulates).
-    Residuals are grouped by the cameras they touch (dense associations come in pair order), and each group
-    is one small dense product: no sparse Jacobian is built.
+    Residuals are grouped by the cameras they touch (dense associations come in pair order, and _dense_sorted
+    forms them in group order), and each group is one small dense product: no sparse Jacobian is built.
     """
-    blocks = _blocks(pb, _poses(pb, x))
+    blocks = _blocks(pb, _poses(pb, x), grouped=True)
     r_all = np.concatenate([b[0].ravel() for b in blocks]) if blocks else np.zeros(0)
     cost, w_all = _huber(r_all, pb.robust_k)
     ns = len(pb.free)
     H, H_geo, g = np.zeros((6 * ns, 6 * ns)), np.zeros((6 * ns, 6 * ns)), np.zeros(6 * ns)
     at = 0
-    for r, cams, geo in blocks:
+    for r, cams, geo, *pre in blocks:
         M, d = r.shape
         w = w_all[at : at + M * d]
         at += M * d
-        slots, rows, cuts = _grouping(pb, [c for c, _ in cams], d)
-        A = np.concatenate([J.reshape(M * d, 6) for _, J in cams], axis=1)  # (M*d, 6 * cams in block)
-        if rows is not None:
-            A, w, rr = np.take(A, rows, axis=0), w[rows], r.ravel()[rows]
+        if pre:  # rows already in group order
+            A, rows, rr, slots, cuts = pre[0]
+            if rows is not None:
+                w = w[rows]
         else:
-            rr = r.ravel()
+            slots, rows, cuts = _grouping(pb, [c for c, _ in cams], d)
+            A = np.concatenate([J.reshape(M * d, 6) for _, J in cams], axis=1)  # (M*d, 6 * cams in block)
+            if rows is not None:
+                A, w, rr = np.take(A, rows, axis=0), w[rows], r.ravel()[rows]
+            else:
+                rr = r.ravel()
         AW = A * w[:, None]
         for lo, hi in zip(cuts[:-1], cuts[1:]):
             Hg, gg = AW[lo:hi].T @ A[lo:hi], AW[lo:hi].T @ rr[lo:hi]
@@ -350,6 +418,20 @@ def _blocks_of(H: np.ndarray, pb: Problem) -> np.ndarray:
     return out
 
 
+def _pinv(A: np.ndarray) -> np.ndarray:
+    """np.linalg.pinv of a square matrix, as its inverse where that is the same: 1-norm condition number below 1e12
+    (so the 2-norm one is below n 1e12 << 1e15, pinv's cut-off: no singular value is dropped). The SVD's matrix
+    products run on all BLAS threads, which on the shared 2-core machine made a 42 x 42 pinv cost ~50 ms of CPU
+    where the LU inverse costs 0.05 ms."""
+    try:
+        inv = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(A)
+    if np.all(np.isfinite(inv)) and np.abs(A).sum(0).max() * np.abs(inv).sum(0).max() < 1e12:
+        return inv
+    return np.linalg.pinv(A)
+
+
 def solve(pb: Problem, max_nfev: int = 30, method: str = "lm", cov: bool = True) -> Solution:
     """Refine from the current estimate; method 'lm' (own normal-equation LM) or 'scipy' (least_squares, trf).
 
@@ -378,7 +460,7 @@ def solve(pb: Problem, max_nfev: int = 30, method: str = "lm", cov: bool = True)
     else:
         raise ValueError(f"unknown solver {method!r} (lm | scipy)")
     # Covariance from the robustly weighted normal matrix at the solution (unitless residuals: sigma = 1).
-    cov_all = np.linalg.pinv(H + 1e-12 * np.eye(n)) if cov else np.zeros((n, n))
+    cov_all = _pinv(H + 1e-12 * np.eye(n)) if cov else np.zeros((n, n))
     return Solution(_poses(pb, x), cost, _blocks_of(cov_all, pb), nfev, m, _blocks_of(H_geo, pb))
 
 
