@@ -251,17 +251,20 @@ class FuseFlow:
         pidx, tloc = tm.nonzero(as_tuple=True)
         src_tile = pairs[pidx, 0] * tiles + tloc
         rows = len(pidx)
-        # One parameter row per associated tile (pair_transforms, target size, tile origin, 1 = real row).
-        par = torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx]
-        par = torch.cat([par, self.tile_org[tloc], torch.ones((rows, 1), device=dev)], 1)
+        # One parameter row per associated tile (pair_transforms, target size, tile origin).
+        par = torch.cat([torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx], self.tile_org[tloc]], 1)
         offset = (pairs[:, 1] * (tiles * TT))[pidx].to(torch.int32 if N * tiles * TT < 2**31 else torch.int64)
         touched[src_tile] = 1.0
-        order = torch.argsort(src_tile, stable=True)
+        order = torch.argsort(src_tile, stable=True)  # a source tile's rows in pair order: its partners j ascending
         first = torch.ones(rows, dtype=torch.bool, device=dev)
         first[1:] = src_tile[order[1:]] != src_tile[order[:-1]]
+        # Each pass target camera by target camera (then source tile): j's tables stay in cache while its rows
+        # run (association -8 %). A source tile's added rows keep their order (ascending j): the same sums bit for bit.
+        tgt = pairs[pidx, 1] * (N * tiles) + src_tile
         chunk = max(1, self.cfg.chunk_tiles)
         tail = max(1, chunk // 8)  # the rest after full chunks goes in chunks of this size: less padding
         for part, add in ((order[first], False), (order[~first], True)):
+            part = part[torch.argsort(tgt[part])]  # (j, source tile) is unique per row
             st, pr, off = src_tile[part], par[part], offset[part]
             full = len(part) - len(part) % chunk
             if self.compiled and len(part) % tail:  # two static shapes for the compiled kernel: empty padding rows
@@ -413,10 +416,10 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
 
     tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (r,) source tile per row (N*tiles = padding row);
-    par (r, 29) per row:
+    par (r, 28) per row:
     A (9) and b (3) source pixel -> target, c (3) the target's centre and B (9) target pixel -> world frame
-    (pair_transforms), target width and height, the tile's first pixel (u, v), 1 (0 = padding
-    row); offset (r,) the target camera's first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
+    (pair_transforms), target width and height, the tile's first pixel (u, v) (all 0: a padding row,
+    whose sums go to the scratch row unread); offset (r,) the target camera's first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
     Returns ACC tensors (r, t*t) per source pixel: counts = agree + FREE * free + HIGHER * (agreeing and owning: key
     higher than the source's), w = C_j V_j (Eq. 15), w P_j (3), w * (r, g, b): j's observation P_j is the pixel
     of j that p projects to, back-projected with the depth j measured there (Eq. 13), in the world frame.
@@ -426,7 +429,7 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     """
     TT = t * t
     tiles = tiles.clamp(max=tab.shape[1] // TT - 1)  # padding rows name the scratch row of acc: read a real tile
-    d = tab[0].view(-1, TT)[tiles] * par[:, 28:29]  # (r, TT): contiguous rows
+    d = tab[0].view(-1, TT)[tiles]  # (r, TT): contiguous rows (a padding row's sums are garbage, in the scratch row)
     u = par[:, 26:27] + luv[0]
     v = par[:, 27:28] + luv[1]
     x, y, z = pair_project(d, u, v, par)
