@@ -6,7 +6,7 @@ import torch
 from fusion_synth import F, H, W, plane_depth
 from spark_cli.config import FuseConfig
 from spark_cli.fusion.confidence import sigma_z
-from spark_cli.fusion.visibility import classify, pack_tolerance, tile_index, tolerance, unpack_tolerance, visibility
+from spark_cli.fusion.visibility import classify, pack_tolerance, table_words, tile_index, tolerance, visibility, word_inverse_variance, word_tolerance
 from spark_cli.geometry import se3
 
 CFG = FuseConfig()
@@ -73,9 +73,15 @@ def test_tile_index_is_tile_major():
 
 
 def test_packed_tolerance_and_standard_error_round_trip():
-    """tol 2.345 cm, se 1.25 mm -> 235 * 256 + 12 (exact in float32); back: 2.35 cm (ceil to 0.1 mm) and
-    1 / (0.125 cm)^2 = 64 per cm^2 (se at the middle of its 0.1 mm step); se beyond 2.55 cm saturates."""
-    x = pack_tolerance(torch.tensor([0.02345, 0.05]), torch.tensor([0.00125, 0.1]))
-    assert x.tolist() == [235 * 256 + 12, 500 * 256 + 255]
-    tol, iv = unpack_tolerance(x)
-    assert torch.allclose(tol, torch.tensor([0.0235, 0.05])) and torch.allclose(iv, torch.tensor([64.0, 1 / 2.555**2]))
+    """tol 2.345 cm, se 1.25 mm -> 235 * 256 + 12 (exact in float32); in the table words (with confidence steps and a
+    colour): back 2.35 cm (ceil to 0.1 mm) and 1 / (0.125 cm)^2 = 64 per cm^2 (se at the middle of its 0.1 mm step);
+    se beyond 2.55 cm saturates. The words hold the confidence steps and the colour unchanged, also where the
+    standard-error byte is >= 128 (the word's sign bit)."""
+    x = pack_tolerance(torch.tensor([0.02345, 0.05, 6.6]), torch.tensor([0.00125, 0.1, 0.0129]))
+    assert x.tolist() == [235 * 256 + 12, 500 * 256 + 255, 65535 * 256 + 129]
+    q = torch.tensor([16384.0, 0.0, 9831.0])
+    rgb = torch.tensor([0, 255 + 256 * 7 + 65536 * 255, 2**24 - 1], dtype=torch.int32)
+    w1, w2 = table_words(x, q, rgb)
+    assert torch.allclose(word_tolerance(w1), torch.tensor([0.0235, 0.05, 6.5535]))
+    assert torch.allclose(word_inverse_variance(w2), torch.tensor([64.0, 1 / 2.555**2, 1 / 1.295**2]))
+    assert (w1 >> 16).tolist() == q.tolist() and (w2 & (2**24 - 1)).tolist() == rgb.tolist()

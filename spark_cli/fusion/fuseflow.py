@@ -2,8 +2,8 @@
 
 Per frame, for N cameras at once:
   1. depth estimate D^r (the largest window the sensor model explains) and measurement confidence C (Eq. 10, 13,
-     confidence.py), gate C > tau (Eq. 14), written into four tile-major tables (gated D^r, association tolerance
-     packed with D^r's standard error, ownership key, packed colour);
+     confidence.py), gate C > tau (Eq. 14), written into three tile-major int32 tables (gated D^r's float bits;
+     ownership confidence and association tolerance; D^r's standard error and colour: visibility.table_words);
   2. back-projection (Eq. 13) is done where a point is needed, from its pixel and depth (X = d K^-1 [u v 1]);
   3. neighbour graph (overlap.py): each camera pairs with its k most-overlapping cameras, and only the tiles
      that the pair sees in common are associated - cost O(k * N * pixels);
@@ -37,11 +37,11 @@ from spark_cli.fusion.cloud import FusedCloud
 from spark_cli.fusion.confidence import border_distance, box_sums, estimate_from_sums, gate, margin, pad_depth, window_sums
 from spark_cli.fusion.device import release_gil_in_kernels, resolve_device, synchronize, tune_malloc
 from spark_cli.fusion.overlap import all_pairs, neighbor_pairs, overlap_matrix, pair_covisibility, pair_tiles, pair_transforms, seen_by
-from spark_cli.fusion.visibility import classify, pack_tolerance, pair_project, project_pixels, tile_index, tolerance, unpack_tolerance
+from spark_cli.fusion.visibility import classify, pack_tolerance, pair_project, project_pixels, table_words, tile_index, tolerance, word_inverse_variance, word_tolerance
 from spark_cli.rig.format import CameraSpec
 
 KEY_Q = 2**14  # confidence quantization of the ownership key
-KEY_CAM = 256  # key = ceil(C * KEY_Q) * KEY_CAM + (KEY_CAM - 1 - cam): exact in float32 (< 2^24)
+KEY_CAM = 256  # cameras at most; ownership key = (ceil(C * KEY_Q), KEY_CAM - 1 - cam) in lexicographic order
 ACC = 9  # accumulated channels per source pixel: counts, C_j, w, w P_j (3), C_j r, C_j g, C_j b (associate), one tensor each
 HIGHER, FREE = 65536.0, 256.0  # counts = agree + FREE * free + HIGHER * (agreeing views with a higher key)
 
@@ -141,7 +141,6 @@ class FuseFlow:
         self.inv_f = (1 / intr[:, :2]).view(N, 1, 2)
         lt = torch.arange(self.TT, device=dev)
         self.luv = torch.stack([lt % t, lt // t]).to(torch.float32)
-        self.cam_code = (KEY_CAM - 1 - torch.arange(N, device=dev, dtype=torch.float32)).view(N, 1, 1)
         self.last_stats: dict = {}
         self.profile = False  # True: synchronize the device between stages so last_stats['seconds'] is exact
         self.compiled = cfg.compile == "on"  # 'auto' is decided by FusePipeline (it knows the run length)
@@ -249,26 +248,31 @@ class FuseFlow:
         tm = covis.clone()
         tm &= (tab[0].view(N, tiles, TT).amax(2) > 0)[pairs[:, 0]]  # tiles without a gated pixel cost nothing
         pidx, tloc = tm.nonzero(as_tuple=True)
+        j = pairs[pidx, 1]
         src_tile = pairs[pidx, 0] * tiles + tloc
         rows = len(pidx)
-        # One parameter row per associated tile (pair_transforms, target size, tile origin).
-        par = torch.cat([torch.cat([pt, self.sizes[pairs[:, 1]]], 1)[pidx], self.tile_org[tloc]], 1)
-        offset = (pairs[:, 1] * (tiles * TT))[pidx].to(torch.int32 if N * tiles * TT < 2**31 else torch.int64)
         touched[src_tile] = 1.0
-        order = torch.argsort(src_tile, stable=True)  # a source tile's rows in pair order: its partners j ascending
-        first = torch.ones(rows, dtype=torch.bool, device=dev)
-        first[1:] = src_tile[order[1:]] != src_tile[order[:-1]]
-        # Each pass target camera by target camera (then source tile): j's tables stay in cache while its rows
-        # run (association -8 %). A source tile's added rows keep their order (ascending j): the same sums bit for bit.
-        tgt = pairs[pidx, 1] * (N * tiles) + src_tile
+        # A source tile's first row (its lowest partner j) is copied into acc, its others are added in ascending j:
+        # the order the sums always had. Within each of the two passes, target camera by target camera (then
+        # source tile): j's tables stay in cache while its rows run. One sort: the keys are unique.
+        low = torch.full((N * tiles,), N, dtype=j.dtype, device=dev).scatter_reduce_(0, src_tile, j, "amin")
+        later = j != low[src_tile]
+        order = torch.argsort((later.to(j.dtype) * N + j) * (N * tiles) + src_tile)
+        n_first = rows - int(later.sum())
+        # One parameter row per associated tile, in that order: pair_transforms, target size, 1 = j's camera code is
+        # higher (the key's tie-break), tile origin.
+        per_pair = torch.cat([pt, self.sizes[pairs[:, 1]], (pairs[:, 1] < pairs[:, 0]).to(torch.float32)[:, None]], 1)
+        po = pidx[order]
+        par = torch.cat([per_pair[po], self.tile_org[tloc[order]]], 1)
+        offset = (pairs[:, 1] * (tiles * TT)).to(torch.int32 if N * tiles * TT < 2**31 else torch.int64)[po]
+        src_tile = src_tile[order]
         chunk = max(1, self.cfg.chunk_tiles)
         tail = max(1, chunk // 8)  # the rest after full chunks goes in chunks of this size: less padding
-        for part, add in ((order[first], False), (order[~first], True)):
-            part = part[torch.argsort(tgt[part])]  # (j, source tile) is unique per row
+        for part, add in ((slice(0, n_first), False), (slice(n_first, rows), True)):
             st, pr, off = src_tile[part], par[part], offset[part]
-            full = len(part) - len(part) % chunk
-            if self.compiled and len(part) % tail:  # two static shapes for the compiled kernel: empty padding rows
-                pad = tail - len(part) % tail  # ... that write into the scratch row
+            full = len(st) - len(st) % chunk
+            if self.compiled and len(st) % tail:  # two static shapes for the compiled kernel: empty padding rows
+                pad = tail - len(st) % tail  # ... that write into the scratch row
                 st = torch.cat([st, st.new_full((pad,), N * tiles)])
                 pr, off = (torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) for x in (pr, off))
             starts = [(s0, chunk) for s0 in range(0, full if self.compiled else len(st), chunk)]
@@ -282,17 +286,18 @@ class FuseFlow:
         cfg, dev, N, t, TT, tiles = self.cfg, self.device, self.N, self.t, self.TT, self.tiles
         clock = _StageClock(dev, self.profile)
         # 1-2. Confidence and gate (Eq. 10, 14) -> the tile-major pixel tables.
-        tab = self._tabulate(self._prepare(Dp, *self._sums(Dp, *self._box(Dp), self.bdist, cfg), self.bdist, self.fx, self.fy, self.cam_code, cfg), rgb, t)
+        tab = self._tabulate(self._prepare(Dp, *self._sums(Dp, *self._box(Dp), self.bdist, cfg), self.bdist, self.fx, self.fy, cfg), rgb, t)
         clock("confidence")
         # 3. Neighbour graph and co-visible tiles.
-        depth_s = tab[0].view(N, tiles, TT)[:, :, self.centre]
+        depth = tab[0].view(N, tiles, TT)
+        depth_s = depth[:, :, self.centre]
         graph = (tab, self.sizes, t, self.tx)
         c = self.coarse
         agree_c, _ = pair_covisibility(depth_s[:, c], self.uv_s[:, c], pair_transforms(Tw, self.K, self.Kinv, self.all_pairs), *graph, self.all_pairs, self._seen)
         pairs = neighbor_pairs(overlap_matrix(agree_c, self.all_pairs, depth_s[:, c]), cfg.neighbors, cfg.min_overlap)
         pt = pair_transforms(Tw, self.K, self.Kinv, pairs)
         a, f = pair_covisibility(depth_s, self.uv_s, pt, *graph, pairs, self._seen)
-        covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, pt, tab[0].view(N, tiles, TT)[:, :, self.quarter_loc], self.quarter_uv, *graph, self._seen)
+        covis = pair_tiles((a | f).view(-1, self.ty, self.tx), pairs, pt, depth[:, :, self.quarter_loc], self.quarter_uv, *graph, self._seen)
         clock("tiles+graph")
         # 4. Association of the co-visible tiles of every pair (Eq. 11-12, 15), accumulated per source pixel.
         acc, touched, rows = self._associate_pairs(tab, pt, pairs, covis)
@@ -314,7 +319,7 @@ class FuseFlow:
             rec, views = comp(sel, dense)
         else:  # eager: owners from the counts, attributes at the owners only
             counts = torch.where(touched[:, None] > 0, acc[0], 0.0)
-            sel = flat_nonzero(owner(counts, tab[0].view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
+            sel = flat_nonzero(owner(counts, depth.view(N * tiles, TT), cfg.free_space == "drop").view(-1) > 0)
             rec, views = finish_at(sel, tab, acc, touched, geo, t.bit_length() - 1)
         clock("fusion+output")
         cloud = FusedCloud.from_records(rec.cpu().numpy().astype("<i4", copy=False), views.cpu().numpy())
@@ -390,36 +395,51 @@ class _StageClock:
         self.t = now
 
 
-def prepare(Dp, n3, S3, E3, ok1, bdist, fx, fy, cam_code, cfg: FuseConfig):
+def prepare(Dp, n3, S3, E3, ok1, bdist, fx, fy, cfg: FuseConfig):
     """Per-pixel work before the association, for depth Dp (N,Hp+2B,Wp+2B) m (pad_depth) and its window_sums n3,
     S3, E3, ok1 (a kernel of their own: the larger windows read them instead of recomputing them): depth estimate D^r
     and confidence (Eq. 13, 10) and gate (Eq. 14) -> (3, N, Hp, Wp): gated D^r (0 = no point), packed association
-    tolerance with the standard error of D^r (pack_tolerance) and ownership key ceil(C * KEY_Q) * KEY_CAM + camera code (exact in float32:
-    < 2^24). Pixels outside a camera's image have no depth (zeros in Dp)."""
+    tolerance with the standard error of D^r (pack_tolerance) and the ownership key's confidence ceil(C * KEY_Q) (0 =
+    gated out; ties go to the lower camera index: associate). Pixels outside a camera's image have no depth (zeros
+    in Dp)."""
     D, C, slope, se, _ = estimate_from_sums(Dp, n3, S3, E3, ok1, bdist, fx, fy, cfg)
     keep = gate(C, cfg)  # Eq. 14
     if cfg.max_depth > 0:
         keep = keep & (D <= cfg.max_depth)
-    key = torch.where(keep, torch.ceil(C * KEY_Q) * KEY_CAM + cam_code, 0.0)  # ceil: a kept C stays > tau
+    key = torch.where(keep, torch.ceil(C * KEY_Q), 0.0)  # ceil: a kept C stays > tau
     return torch.stack([torch.where(keep, D, 0.0), pack_tolerance(tolerance(se, slope, cfg), se), key])
 
 
 def tabulate(img, rgb, t: int):
-    """The planar tables (4, N*Hp*Wp) of prepare's three maps img (3, N, Hp, Wp) and the colour rgb (N,Hp,Wp) int32
-    packed as r + 256 g + 65536 b, tile-major: a source tile is one contiguous block, and the pixels a tile projects
-    to in another camera lie in a few blocks there (the look-ups stay in cache). A kernel of its own: fused with
-    prepare, each table would recompute the depth estimate."""
-    return torch.stack([to_tiles(x, t) for x in (img[0], img[1], img[2], rgb.to(torch.float32))])
+    """The planar tables [depth, w1, w2] (N*Hp*Wp,) each of prepare's three maps img (3, N, Hp, Wp) and the colour
+    rgb (N,Hp,Wp) int32 packed as r + 256 g + 65536 b, tile-major: a source tile is one contiguous block, and the
+    pixels a tile projects to in another camera lie in a few blocks there (the look-ups stay in cache). depth: gated
+    D^r (float32); w1, w2 (int32): visibility.table_words of the packed tolerance, the key's confidence and the
+    colour (separate tensors: a float32 view of int32 words is a scalar loop in inductor's C++). A kernel of its own: fused with prepare, each table would recompute
+    the depth estimate."""
+    w1, w2 = table_words(img[1], img[2], rgb)
+    return [to_tiles(x, t) for x in (img[0], w1, w2)]
+
+
+def word_confidence(w1: torch.Tensor) -> torch.Tensor:
+    """ceil(C * KEY_Q) (float; 0 = gated out) from table_words' w1."""
+    return (w1 >> 16).to(torch.float32)
+
+
+def word_rgb(w2: torch.Tensor):
+    """Float r, g, b from table_words' w2 (a tuple: a stack would be a buffer in compiled code)."""
+    return (w2 & 255).to(torch.float32), ((w2 >> 8) & 255).to(torch.float32), ((w2 >> 16) & 255).to(torch.float32)
 
 
 def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     """Association of r source tiles with their target cameras (one target per tile), Eq. 11-12 and 15.
 
-    tab (4, N*Hp*Wp): the tile-major tables (prepare); tiles (r,) source tile per row (N*tiles = padding row);
-    par (r, 28) per row:
+    tab: the tile-major tables [depth, w1, w2] (tabulate); tiles (r,) source tile per row (N*tiles = padding row);
+    par (r, 29) per row:
     A (9) and b (3) source pixel -> target, c (3) the target's centre and B (9) target pixel -> world frame
-    (pair_transforms), target width and height, the tile's first pixel (u, v) (all 0: a padding row,
-    whose sums go to the scratch row unread); offset (r,) the target camera's first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
+    (pair_transforms), target width and height, 1 if the target's camera code is higher than the source's (the
+    key's tie-break), the tile's first pixel (u, v) (all 0: a padding row, whose sums go to the scratch row
+    unread); offset (r,) the target camera's first pixel in the tables; luv (2, t*t) pixel offsets inside a tile.
     Returns ACC tensors (r, t*t) per source pixel: counts = agree + FREE * free + HIGHER * (agreeing and owning: key
     higher than the source's), w = C_j V_j (Eq. 15), w P_j (3), w * (r, g, b): j's observation P_j is the pixel
     of j that p projects to, back-projected with the depth j measured there (Eq. 13), in the world frame.
@@ -428,24 +448,25 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     points; docs/fusion.md.)
     """
     TT = t * t
-    tiles = tiles.clamp(max=tab.shape[1] // TT - 1)  # padding rows name the scratch row of acc: read a real tile
-    d = tab[0].view(-1, TT)[tiles]  # (r, TT): contiguous rows (a padding row's sums are garbage, in the scratch row)
-    u = par[:, 26:27] + luv[0]
-    v = par[:, 27:28] + luv[1]
+    tiles = tiles.clamp(max=len(tab[0]) // TT - 1)  # padding rows name the scratch row of acc: read a real tile
+    depth = tab[0]
+    d = depth.view(-1, TT)[tiles]  # (r, TT): contiguous rows (a padding row's sums are garbage, in the scratch row)
+    u = par[:, 27:28] + luv[0]
+    v = par[:, 28:29] + luv[1]
     x, y, z = pair_project(d, u, v, par)
     uj, vj, ok = project_pixels(x, y, z, par[:, 24:25], par[:, 25:26], d > 0)
     idx = tile_index(uj, vj, ok, t, tiles_x, offset.dtype) + offset[:, None]  # target pixels
-    dj = tab[0][idx]
-    tol, iv = unpack_tolerance(tab[1][idx])
-    _, agree, free = classify(z, dj, tol, ok)
-    kj = tab[2][idx] * agree
-    cj = torch.floor(kj * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)  # C_j * V_j
-    w = cj * iv  # Eq. 15 weight times the inverse variance of j's depth (docs/fusion.md)
+    dj, w1, w2 = depth[idx], tab[1][idx], tab[2][idx]
+    _, agree, free = classify(z, dj, word_tolerance(w1), ok)
+    qj = word_confidence(w1) * agree
+    cj = qj * (1.0 / KEY_Q)  # C_j * V_j
+    w = cj * word_inverse_variance(w2)  # Eq. 15 weight times the inverse variance of j's depth (docs/fusion.md)
     wd = w * dj
     Pj = [wd * (par[:, 15 + 3 * c : 16 + 3 * c] * uj + par[:, 16 + 3 * c : 17 + 3 * c] * vj + par[:, 17 + 3 * c : 18 + 3 * c]) + w * par[:, 12 + c : 13 + c] for c in range(3)]
-    higher = kj > tab[2].view(-1, TT)[tiles]
+    # j's key above the source's (ceil(C * KEY_Q), ties to the higher camera code), where j agrees
+    higher = qj * 2.0 + par[:, 26:27] * agree > word_confidence(tab[1].view(-1, TT)[tiles]) * 2.0
     counts = agree.to(torch.float32) + FREE * free.to(torch.float32) + HIGHER * higher.to(torch.float32)
-    rgb = unpack_rgb(tab[3][idx])
+    rgb = word_rgb(w2)
     return [counts, cj, w, Pj[0], Pj[1], Pj[2], rgb[0] * cj, rgb[1] * cj, rgb[2] * cj]  # colours: the paper's weights C_j V_j
 
 
@@ -459,13 +480,6 @@ def accumulate(acc, add: bool, tab, tiles, *args) -> None:
             a.index_add_(0, tiles, x)
         else:
             a.index_copy_(0, tiles, x)
-
-
-def unpack_rgb(c: torch.Tensor) -> torch.Tensor:
-    """Float r, g, b from colours packed as r + 256 g + 65536 b (a tuple: a stack would be a buffer in compiled code)."""
-    b = torch.floor(c * (1.0 / 65536.0))
-    g = torch.floor((c - b * 65536.0) * (1.0 / 256.0))
-    return c - b * 65536.0 - g * 256.0, g, b
 
 
 def decode_counts(counts: torch.Tensor):
@@ -486,7 +500,7 @@ def finish(tab, acc, touched, geo, luv, drop_free: bool):
     R, TT = acc[0].shape
     hit = touched[:, None] > 0
     a = [torch.where(hit, x, 0.0) for x in acc]  # untouched tiles: nothing associated
-    t = [tab[k].view(R, TT) for k in range(4)]
+    t = [x.view(R, TT) for x in tab]
     own = owner(a[0], t[0], drop_free)
     return torch.stack(attributes(a, t, [geo[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]).view(9, -1)
 
@@ -498,7 +512,7 @@ def finish_at(sel, tab, acc, touched, geo, shift: int):
     hit = touched[tile] > 0
     a = [torch.where(hit, x[tile, loc], 0.0) for x in acc]
     lu, lv = (loc & ((1 << shift) - 1)).to(torch.float32), (loc >> shift).to(torch.float32)
-    return records(attributes(a, [tab[k][sel] for k in range(4)], [geo[tile, c] for c in range(12)], lu, lv))
+    return records(attributes(a, [x[sel] for x in tab], [geo[tile, c] for c in range(12)], lu, lv))
 
 
 def owner(counts, z, drop_free: bool):
@@ -512,18 +526,18 @@ def owner(counts, z, drop_free: bool):
 
 def attributes(a, t, g, lu, lv):
     """Fused attributes, Eq. 15-16, in the world frame, from the accumulated channels a (ACC), the tables' values t
-    (4: depth, packed tolerance, key, packed colour), the geometry g (12, finish's geo) and the pixel offsets lu, lv
+    (3: depth and tabulate's words w1, w2), the geometry g (12, finish's geo) and the pixel offsets lu, lv
     in the tile (all broadcastable): P = (w_i p + sum_j w_j P_j) / (w_i + sum_j w_j) with w = C V times the depth's
-    inverse variance (unpack_tolerance); colour likewise with the weights C V (rounded); confidence = (C_i + sum_j
+    inverse variance (word_inverse_variance); colour likewise with the weights C V (rounded); confidence = (C_i + sum_j
     C_j) / (1 + agreeing views), the mean C of the views that measured the point; views = 1 + agreeing views.
     Returns [x, y, z, r, g, b, confidence, views]."""
     z = t[0]
-    ci = torch.floor(t[2] * (1.0 / KEY_CAM)) * (1.0 / KEY_Q)
-    wi = ci * unpack_tolerance(t[1])[1]
+    ci = word_confidence(t[1]) * (1.0 / KEY_Q)
+    wi = ci * word_inverse_variance(t[2])
     wsum = wi + a[2]
     k = wi / wsum
     p = [((g[c] + lu * g[3 + c] + lv * g[6 + c]) * z + g[9 + c]) * k + a[3 + c] / wsum for c in range(3)]
-    rgb = unpack_rgb(t[3])
+    rgb = word_rgb(t[2])
     csum = ci + a[1]
     col = [torch.floor((rgb[c] * ci + a[6 + c]) / csum + 0.5).clamp(0.0, 255.0) for c in range(3)]
     views = 1 + decode_counts(a[0])[0]

@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from spark_cli.fusion.visibility import classify, pair_project, project_pixels, tile_index, unpack_tolerance
+from spark_cli.fusion.visibility import classify, pair_project, project_pixels, tile_index, word_tolerance
 
 
 def all_pairs(N: int, device=None) -> torch.Tensor:
@@ -43,8 +43,8 @@ def pair_covisibility(depth_s, uv_s, pt, tab, sizes, tile: int, tiles_x: int, pa
     does j see free space through them.
 
     depth_s (N,S) gated depth at the samples, uv_s (2,S) their pixel (u, v) (the same in every camera), pt (P, >=12)
-    the pairs' pair_transforms, tab (>=2, N * pixels per camera): the planar tile-major tables of gated depth and
-    packed tolerance (pack_tolerance), sizes (N,2) [width, height]; seen: seen_by or its compiled kernel. Returns
+    the pairs' pair_transforms, tab: the planar tile-major tables (N * pixels per camera,) of gated depth and the word
+    holding the tolerance (visibility.table_words), then others, sizes (N,2) [width, height]; seen: seen_by or its compiled kernel. Returns
     agree, free (P, S) bool.
     """
     if not len(pairs):
@@ -58,8 +58,8 @@ def seen_by(d, u, v, pt, j, tab, sizes, tile: int, tiles_x: int):
     through the pair transforms pt (E, >=12) (elementwise: no batched 3x3 products of tiny matrices)."""
     x, y, z = pair_project(d, u, v, pt)
     u, v, ok = project_pixels(x, y, z, sizes[j, 0:1], sizes[j, 1:2], d > 0)
-    idx = tile_index(u, v, ok, tile, tiles_x) + j[:, None] * (tab.shape[1] // len(sizes))
-    _, agree, free = classify(z, tab[0][idx], unpack_tolerance(tab[1][idx])[0], ok)
+    idx = tile_index(u, v, ok, tile, tiles_x) + j[:, None] * (len(tab[0]) // len(sizes))
+    _, agree, free = classify(z, tab[0][idx], word_tolerance(tab[1][idx]), ok)
     return agree, free
 
 

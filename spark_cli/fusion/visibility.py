@@ -34,12 +34,26 @@ def pack_tolerance(tol: torch.Tensor, se: torch.Tensor) -> torch.Tensor:
     return torch.ceil(tol * (1.0 / UNIT)).clamp(max=65535.0) * 256.0 + torch.floor(se * (1.0 / UNIT)).clamp(max=255.0)
 
 
-def unpack_tolerance(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(tolerance in metres, inverse variance 1 / se^2 of the depth in 1 / cm^2) from pack_tolerance (se taken at
-    the middle of its 0.1 mm step)."""
-    hi = torch.floor(x * (1.0 / 256.0))
-    se = (x - hi * 256.0 + 0.5) * (UNIT * 100.0)
-    return hi * UNIT, 1.0 / (se * se)
+def table_words(packed: torch.Tensor, conf_q: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two int32 words per pixel that the association looks up besides the depth, from pack_tolerance's `packed`,
+    the key's quantized confidence conf_q (0..2^15-1, float) and the colour rgb (int32, r + 256 g + 65536 b):
+    w1 = conf_q * 2^16 + tolerance steps, w2 = standard-error steps (a byte, stored signed: no int32 overflow) * 2^24
+    + rgb. Three tables instead of four: a look-up reads 12 bytes, not 16 (the tables do not fit the cache)."""
+    hi = torch.floor(packed * (1.0 / 256.0))
+    se = (packed - hi * 256.0).to(torch.int32)
+    return conf_q.to(torch.int32) * 65536 + hi.to(torch.int32), ((se ^ 128) - 128) * 16777216 + rgb
+
+
+def word_tolerance(w1: torch.Tensor) -> torch.Tensor:
+    """Association tolerance in metres from table_words' w1 (ceil to UNIT, as pack_tolerance)."""
+    return (w1 & 65535).to(torch.float32) * UNIT
+
+
+def word_inverse_variance(w2: torch.Tensor) -> torch.Tensor:
+    """Inverse variance 1 / se^2 of the depth in 1 / cm^2 from table_words' w2 (se taken at the middle of its 0.1 mm
+    step)."""
+    se = (((w2 >> 24) & 255).to(torch.float32) + 0.5) * (UNIT * 100.0)
+    return 1.0 / (se * se)
 
 
 def project_pixels(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, width, height, src_ok: torch.Tensor | None = None):
