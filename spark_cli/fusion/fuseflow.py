@@ -453,7 +453,7 @@ def associate(tab, tiles, par, offset, luv, t: int, tiles_x: int):
     d = depth.view(-1, TT)[tiles]  # (r, TT): contiguous rows (a padding row's sums are garbage, in the scratch row)
     u = par[:, 27:28] + luv[0]
     v = par[:, 28:29] + luv[1]
-    x, y, z = pair_project(d, u, v, par)
+    x, y, z = pair_project(d, u, v, par[:, :12].T[:, :, None])
     uj, vj, ok = project_pixels(x, y, z, par[:, 24:25], par[:, 25:26], d > 0)
     idx = tile_index(uj, vj, ok, t, tiles_x, offset.dtype) + offset[:, None]  # target pixels
     dj, w1, w2 = depth[idx], tab[1][idx], tab[2][idx]

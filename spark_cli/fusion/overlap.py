@@ -44,23 +44,26 @@ def pair_covisibility(depth_s, uv_s, pt, tab, sizes, tile: int, tiles_x: int, pa
 
     depth_s (N,S) gated depth at the samples, uv_s (2,S) their pixel (u, v) (the same in every camera), pt (P, >=12)
     the pairs' pair_transforms, tab: the planar tile-major tables (N * pixels per camera,) of gated depth and the word
-    holding the tolerance (visibility.table_words), then others, sizes (N,2) [width, height]; seen: seen_by or its compiled kernel. Returns
-    agree, free (P, S) bool.
+    holding the tolerance (visibility.table_words), then others, sizes (N,2) [width, height]; seen: seen_by or its
+    compiled kernel. Returns agree, free (P, S) bool.
     """
     if not len(pairs):
         empty = torch.zeros((0, depth_s.shape[1]), dtype=torch.bool, device=depth_s.device)
         return empty, empty
-    return (seen or seen_by)(depth_s[pairs[:, 0]], uv_s[0], uv_s[1], pt, pairs[:, 1], tab, sizes, tile, tiles_x)
+    a, f = (seen or seen_by)(depth_s[pairs[:, 0]].T.contiguous(), uv_s[0][:, None], uv_s[1][:, None], pt[:, :12].T.contiguous(), pairs[:, 1], tab, sizes, tile, tiles_x)
+    return (a > 0).T.contiguous(), (f > 0).T.contiguous()
 
 
 def seen_by(d, u, v, pt, j, tab, sizes, tile: int, tiles_x: int):
-    """agree, free (E,S) of source pixels (u, v) (broadcastable to d) at depths d (E,S) (0 = none) in cameras j (E,),
-    through the pair transforms pt (E, >=12) (elementwise: no batched 3x3 products of tiny matrices)."""
+    """agree, free (S,E) 1.0 / 0.0 of source pixels (u, v) (broadcastable to d) at depths d (S,E) (0 = none) in
+    cameras j (E,), through the pair transforms pt (>=12, E) (transposed: one column per pair, so that the pairs are
+    the vectorized dimension even with few samples each; elementwise: no batched 3x3 products of tiny matrices).
+    Float, not bool: inductor stores bool tensors slower (these kernels 5.0 -> 3.0 ms per 8 x VGA frame)."""
     x, y, z = pair_project(d, u, v, pt)
-    u, v, ok = project_pixels(x, y, z, sizes[j, 0:1], sizes[j, 1:2], d > 0)
-    idx = tile_index(u, v, ok, tile, tiles_x) + j[:, None] * (len(tab[0]) // len(sizes))
+    u, v, ok = project_pixels(x, y, z, sizes[j, 0], sizes[j, 1], d > 0)
+    idx = tile_index(u, v, ok, tile, tiles_x) + j * (len(tab[0]) // len(sizes))
     _, agree, free = classify(z, tab[0][idx], word_tolerance(tab[1][idx]), ok)
-    return agree, free
+    return torch.where(agree, 1.0, 0.0), torch.where(free, 1.0, 0.0)
 
 
 def pair_tiles(covis, pairs, pt, depth_q, uv_q, tab, sizes, tile: int, tiles_x: int, seen=None) -> torch.Tensor:
@@ -72,8 +75,9 @@ def pair_tiles(covis, pairs, pt, depth_q, uv_q, tab, sizes, tile: int, tiles_x: 
     covis = covis.reshape(P, ty * tx).clone()
     e, tl = ring.reshape(P, ty * tx).nonzero(as_tuple=True)
     if len(e):
-        a, f = (seen or seen_by)(depth_q[pairs[e, 0], tl], uv_q[0, tl], uv_q[1, tl], pt[e], pairs[e, 1], tab, sizes, tile, tiles_x)
-        covis[e, tl] = (a | f).any(1)
+        T = lambda x: x.T.contiguous()  # noqa: E731 - (rows, 4) -> (4, rows): seen_by's layout
+        a, f = (seen or seen_by)(T(depth_q[pairs[e, 0], tl]), T(uv_q[0, tl]), T(uv_q[1, tl]), T(pt[e, :12]), pairs[e, 1], tab, sizes, tile, tiles_x)
+        covis[e, tl] = (a + f).amax(0) > 0
     return covis
 
 

@@ -69,11 +69,12 @@ def project_pixels(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, width, hei
     return u, v, ok
 
 
-def pair_project(d: torch.Tensor, u, v, par: torch.Tensor):
+def pair_project(d: torch.Tensor, u, v, coef):
     """Pixel-homogeneous (x, y, z) in the target camera of source pixels (u, v) at depth d: d A [u v 1] + b, with
-    A (9, row-major) and b (3) in the first 12 columns of par (overlap.pair_transforms), one row per leading index
-    of d. Separate components (see project_pixels)."""
-    return tuple(d * (par[:, 3 * c : 3 * c + 1] * u + par[:, 3 * c + 1 : 3 * c + 2] * v + par[:, 3 * c + 2 : 3 * c + 3]) + par[:, 9 + c : 10 + c] for c in range(3))
+    A (9, row-major) and b (3) the first 12 entries of coef (overlap.pair_transforms), each broadcastable to d:
+    e.g. (12, r, 1) columns of one row per leading index of d, or (12, E) for d (S, E). Separate components (see
+    project_pixels)."""
+    return tuple(d * (coef[3 * c] * u + coef[3 * c + 1] * v + coef[3 * c + 2]) + coef[9 + c] for c in range(3))
 
 
 def tile_index(u: torch.Tensor, v: torch.Tensor, ok: torch.Tensor, tile: int, tiles_x: int, dtype=torch.int64) -> torch.Tensor:
