@@ -309,8 +309,8 @@ class FuseFlow:
         steps = (R[:, :, :2] * self.inv_f).transpose(1, 2).reshape(N, 1, 6)  # R e_x / fx, R e_y / fy
         geo = torch.cat([self.tile_ray @ R.transpose(1, 2), steps.expand(N, tiles, 6), Tw[:, None, :3, 3].expand(N, tiles, 3)], 2).view(N * tiles, 12)
         if self.compiled:  # one dense kernel, then the owners' rows
-            dense = self._finish(tab, acc, touched, geo, self.luv, cfg.free_space == "drop")
-            sel = flat_nonzero(dense[8] > 0)
+            dense, own = self._finish(tab, acc, touched, geo, self.luv, cfg.free_space == "drop")
+            sel = flat_nonzero(own.view(torch.bool))
             comp = self._compact
             if len(sel) > 1:
                 torch._dynamo.mark_dynamic(sel, 0)  # one kernel for every point count
@@ -493,8 +493,9 @@ def decode_counts(counts: torch.Tensor):
 def finish(tab, acc, touched, geo, luv, drop_free: bool):
     """Owners and their fused attributes (attributes) for every pixel of the tile-major tables, compiled: a dense
     loop reads acc's rows and the tables contiguously and the tile's geometry once per row (gathering them per owner
-    cost ~30 % more). Returns (9, N*tiles*TT): x, y, z, r, g, b, confidence, views, owner (1.0 / 0.0); only the
-    owners' entries mean anything (compact picks them). acc: ACC tensors (tiles, TT), touched (tiles,): 0 = acc holds no
+    cost ~30 % more). Returns (8, N*tiles*TT): x, y, z, r, g, b, confidence, views, of which only the owners'
+    entries mean anything (compact picks them), and the owners (N*tiles*TT,) uint8 1 / 0 (a bool view of it is the
+    mask: no separate comparison pass, a quarter of a float plane's bytes). acc: ACC tensors (tiles, TT), touched (tiles,): 0 = acc holds no
     data there; geo (tiles, 12): per tile the world ray of its first pixel (z = 1), the ray's steps per pixel
     column and row, and the camera centre; luv (2, TT) pixel offsets inside a tile."""
     R, TT = acc[0].shape
@@ -502,7 +503,7 @@ def finish(tab, acc, touched, geo, luv, drop_free: bool):
     a = [torch.where(hit, x, 0.0) for x in acc]  # untouched tiles: nothing associated
     t = [x.view(R, TT) for x in tab]
     own = owner(a[0], t[0], drop_free)
-    return torch.stack(attributes(a, t, [geo[:, c : c + 1] for c in range(12)], luv[0], luv[1]) + [own]).view(9, -1)
+    return torch.stack(attributes(a, t, [geo[:, c : c + 1] for c in range(12)], luv[0], luv[1])).view(8, -1), own.to(torch.uint8).view(-1)
 
 
 def finish_at(sel, tab, acc, touched, geo, shift: int):
