@@ -188,6 +188,21 @@ def test_single_camera_noise_free_step_keeps_both_sides():
     assert np.minimum(np.abs(x), np.abs(x + 0.5)).max() < 1e-4
 
 
+def test_equal_confidence_views_emit_each_point_once_with_the_mean_colour():
+    """Three cameras at one pose see the same noise-free wall: every pixel's views agree with the same confidence, so
+    the ownership key ties everywhere and its camera tie-break must leave exactly one owner per pixel (one camera's
+    worth of points, 3 views each). Colours red, green and blue with equal weights fuse to (85, 85, 85)."""
+    T = two_cameras_on_wall(0.0, 2.0)[0]
+    cams = [camera(c, T) for c in "abc"]
+    d = plane_depth(T, np.array([1.0, 0.0, 0.0]), 0.0, cams[0].intrinsics.K)
+    colors = [np.zeros(d.shape + (3,), np.uint8) for _ in cams]
+    for k, c in enumerate(colors):
+        c[..., k] = 255
+    out = FuseFlow(FuseConfig(), cams, "cpu").fuse_frame(frame_of(cams, [d] * 3, colors), np.stack([T] * 3))
+    assert len(out) == d.size and (out.views == 3).all()
+    assert (out.colors == 85).all() and np.abs(out.points[:, 0]).max() < 1e-4
+
+
 def test_surface_one_camera_sees_is_kept_one_that_neighbours_see_through_is_dropped():
     """Single-view regions: a part of the wall only camera a sees (outside b's view) is kept with views = 1; a
     patch floating 30 cm in front of the wall that only a measured (a misaligned layer: b sees the wall through it,
