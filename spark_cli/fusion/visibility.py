@@ -34,12 +34,26 @@ def pack_tolerance(tol: torch.Tensor, se: torch.Tensor) -> torch.Tensor:
     return torch.ceil(tol * (1.0 / UNIT)).clamp(max=65535.0) * 256.0 + torch.floor(se * (1.0 / UNIT)).clamp(max=255.0)
 
 
-def unpack_tolerance(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(tolerance in metres, inverse variance 1 / se^2 of the depth in 1 / cm^2) from pack_tolerance (se taken at
-    the middle of its 0.1 mm step)."""
-    hi = torch.floor(x * (1.0 / 256.0))
-    se = (x - hi * 256.0 + 0.5) * (UNIT * 100.0)
-    return hi * UNIT, 1.0 / (se * se)
+def table_words(packed: torch.Tensor, conf_q: torch.Tensor, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two int32 words per pixel that the association looks up besides the depth, from pack_tolerance's `packed`,
+    the key's quantized confidence conf_q (0..2^15-1, float) and the colour rgb (int32, r + 256 g + 65536 b):
+    w1 = conf_q * 2^16 + tolerance steps, w2 = standard-error steps (a byte, stored signed: no int32 overflow) * 2^24
+    + rgb. Three tables instead of four: a look-up reads 12 bytes, not 16 (the tables do not fit the cache)."""
+    hi = torch.floor(packed * (1.0 / 256.0))
+    se = (packed - hi * 256.0).to(torch.int32)
+    return conf_q.to(torch.int32) * 65536 + hi.to(torch.int32), ((se ^ 128) - 128) * 16777216 + rgb
+
+
+def word_tolerance(w1: torch.Tensor) -> torch.Tensor:
+    """Association tolerance in metres from table_words' w1 (ceil to UNIT, as pack_tolerance)."""
+    return (w1 & 65535).to(torch.float32) * UNIT
+
+
+def word_inverse_variance(w2: torch.Tensor) -> torch.Tensor:
+    """Inverse variance 1 / se^2 of the depth in 1 / cm^2 from table_words' w2 (se taken at the middle of its 0.1 mm
+    step)."""
+    se = (((w2 >> 24) & 255).to(torch.float32) + 0.5) * (UNIT * 100.0)
+    return 1.0 / (se * se)
 
 
 def project_pixels(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, width, height, src_ok: torch.Tensor | None = None):
@@ -55,11 +69,12 @@ def project_pixels(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, width, hei
     return u, v, ok
 
 
-def pair_project(d: torch.Tensor, u, v, par: torch.Tensor):
+def pair_project(d: torch.Tensor, u, v, coef):
     """Pixel-homogeneous (x, y, z) in the target camera of source pixels (u, v) at depth d: d A [u v 1] + b, with
-    A (9, row-major) and b (3) in the first 12 columns of par (overlap.pair_transforms), one row per leading index
-    of d. Separate components (see project_pixels)."""
-    return tuple(d * (par[:, 3 * c : 3 * c + 1] * u + par[:, 3 * c + 1 : 3 * c + 2] * v + par[:, 3 * c + 2 : 3 * c + 3]) + par[:, 9 + c : 10 + c] for c in range(3))
+    A (9, row-major) and b (3) the first 12 entries of coef (overlap.pair_transforms), each broadcastable to d:
+    e.g. (12, r, 1) columns of one row per leading index of d, or (12, E) for d (S, E). Separate components (see
+    project_pixels)."""
+    return tuple(d * (coef[3 * c] * u + coef[3 * c + 1] * v + coef[3 * c + 2]) + coef[9 + c] for c in range(3))
 
 
 def tile_index(u: torch.Tensor, v: torch.Tensor, ok: torch.Tensor, tile: int, tiles_x: int, dtype=torch.int64) -> torch.Tensor:
