@@ -244,10 +244,10 @@ def test_contradictions_fail_cameras_against_the_reference_and_flag_the_rest():
     from spark_cli.calib.runner import _contradicted
 
     ids = ["cam00", "cam01", "cam02", "cam03", "cam04"]
-    out = _contradicted([(0, 2, 0.14, 9000), (1, 3, 0.12, 5000), (2, 3, 0.08, 700)], 0, ids, CalibConfig())
-    assert set(out) == {1, 2, 3, 4}  # every camera but the reference
-    assert out[2].startswith("its depth contradicts the reference camera cam00") and "14% of the 9000 points" in out[2]
+    wrong, out = _contradicted([(0, 2, 0.14, 9000), (1, 3, 0.12, 5000), (2, 3, 0.08, 700)], 0, ids, CalibConfig())
+    assert set(wrong) == {2} and set(out) == {1, 3, 4}  # failed: against the reference; flagged: every other camera
+    assert wrong[2].startswith("its depth contradicts the reference camera cam00") and "14% of the 9000 points" in wrong[2]
     assert out[3].startswith("its depth contradicts other cameras' at the refined poses (12% of the 5000 points it and cam01")
     assert "8% of the 700 points it and cam02" in out[3] and "12% of the 5000 points it and cam03" in out[1]
     assert out[4].startswith("the refined poses contradict each other (cam00-cam02 14%, cam01-cam03 12%, cam02-cam03 8%")
-    assert _contradicted([], 0, ids, CalibConfig()) == {}
+    assert _contradicted([], 0, ids, CalibConfig()) == ({}, {})

@@ -225,11 +225,10 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
                 failed[k] = f"the refined pose fails the final verification: {sc.reason}"
                 guess[k] = T[k].copy()
         active = [k for k in active if k not in failed]
-        contra = _contradicted(verify.contradictions(views, T, active, cfg), ref, ids, cfg)
-        for k, why in contra.items():
-            if why.startswith("its depth contradicts the reference"):
-                failed[k] = why
-                guess[k] = T[k].copy()
+        wrong, contra = _contradicted(verify.contradictions(views, T, active, cfg), ref, ids, cfg)
+        for k, why in wrong.items():
+            failed[k] = why
+            guess[k] = T[k].copy()
         active = [k for k in active if k not in failed]
     timing["verify_s"] = time.perf_counter() - t0
     # The depth-only people frames see the same static scene again: they sharpen the solver's sigma by sqrt(frames)
@@ -243,14 +242,16 @@ def initial(frames, ref: int, cfg: CalibConfig, registered: bool, prior_file: st
     return Start(T, active, failed, guess, prior, prior_poses, stats, assoc, notes, timing, checks, uncertain)
 
 
-def _contradicted(pairs: list, ref: int, ids: list[str], cfg: CalibConfig) -> dict[int, str]:
-    """{camera: why} from verify.contradictions' pairs at the refined poses. A camera whose depth contradicts the
-    reference camera's is wrong relative to it (the reference defines the world): failed. Every other camera is
-    flagged uncertain: of two that contradict each other at least one is wrong, and cameras placed relative to a
-    wrong one agree with it (a group turned as one is consistent within itself), so none of them can vouch."""
+def _contradicted(pairs: list, ref: int, ids: list[str], cfg: CalibConfig) -> tuple[dict[int, str], dict[int, str]]:
+    """({camera: why} to fail, {camera: why} to flag) from verify.contradictions' pairs at the refined poses. A camera
+    whose depth contradicts the reference camera's is wrong relative to it (the reference defines the world): failed.
+    Every other camera is flagged uncertain: of two that contradict each other at least one is wrong, and cameras
+    placed relative to a wrong one agree with it (a group turned as one is consistent within itself), so none of them
+    can vouch."""
+    wrong: dict[int, str] = {}
     out: dict[int, str] = {}
     if not pairs:
-        return out
+        return wrong, out
     limit = f"(allowed {100 * cfg.verify_max_front:g}%)"
     listed = ", ".join(f"{ids[k]}-{ids[j]} {100 * share:.0f}%" for k, j, share, _ in pairs)
     against: dict[int, list[str]] = {}
@@ -260,17 +261,17 @@ def _contradicted(pairs: list, ref: int, ids: list[str], cfg: CalibConfig) -> di
                 continue
             what = f"{100 * share:.0f}% of the {land} points it and {ids[b]} have in common lie in space the other saw empty {limit}"
             if b == ref:
-                out[a] = (f"its depth contradicts the reference camera {ids[ref]}'s at the refined poses: {what}; its pose relative to the "
-                          "reference is wrong (cameras wrong together with it, e.g. a group turned as one, vouched for it in the pooled check)")
+                wrong[a] = (f"its depth contradicts the reference camera {ids[ref]}'s at the refined poses: {what}; its pose relative to the "
+                            "reference is wrong (cameras wrong together with it, e.g. a group turned as one, vouched for it in the pooled check)")
             against.setdefault(a, []).append(what)
     for a, whats in against.items():
-        if a not in out:
+        if a not in wrong:
             out[a] = f"its depth contradicts other cameras' at the refined poses ({'; '.join(whats)}): at least one of each pair is wrong"
     for k in range(len(ids)):
-        if k != ref and k not in out:
+        if k != ref and k not in wrong and k not in out:
             out[k] = (f"the refined poses contradict each other ({listed} of the common points in space the other camera saw empty "
                       f"{limit}): some cameras are wrong, and a camera that agrees with a wrong one may be wrong with it")
-    return out
+    return wrong, out
 
 
 def resolve_ties(frames, T: np.ndarray, active: list[int], ref: int, failed: dict, prior: P.Prior, cfg: CalibConfig, variant: str,
