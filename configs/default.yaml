@@ -128,6 +128,7 @@ calib:
   sigma_px: 3.0
   sparse_weight: 1.0
   dense_samples: 1500
+  dense_planar_sigmas: 0.0
   dense_frames: 4
   dense_dist_start: 0.15
   dense_dist_end: 0.02

@@ -179,6 +179,7 @@ class CalibConfig:
     sigma_px: float = 3.0  # keypoint reprojection noise, pixels (wide-baseline SIFT localizes to a few px)
     sparse_weight: float = 1.0  # extra factor on the keypoint part of L_geo (0 = dense only)
     dense_samples: int = 1500  # source pixels per camera and frame for the dense term
+    dense_planar_sigmas: float = 0.0  # dense term: only patches whose means lie on a plane within this x their noise (0 = off; 2 for mixed sensors: docs/calibration.md)
     dense_frames: int = 4  # frames whose depth enters the offline dense term (the colour frames, then depth-only people frames)
     dense_dist_start: float = 0.15  # metres, association gate of the first outer round (coarse priors)
     dense_dist_end: float = 0.02  # metres, gate of the last rounds (geometric schedule; 1 cm stopped start-dependent on real Kinect data)
@@ -407,7 +408,7 @@ RULES: dict[str, Rule] = {
     "calib.ransac_iterations": POS, "calib.min_inliers": Rule(lo=3), "calib.geo_voxel": POS,
     "calib.geo_ransac_iterations": POS, "calib.geo_hypotheses": POS,
     "calib.photo_min_ncc": Rule(lo=-1.0, hi=1.0, signed=True),
-    "calib.prior_sigma_rot_deg": POS, "calib.prior_sigma_t": POS, "calib.sigma_px": POS, "calib.dense_samples": POS,
+    "calib.prior_sigma_rot_deg": POS, "calib.prior_sigma_t": POS, "calib.sigma_px": POS, "calib.dense_samples": POS, "calib.dense_planar_sigmas": Rule(lo=0.0),
     "calib.dense_frames": POS, "calib.dense_dist_start": POS, "calib.dense_dist_end": POS, "calib.outer_iters": POS,
     "calib.rig_outer_iters": POS, "calib.rig_dense_samples": POS, "calib.depth_sigma0": POS, "calib.robust_k": POS,
     "calib.max_nfev": POS, "calib.min_valid_depth": UNIT, "calib.max_sigma_rot_deg": POS, "calib.max_sigma_t": POS, "calib.accuracy_rot_deg": POS, "calib.accuracy_t": POS, "calib.accuracy_sigmas": POS, "calib.max_norm_residual": POS, "calib.resolve_deg": POS, "calib.resolve_t": POS, "calib.resolve_agree_deg": POS, "calib.resolve_agree_t": POS, "calib.resolve_ncc_margin": POS,

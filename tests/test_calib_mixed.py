@@ -1,7 +1,8 @@
 """A rig of mixed sensors (cameras of different resolutions, e.g. a Kinect v2's 512x424 beside 640x480): calibrate
-puts them on one image grid (rig/reader.on_one_grid; before, it stopped with a traceback). Checked against exact gt
-poses. Such rigs calibrate less accurately than one sensor's (docs/calibration.md "What is not there"), and the
-cameras that are off by more than the claimed accuracy are flagged uncertain."""
+puts them on one image grid (rig/reader.on_one_grid; before, it stopped with a traceback). The dense term's patch
+means sit off edges and curves by amounts that differ between the sensors; calib.dense_planar_sigmas (off by
+default, docs/calibration.md) keeps only the planar patches and makes such rigs as accurate as one sensor. Checked
+against exact gt poses."""
 
 from __future__ import annotations
 
@@ -47,13 +48,18 @@ def test_one_grid_pads_with_no_measurement_and_keeps_the_rays(tmp_path):
 
 
 @pytest.mark.parametrize("seed", [0, 3])
-def test_mixed_resolutions_calibrate_and_what_is_off_is_flagged(tmp_path, seed):
+def test_mixed_resolutions_calibrate_and_the_planarity_test_makes_them_as_accurate_as_one_sensor(tmp_path, seed):
     root = mixed_rig(tmp_path, seed)
-    ex = calibrate(RigReader(root), CalibConfig(frames=2, dense_frames=2), progress=False)
-    gt = GroundTruth(root).poses(ex.cam_ids)[0]
-    r, d = se3.pose_error(se3.relative_to(ex.poses, 0), se3.relative_to(gt, 0))
-    assert not ex.report["failed"], ex.report["failed"]
-    # Measured: 0.11-0.33 deg / 10-19 mm (one sensor at 320x240 on these rooms: within 0.06 deg / 3.3 mm).
-    assert r.max() < 0.5 and d.max() < 0.03, (r, d)
-    off = {c for c, a, b in zip(ex.cam_ids, r, d) if a > 0.1 or b > 0.005}
-    assert off <= set(ex.report["uncertain"]), (off, ex.report["uncertain"])
+    for planar in (0.0, 2.0):
+        ex = calibrate(RigReader(root), CalibConfig(frames=2, dense_frames=2, dense_planar_sigmas=planar), progress=False)
+        gt = GroundTruth(root).poses(ex.cam_ids)[0]
+        r, d = se3.pose_error(se3.relative_to(ex.poses, 0), se3.relative_to(gt, 0))
+        assert not ex.report["failed"], ex.report["failed"]
+        if planar == 0:
+            # Measured 0.11-0.33 deg / 10-19 mm, and what is off by more than the claimed accuracy is flagged.
+            assert r.max() < 0.5 and d.max() < 0.03, (r, d)
+            off = {c for c, a, b in zip(ex.cam_ids, r, d) if a > 0.1 or b > 0.005}
+            assert off and off <= set(ex.report["uncertain"]), (off, ex.report["uncertain"])
+        else:
+            # Measured 0.016-0.053 deg / 1.1-3.6 mm, as one sensor (0.06 deg / 3.3 mm).
+            assert r.max() < 0.1 and d.max() < 0.005, (r, d)

@@ -258,3 +258,37 @@ def test_covariance_inverse_is_pinv(seed):
     Hs = B @ B.T * 1e6 + 1e-12 * np.eye(42)  # rank 30: twelve directions at 1e-12
     np.testing.assert_array_equal(_pinv(Hs), np.linalg.pinv(Hs))
     assert np.abs(_pinv(Hs)).max() < 1e3
+
+
+def test_planarity_keeps_a_plane_and_drops_the_patches_across_a_crease():
+    """A tilted plane keeps every patch (its means lie on it: zero second difference). A roof (two planes meeting
+    in a convex crease between columns 39 and 40, no depth jump): a patch mean at column q sits off the surface when
+    its 7 columns straddle the crease (q in 37-42), and the test at p reads the means at p and p +- 3, so only
+    columns 34-45 can be removed, and 37-42 (their own mean off the surface) must be."""
+    from spark_cli.calib import dense
+
+    H, W = 60, 80
+    K = np.array([[70.0, 0, 39.5], [0, 70, 29.5], [0, 0, 1]])
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+
+    def plane(n, d):  # depth of n . X = d
+        n = np.asarray(n, float) / np.linalg.norm(n)
+        return d / (rays @ n)
+
+    flat = plane([0.2, -0.3, 1.0], 2.0)
+    roof = np.where(u < 40, plane([0.5, 0.0, 1.0], 2.0), plane([-0.5, 0.0, 1.0], 2.0))  # both 2 m away at the crease
+    planar = (3.0, 0.0012, 0.0019)
+    for depth, crease in ((flat, False), (roof, True)):
+        d = depth.astype(np.float32)
+        on = dense.prepare([d], K[None], 500, np.random.default_rng(0)).valid.reshape(H, W).numpy()
+        views = dense.prepare([d], K[None], 500, np.random.default_rng(0), planar=planar)
+        got = views.valid.reshape(H, W).numpy()
+        assert not (got & ~on).any()  # the test only removes
+        if not crease:
+            np.testing.assert_array_equal(got, on)
+        else:
+            assert on[10:50, 37:43].all() and not got[:, 37:43].any()
+            np.testing.assert_array_equal(got[:, :34], on[:, :34])
+            np.testing.assert_array_equal(got[:, 46:], on[:, 46:])
+        assert all(bool(views.valid[s].all()) for s in views.samples)  # samples drawn from what is kept

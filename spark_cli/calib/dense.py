@@ -52,13 +52,33 @@ class DepthViews:
         return nrm.index_select(0, flat)
 
     def _normals(self, flat: torch.Tensor) -> torch.Tensor:
-        W, r = self.shape[2], self.radius
-        at = lambda f: self.patch.index_select(0, f)
-        dx = at(flat + r) - at(flat - r)
-        dy = at(flat + r * W) - at(flat - r * W)
-        c = torch.cross(dx, dy, dim=-1)
-        c = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-        return torch.where(((c * at(flat)).sum(-1) > 0)[:, None], -c, c)
+        return _stencil_normals(self.patch, flat, self.shape[2], self.radius)
+
+
+def _stencil_normals(patch: torch.Tensor, flat: torch.Tensor, W: int, r: int) -> torch.Tensor:
+    """Unit normals facing the camera at flat pixels, from the patch means r pixels to either side."""
+    at = lambda f: patch.index_select(0, f)
+    dx = at(flat + r) - at(flat - r)
+    dy = at(flat + r * W) - at(flat - r * W)
+    c = torch.cross(dx, dy, dim=-1)
+    c = c / c.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    return torch.where(((c * at(flat)).sum(-1) > 0)[:, None], -c, c)
+
+
+def _planar(patch: torch.Tensor, valid: torch.Tensor, W: int, r: int, tol: torch.Tensor) -> torch.Tensor:
+    """valid, less the pixels whose patch means do not lie on a plane: the second differences of the patch means r
+    pixels to either side, along the normal, summed over x and y, above `tol` (metres, per pixel). A patch mean
+    lies on the surface only where it is planar; across an edge or a curve it sits off it by an amount that grows
+    with the patch's size on the surface, which differs between cameras (distance, resolution), so the residuals
+    between two cameras carry a bias the solve follows: refined from the truth, a 4-camera room ended 4.7 mm off
+    (noise-free, one sensor) and 10-14 mm off (two sensors, or Kinect noise); without such patches 0.7-2.7 mm."""
+    idx = torch.nonzero(valid).squeeze(1)
+    at = lambda f: patch.index_select(0, f)
+    n, c = _stencil_normals(patch, idx, W, r), at(idx)
+    bend = ((n * (at(idx + r) + at(idx - r) - 2 * c)).sum(-1).abs() + (n * (at(idx + r * W) + at(idx - r * W) - 2 * c)).sum(-1).abs())
+    out = valid.clone()
+    out[idx[bend > tol.index_select(0, idx)]] = False
+    return out
 
 
 @dataclass
@@ -155,8 +175,9 @@ def _smoothed(D: torch.Tensor, K: torch.Tensor, r: int, max_edge: float) -> tupl
 
 
 def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.random.Generator, max_edge: float = 0.05, device: str = "cpu",
-            normal_radius: int = 3, smooth: bool = True, smooth_sigma: float = 0.3) -> DepthViews:
-    """Back-project all cameras of one frame, smooth, and draw `samples` valid source pixels per camera."""
+            normal_radius: int = 3, smooth: bool = True, smooth_sigma: float = 0.3, planar: tuple[float, float, float] | None = None) -> DepthViews:
+    """Back-project all cameras of one frame, smooth, and draw `samples` valid source pixels per camera.
+    planar: (sigmas, s0, s2): only patches whose means lie on a plane within sigmas x the smoothed noise (_planar)."""
     D = torch.as_tensor(np.stack(depths), dtype=torch.float32, device=device)
     Kt = torch.as_tensor(K, dtype=torch.float32, device=device)
     S, valid = _smoothed(D, Kt, normal_radius, max_edge)
@@ -167,6 +188,9 @@ def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.rando
     S = S.reshape(-1, 3)
     P = S if smooth else backproject(D, Kt).reshape(-1, 3)
     N, H, W = D.shape
+    if planar is not None and planar[0] > 0:
+        k, s0, s2 = planar
+        valid = _planar(S, valid.reshape(-1), W, normal_radius, k * smooth_sigma * depth_sigma(D.reshape(-1), s0, s2))
     picks = []
     vflat = valid.reshape(N, -1)
     for c in range(N):

@@ -19,7 +19,7 @@ import numpy as np
 
 from spark_cli.calib import dense
 from spark_cli.calib.priors import feature_edges, feature_matches
-from spark_cli.calib.refine import ordered_pairs, prior_sqrt_infos
+from spark_cli.calib.refine import dense_planar, ordered_pairs, prior_sqrt_infos
 from spark_cli.calib.solver import Problem, information, solve
 from spark_cli.config import CalibConfig
 from spark_cli.geometry import se3
@@ -134,7 +134,7 @@ class OnlineCalibrator:
         frame = on_one_grid(frame)
         f = cfg.online_downsample or max(1, frame.depth[0].shape[1] // 160)
         depths, K = downsample(frame.depth, frame.K, f)
-        views = dense.prepare(depths, K, cfg.online_samples, self.rng, device=dense.resolve_device(cfg.device))
+        views = dense.prepare(depths, K, cfg.online_samples, self.rng, device=dense.resolve_device(cfg.device), planar=dense_planar(cfg))
         t = frame.index
         ps = self.pair_scores(views)
         moved = self.detect_moved(ps)

@@ -32,6 +32,11 @@ def creep(steps: list[np.ndarray], cap: float = 0.95) -> float:
     return L[-1] * q / (1.0 - q)
 
 
+def dense_planar(cfg: CalibConfig) -> tuple[float, float, float]:
+    """dense.prepare's planarity test from the config."""
+    return cfg.dense_planar_sigmas, cfg.depth_sigma0, cfg.depth_sigma2
+
+
 def ordered_pairs(cams: list[int]) -> list[tuple[int, int]]:
     return [(i, j) for i in cams for j in cams if i != j]
 
@@ -171,7 +176,7 @@ def refine_static(frames: list[Frame], T: np.ndarray, active: list[int], ref: in
     views = None if prepared is None else prepared.get(key)
     if views is None:
         rng = np.random.default_rng(cfg.seed)
-        views = [dense.prepare(f.depth, K, cfg.dense_samples, rng, device=device) for f in frames]
+        views = [dense.prepare(f.depth, K, cfg.dense_samples, rng, device=device, planar=dense_planar(cfg)) for f in frames]
         if prepared is not None:
             prepared[key] = views
     L_prior = prior_sqrt_infos(prior_covs, n, cfg)
