@@ -65,8 +65,9 @@ def _stencil_normals(patch: torch.Tensor, flat: torch.Tensor, W: int, r: int) ->
     return torch.where(((c * at(flat)).sum(-1) > 0)[:, None], -c, c)
 
 
-def _planar(patch: torch.Tensor, valid: torch.Tensor, W: int, r: int, tol: torch.Tensor) -> torch.Tensor:
-    """valid, less the pixels whose patch means do not lie on a plane: the second differences of the patch means r
+def _planar(patch: torch.Tensor, valid: torch.Tensor, W: int, r: int, tol: torch.Tensor) -> tuple[torch.Tensor, tuple]:
+    """(valid less the pixels whose patch means do not lie on a plane, DepthViews.known with the normals it took at
+    every valid pixel, so they are not taken again). The test: the second differences of the patch means r
     pixels to either side, along the normal, summed over x and y, above `tol` (metres, per pixel). A patch mean
     lies on the surface only where it is planar; across an edge or a curve it sits off it by an amount that grows
     with the patch's size on the surface, which differs between cameras (distance, resolution), so the residuals
@@ -78,7 +79,9 @@ def _planar(patch: torch.Tensor, valid: torch.Tensor, W: int, r: int, tol: torch
     bend = ((n * (at(idx + r) + at(idx - r) - 2 * c)).sum(-1).abs() + (n * (at(idx + r * W) + at(idx - r * W) - 2 * c)).sum(-1).abs())
     out = valid.clone()
     out[idx[bend > tol.index_select(0, idx)]] = False
-    return out
+    nrm = torch.zeros((len(valid), 3), dtype=patch.dtype, device=patch.device)
+    nrm[idx] = n
+    return out, (nrm, valid.clone())
 
 
 @dataclass
@@ -188,9 +191,10 @@ def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.rando
     S = S.reshape(-1, 3)
     P = S if smooth else backproject(D, Kt).reshape(-1, 3)
     N, H, W = D.shape
+    known = None
     if planar is not None and planar[0] > 0:
         k, s0, s2 = planar
-        valid = _planar(S, valid.reshape(-1), W, normal_radius, k * smooth_sigma * depth_sigma(D.reshape(-1), s0, s2))
+        valid, known = _planar(S, valid.reshape(-1), W, normal_radius, k * smooth_sigma * depth_sigma(D.reshape(-1), s0, s2))
     picks = []
     vflat = valid.reshape(N, -1)
     for c in range(N):
@@ -199,7 +203,7 @@ def prepare(depths: list[np.ndarray], K: np.ndarray, samples: int, rng: np.rando
             sel = torch.as_tensor(rng.choice(len(idx), samples, replace=False), device=idx.device)
             idx = idx[sel]
         picks.append(idx)
-    return DepthViews(P, valid.reshape(-1), Kt, (N, H, W), normal_radius, picks, S, smooth_sigma if smooth else 1.0)
+    return DepthViews(P, valid.reshape(-1), Kt, (N, H, W), normal_radius, picks, S, smooth_sigma if smooth else 1.0, known=known)
 
 
 def _sources(views: DepthViews):
